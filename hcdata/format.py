@@ -1,0 +1,162 @@
+"""The renders format: folder layout, pass encodings, atomic writes.
+
+This module and docs/format.md are the one contract between the writers (render, annotate)
+and the readers (renders, pack, shards, the trainer). Change the format here and there only.
+
+Layout of one scan (``renders/<scan_id>/``)::
+
+    meta.json              cameras, normalization, rig, passes, provenance (see docs/format.md)
+    body.npz               normalized body mesh + per-vertex part labels (when a body is used)
+    <pass>/<view>.png      one image per pass and view, encodings below
+    labels/<view>.png      annotated class ids (uint8, 255 = unlabelled), written by annotate
+
+Every pass is stored as a PNG whose integer values decode losslessly to what readers get
+(:func:`decode`): the shard packer stores the same integers, so renders -> shards is bit exact.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+FORMAT_NAME = "humancrafter-renders"
+FORMAT_VERSION = 1
+META_FILE = "meta.json"
+BODY_FILE = "body.npz"
+LABELS_DIR = "labels"
+
+# Depth is stored as uint16 in units of 1/DEPTH_SCALE normalized units (0 = background):
+# 1e-4 resolution, 6.55 maximum, enough for any rig camera looking into [-1, 1]^3.
+DEPTH_SCALE = 10000.0
+NORMAL_SCALE = 65535.0
+
+
+@dataclass(frozen=True)
+class PassSpec:
+    name: str
+    channels: int
+    dtype: str  # stored integer dtype
+    decoded: str  # dtype readers receive
+    doc: str
+
+
+PASSES: dict[str, PassSpec] = {
+    p.name: p
+    for p in (
+        PassSpec("rgb", 3, "uint8", "uint8", "unlit albedo (texture or vertex colour), sRGB, RGB order"),
+        PassSpec("alpha", 1, "uint8", "uint8", "coverage mask, 0 or 255, exact (no MSAA)"),
+        PassSpec("depth", 1, "uint16", "float32", "camera-space z in normalized units, 0 = background"),
+        PassSpec("normal", 3, "uint16", "float32", "scan normal, world space, unit; 0 on background"),
+        PassSpec("body_normal", 3, "uint16", "float32", "body normal, world space, unit; 0 off body"),
+        PassSpec("body_depth", 1, "uint16", "float32", "body camera-space z, 0 off body"),
+        PassSpec("parts", 1, "uint8", "uint8", "body part class ids (Sapiens 28), 255 off body"),
+        PassSpec("rgb_lit", 3, "uint8", "uint8", "shaded colour for a quick look (optional)"),
+    )
+}
+BODY_PASSES = ("body_normal", "body_depth", "parts")
+DEFAULT_PASSES = ("rgb", "alpha", "depth", "normal", "body_normal", "body_depth", "parts")
+
+
+class FormatError(ValueError):
+    """A renders folder or file that does not follow the format."""
+
+
+# ---------------------------------------------------------------- encodings
+def encode(pass_name: str, value: np.ndarray) -> np.ndarray:
+    """Decoded array -> the stored integer array."""
+    if pass_name in ("depth", "body_depth"):
+        if value.max(initial=0) * DEPTH_SCALE > 65535:
+            raise FormatError(f"{pass_name}: depth {value.max():.3f} beyond the uint16 range")
+        return np.round(np.clip(value, 0, None) * DEPTH_SCALE).astype(np.uint16)
+    if pass_name in ("normal", "body_normal"):
+        return np.round((np.clip(value, -1, 1) + 1.0) * 0.5 * NORMAL_SCALE).astype(np.uint16)
+    spec = PASSES[pass_name]
+    return np.ascontiguousarray(value.astype(spec.dtype))
+
+
+def decode(pass_name: str, stored: np.ndarray) -> np.ndarray:
+    """Stored integer array -> what readers get (float32 depth/normals, uint8 otherwise)."""
+    if pass_name in ("depth", "body_depth"):
+        return stored.astype(np.float32) / np.float32(DEPTH_SCALE)
+    if pass_name in ("normal", "body_normal"):
+        n = stored.astype(np.float32) * np.float32(2.0 / NORMAL_SCALE) - 1.0
+        length = np.linalg.norm(n, axis=-1, keepdims=True)
+        # Background is stored as the zero vector (32768 each): any short vector decodes to 0.
+        return np.where(length > 0.5, n / np.maximum(length, 1e-12), 0.0).astype(np.float32)
+    return stored
+
+
+def write_png(path: Path, stored: np.ndarray) -> None:
+    """Write an encoded array as PNG atomically (RGB order in memory, as everywhere)."""
+    img = stored[..., ::-1] if stored.ndim == 3 else stored
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise FormatError(f"{path}: PNG encoding failed")
+    atomic_write_bytes(path, buf.tobytes())
+
+
+def read_png(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise FormatError(f"{path}: missing or unreadable image")
+    return img[..., ::-1].copy() if img.ndim == 3 else img
+
+
+def pass_path(scan_dir: Path, pass_name: str, view: str) -> Path:
+    return Path(scan_dir) / pass_name / f"{view}.png"
+
+
+def label_path(scan_dir: Path, view: str) -> Path:
+    return Path(scan_dir) / LABELS_DIR / f"{view}.png"
+
+
+# ---------------------------------------------------------------- atomic files
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: Path, obj) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=1) + "\n").encode())
+
+
+def read_meta(scan_dir: Path) -> dict:
+    path = Path(scan_dir) / META_FILE
+    try:
+        meta = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FormatError(f"{path}: missing (scan not rendered, or rendering did not finish)") from None
+    except json.JSONDecodeError as e:
+        raise FormatError(f"{path}: not valid JSON ({e})") from None
+    if meta.get("format") != FORMAT_NAME:
+        raise FormatError(f"{path}: format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
+    if meta.get("version") != FORMAT_VERSION:
+        raise FormatError(f"{path}: version {meta.get('version')} not supported (reader is v{FORMAT_VERSION})")
+    return meta
+
+
+def publish_dir(tmp_dir: Path, final_dir: Path) -> None:
+    """Move a finished temp folder into place; an existing folder is replaced whole."""
+    final_dir = Path(final_dir)
+    if final_dir.exists():
+        old = final_dir.with_name(f".old-{final_dir.name}-{os.getpid()}")
+        os.replace(final_dir, old)
+        os.replace(tmp_dir, final_dir)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp_dir, final_dir)

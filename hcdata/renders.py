@@ -1,0 +1,158 @@
+"""Read a rendered scan: cameras, normalization and, lazily, each view's passes.
+
+    scan = load_scan("renders/0001")
+    cam = scan.camera("full_000")          # K, w2c (OpenCV), tier
+    depth = scan.read("full_000", "depth")  # float32 H×W, normalized units
+    scan.views["full_000"]["rgb"]          # same thing, mapping style
+"""
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from . import format as fmt
+
+
+@dataclass(frozen=True)
+class Camera:
+    name: str
+    tier: str
+    K: np.ndarray  # 3×3 pixels
+    w2c: np.ndarray  # 4×4 OpenCV world-to-camera
+    width: int
+    height: int
+    azimuth_deg: float = 0.0
+    elevation_deg: float = 0.0
+
+    def to_json(self) -> dict:
+        return {
+            "name": self.name, "tier": self.tier, "width": self.width, "height": self.height,
+            "azimuth_deg": self.azimuth_deg, "elevation_deg": self.elevation_deg,
+            "K": np.asarray(self.K).tolist(), "w2c": np.asarray(self.w2c).tolist(),
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Camera":
+        return cls(
+            name=d["name"], tier=d["tier"], K=np.array(d["K"], dtype=np.float64),
+            w2c=np.array(d["w2c"], dtype=np.float64), width=int(d["width"]),
+            height=int(d["height"]), azimuth_deg=float(d.get("azimuth_deg", 0.0)),
+            elevation_deg=float(d.get("elevation_deg", 0.0)),
+        )
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """x_normalized = (x_source - center) * scale."""
+
+    center: np.ndarray
+    scale: float
+
+    @property
+    def matrix(self) -> np.ndarray:
+        T = np.eye(4) * self.scale
+        T[3, 3] = 1.0
+        T[:3, 3] = -self.center * self.scale
+        return T
+
+    def to_source(self, pts: np.ndarray) -> np.ndarray:
+        return pts / self.scale + self.center
+
+    def to_json(self) -> dict:
+        return {"center": np.asarray(self.center).tolist(), "scale": float(self.scale),
+                "source_to_normalized": self.matrix.tolist()}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Normalization":
+        return cls(center=np.array(d["center"], dtype=np.float64), scale=float(d["scale"]))
+
+
+class _View(Mapping):
+    """Lazy mapping pass name -> decoded array for one view."""
+
+    def __init__(self, scan: "RenderedScan", view: str):
+        self._scan, self._view = scan, view
+
+    def __getitem__(self, pass_name: str) -> np.ndarray:
+        if pass_name not in self._scan.passes:
+            raise KeyError(pass_name)
+        return self._scan.read(self._view, pass_name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._scan.passes)
+
+    def __len__(self) -> int:
+        return len(self._scan.passes)
+
+
+class RenderedScan:
+    def __init__(self, path: Path, meta: dict):
+        self.path = Path(path)
+        self.meta = meta
+        self.scan_id: str = meta["scan_id"]
+        self.passes: tuple[str, ...] = tuple(meta["passes"])
+        self.cameras: list[Camera] = [Camera.from_json(c) for c in meta["cameras"]]
+        self.normalization = Normalization.from_json(meta["normalization"])
+        self._by_name = {c.name: c for c in self.cameras}
+
+    @property
+    def view_names(self) -> list[str]:
+        return [c.name for c in self.cameras]
+
+    def camera(self, view: str) -> Camera:
+        try:
+            return self._by_name[view]
+        except KeyError:
+            raise KeyError(f"{self.path}: no view named {view!r}") from None
+
+    @cached_property
+    def views(self) -> dict[str, _View]:
+        return {name: _View(self, name) for name in self.view_names}
+
+    def read_stored(self, view: str, pass_name: str) -> np.ndarray:
+        """The pass exactly as stored (integers); what the shard packer copies."""
+        self.camera(view)
+        if pass_name not in self.passes:
+            raise KeyError(f"{self.path}: pass {pass_name!r} was not rendered (have {self.passes})")
+        return fmt.read_png(fmt.pass_path(self.path, pass_name, view))
+
+    def read(self, view: str, pass_name: str) -> np.ndarray:
+        return fmt.decode(pass_name, self.read_stored(view, pass_name))
+
+    # ---- labels written by the annotator
+    def labelled_views(self) -> list[str]:
+        d = self.path / fmt.LABELS_DIR
+        return [v for v in self.view_names if (d / f"{v}.png").is_file()]
+
+    def labels(self, view: str) -> np.ndarray | None:
+        p = fmt.label_path(self.path, view)
+        return fmt.read_png(p) if p.is_file() else None
+
+    # ---- the body used for the render
+    @cached_property
+    def body(self) -> dict | None:
+        """Normalized body mesh: vertices (V×3), faces (F×3), parts (V,) class ids; None w/o body."""
+        p = self.path / fmt.BODY_FILE
+        if not p.is_file():
+            return None
+        with np.load(p, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+
+    def __repr__(self) -> str:
+        return f"RenderedScan({self.scan_id!r}, {len(self.cameras)} views, passes={self.passes})"
+
+
+def load_scan(path: str | Path) -> RenderedScan:
+    path = Path(path)
+    return RenderedScan(path, fmt.read_meta(path))
+
+
+def list_scans(renders_dir: str | Path) -> list[Path]:
+    """Finished scan folders under a renders folder (those with meta.json), sorted by id."""
+    root = Path(renders_dir)
+    return sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")
+                  and (p / fmt.META_FILE).is_file())
