@@ -1,0 +1,310 @@
+"""Read packed shards (written by ``hcdata pack``, see docs/format.md "Shards").
+
+    ss = open_shards("shards")                       # reads shards/index.json only
+    ids = ss.scans("train")
+    out = ss.read(ids[0], views=[0, 5, 17], passes=["rgb", "depth"])
+    out["rgb"]    # uint8 [3,H,W,3];  out["depth"]: float32 [3,H,W] (hcdata.format.decode)
+    cams = ss.cameras(ids[0], views=[0, 5, 17])     # {"K": [3,3,3], "w2c": [3,4,4], ...}
+
+Fork/spawn safe: HDF5 files are opened lazily, per process (``os.getpid()`` is checked on every
+access), and a pickled ShardSet carries no handle, so build it in the main process and hand it
+to torch DataLoader workers as is.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import format as fmt
+from .renders import Camera, Normalization
+
+try:  # optional codecs; a shard written with them needs the plugin to be read
+    import hdf5plugin  # noqa: F401
+except ImportError:  # pragma: no cover - depends on the environment
+    hdf5plugin = None
+
+SHARD_FORMAT = "humancrafter-shards"
+SHARD_VERSION = 1
+INDEX_FORMAT = "humancrafter-shards-index"
+INDEX_FILE = "index.json"
+SCANS_GROUP = "scans"
+LABELS = "labels"
+LABEL_VIEWS = "label_views"  # int32 [L]: view index of each label map
+META_JSON = "meta_json"  # uint8 bytes of the source meta.json, verbatim
+BODY_GROUP = "body"
+
+
+class ShardError(RuntimeError):
+    """A shards folder that is missing, inconsistent or fails validation."""
+
+
+def sha256_file(path: Path, bufsize: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(bufsize):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_index(shards_dir: str | Path) -> dict:
+    path = Path(shards_dir) / INDEX_FILE
+    try:
+        index = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ShardError(f"{path}: missing (run hcdata pack first)") from None
+    except json.JSONDecodeError as e:
+        raise ShardError(f"{path}: not valid JSON ({e})") from None
+    if index.get("format") != INDEX_FORMAT:
+        raise ShardError(f"{path}: format is {index.get('format')!r}, expected {INDEX_FORMAT!r}")
+    if index.get("version") != SHARD_VERSION:
+        raise ShardError(f"{path}: version {index.get('version')} not supported (reader is v{SHARD_VERSION})")
+    return index
+
+
+def _strs(values) -> list[str]:
+    return [v.decode() if isinstance(v, bytes) else str(v) for v in values]
+
+
+class ShardSet:
+    """All scans of a shards folder, by id. Picklable; opens HDF5 files lazily per process.
+
+    Views are given as names (``"full_000"``) or integer indices into the scan's view list
+    (:meth:`view_names`); results keep the order asked for (repeats allowed).
+    """
+
+    def __init__(self, shards_dir: str | Path, validate: bool = False):
+        self.root = Path(shards_dir)
+        self.index = read_index(self.root)
+        self._scans: dict[str, dict] = self.index["scans"]
+        if validate:
+            self.validate()
+        self._reset()
+
+    # ---- per-process handles (never pickled, never shared across a fork)
+    def _reset(self) -> None:
+        self._pid = os.getpid()
+        self._files: dict[str, h5py.File] = {}
+        self._groups: dict[str, h5py.Group] = {}
+        self._lock = threading.Lock()
+
+    def __getstate__(self):
+        return {"root": self.root, "index": self.index}
+
+    def __setstate__(self, state):
+        self.root, self.index = state["root"], state["index"]
+        self._scans = self.index["scans"]
+        self._reset()
+
+    def _check_pid(self) -> None:
+        if self._pid != os.getpid():
+            # A forked child: drop the parent's objects without using them (no close either:
+            # the ids belong to the parent's HDF5 state).
+            self._reset()
+
+    def _group(self, scan_id: str) -> h5py.Group:
+        self._check_pid()
+        g = self._groups.get(scan_id)
+        if g is not None:
+            return g
+        entry = self.info(scan_id)
+        with self._lock:
+            f = self._files.get(entry["shard"])
+            if f is None:
+                path = self.root / entry["shard"]
+                try:
+                    f = h5py.File(path, "r")
+                except OSError as e:
+                    raise ShardError(f"{path}: cannot open ({e})") from None
+                self._files[entry["shard"]] = f
+            try:
+                g = f[SCANS_GROUP][scan_id]
+            except KeyError:
+                raise ShardError(f"{f.filename}: scan {scan_id!r} listed in the index is missing") from None
+            self._groups[scan_id] = g
+        return g
+
+    def close(self) -> None:
+        """Close this process's files (they reopen on the next access)."""
+        if self._pid == os.getpid():
+            for f in self._files.values():
+                f.close()
+        self._reset()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ---- the index (no HDF5 access)
+    def scans(self, split: str | None = None) -> list[str]:
+        """Scan ids, sorted; ``split`` "train" or "val" filters by the index's split."""
+        if split not in (None, "train", "val"):
+            raise ValueError(f"split must be 'train', 'val' or None, not {split!r}")
+        return sorted(s for s, e in self._scans.items() if split is None or e["split"] == split)
+
+    def __len__(self) -> int:
+        return len(self._scans)
+
+    def __contains__(self, scan_id: str) -> bool:
+        return scan_id in self._scans
+
+    def info(self, scan_id: str) -> dict:
+        """The index entry: shard, split, n_views, height, width, passes, labelled_views, rig, ..."""
+        try:
+            return self._scans[scan_id]
+        except KeyError:
+            raise KeyError(f"{self.root}: no scan {scan_id!r}") from None
+
+    def split(self, scan_id: str) -> str:
+        return self.info(scan_id)["split"]
+
+    def view_names(self, scan_id: str) -> list[str]:
+        return list(self.info(scan_id)["views"])
+
+    def passes(self, scan_id: str) -> list[str]:
+        return list(self.info(scan_id)["passes"])
+
+    def labelled_views(self, scan_id: str) -> list[str]:
+        """Names of the views that have an annotated label map."""
+        return list(self.info(scan_id)["labelled_views"])
+
+    def rig(self, scan_id: str) -> dict:
+        """The render config (rig) the scan was rendered with."""
+        return self.index["rigs"][self.info(scan_id)["rig"]]
+
+    def view_indices(self, scan_id: str, views: Sequence[int | str] | None = None) -> list[int]:
+        """Resolve view names / indices (None = all views) to indices."""
+        names = self.info(scan_id)["views"]
+        if views is None:
+            return list(range(len(names)))
+        if isinstance(views, (str, int, np.integer)):
+            views = [views]
+        out = []
+        for v in views:
+            if isinstance(v, (int, np.integer)):
+                i = int(v)
+                if not -len(names) <= i < len(names):
+                    raise IndexError(f"scan {scan_id!r}: view index {i} out of range ({len(names)} views)")
+                out.append(i % len(names))
+            else:
+                try:
+                    out.append(names.index(v))
+                except ValueError:
+                    raise KeyError(f"scan {scan_id!r}: no view named {v!r}") from None
+        return out
+
+    # ---- pixel data
+    def read_stored(self, scan_id: str, views: Sequence[int | str] | None = None,
+                    passes: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        """Pass -> stored integers [n,H,W(,C)], exactly as in the renders PNGs."""
+        g = self._group(scan_id)
+        idx = self.view_indices(scan_id, views)
+        have = self.info(scan_id)["passes"]
+        passes = list(have if passes is None else ([passes] if isinstance(passes, str) else passes))
+        out = {}
+        for p in passes:
+            if p not in have:
+                raise KeyError(f"scan {scan_id!r}: pass {p!r} not packed (have {have})")
+            ds = g[p]
+            arr = np.empty((len(idx),) + ds.shape[1:], ds.dtype)
+            for k, i in enumerate(idx):
+                # One chunk per view: read_direct decompresses straight into the output.
+                ds.read_direct(arr, np.s_[i], np.s_[k])
+            out[p] = arr
+        return out
+
+    def read(self, scan_id: str, views: Sequence[int | str] | None = None,
+             passes: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        """Pass -> decoded arrays [n,H,W(,C)] (float32 depth/normals, uint8 otherwise).
+
+        Bit-identical to ``RenderedScan.read`` of the renders the shard was packed from.
+        """
+        return {p: fmt.decode(p, a) for p, a in self.read_stored(scan_id, views, passes).items()}
+
+    def labels(self, scan_id: str, views: Sequence[int | str] | None = None,
+               fill_unlabelled: bool = False) -> np.ndarray:
+        """uint8 [n,H,W] class ids (0..27, 255 = unlabelled) for ``views`` (None = labelled ones).
+
+        An unlabelled view raises KeyError unless ``fill_unlabelled``: then it is all 255.
+        """
+        e = self.info(scan_id)
+        if views is None:
+            views = e["labelled_views"]
+        idx = self.view_indices(scan_id, views)
+        slot = {self.view_indices(scan_id, [v])[0]: k for k, v in enumerate(e["labelled_views"])}
+        out = np.full((len(idx), e["height"], e["width"]), 255, np.uint8)
+        g = self._group(scan_id) if slot else None
+        for k, i in enumerate(idx):
+            if i in slot:
+                g[LABELS].read_direct(out, np.s_[slot[i]], np.s_[k])
+            elif not fill_unlabelled:
+                raise KeyError(f"scan {scan_id!r}: view {e['views'][i]!r} has no labels")
+        return out
+
+    def cameras(self, scan_id: str, views: Sequence[int | str] | None = None) -> dict:
+        """{"names", "tiers", "K" float64 [n,3,3], "w2c" float64 [n,4,4] (OpenCV), "width", "height"}."""
+        g = self._group(scan_id)
+        e = self.info(scan_id)
+        idx = self.view_indices(scan_id, views)
+        K, w2c = g["K"][()], g["w2c"][()]
+        return {"names": [e["views"][i] for i in idx], "tiers": [e["tiers"][i] for i in idx],
+                "K": K[idx], "w2c": w2c[idx], "width": e["width"], "height": e["height"]}
+
+    def camera_objects(self, scan_id: str) -> list[Camera]:
+        """The scan's cameras as :class:`hcdata.renders.Camera` (from the packed meta.json)."""
+        return [Camera.from_json(c) for c in self.meta(scan_id)["cameras"]]
+
+    def normalization(self, scan_id: str) -> Normalization:
+        g = self._group(scan_id)
+        return Normalization(center=np.asarray(g.attrs["normalization_center"], np.float64),
+                             scale=float(g.attrs["normalization_scale"]))
+
+    def meta(self, scan_id: str) -> dict:
+        """The scan's meta.json, as packed (verbatim)."""
+        return json.loads(self._group(scan_id)[META_JSON][()].tobytes())
+
+    def source_checksums(self, scan_id: str) -> dict[str, str]:
+        """sha256 of every source file (path relative to the scan folder)."""
+        g = self._group(scan_id)
+        return dict(zip(_strs(g.attrs["source_files"]), _strs(g.attrs["source_sha256"])))
+
+    def body(self, scan_id: str) -> dict | None:
+        """Normalized body mesh {vertices, faces, parts, kind} or None (rendered without body)."""
+        g = self._group(scan_id)
+        if BODY_GROUP not in g:
+            return None
+        b = g[BODY_GROUP]
+        out = {k: b[k][()] for k in b}
+        out["kind"] = np.array(b.attrs.get("kind", ""))
+        return out
+
+    # ---- integrity
+    def validate(self) -> None:
+        """sha256 and size of every shard against the index; raises ShardError on a mismatch."""
+        for name, s in self.index["shards"].items():
+            path = self.root / name
+            if not path.is_file():
+                raise ShardError(f"{path}: listed in the index but missing")
+            if path.stat().st_size != s["size"]:
+                raise ShardError(f"{path}: size {path.stat().st_size} != index {s['size']}")
+            if sha256_file(path) != s["sha256"]:
+                raise ShardError(f"{path}: sha256 does not match the index")
+
+    def __repr__(self) -> str:
+        return f"ShardSet({str(self.root)!r}, {len(self)} scans, {len(self.index['shards'])} shards)"
+
+
+def open_shards(shards_dir: str | Path, validate: bool = False) -> ShardSet:
+    """Open a shards folder (reads index.json; HDF5 files open on first use, per process).
+
+    ``validate=True`` checks every shard's size and sha256 against the index first.
+    """
+    return ShardSet(shards_dir, validate=validate)
