@@ -1,0 +1,206 @@
+"""The body prior: one ``Body`` from a parametric fit, a pre-fitted body mesh, or nothing.
+
+    body = load_body(src.body_path, kind_hint=src.body_kind_hint, model_dir=args.body_models)
+    body = body.transformed(norm.matrix)             # same normalization as the scan
+    d = scan_to_body_distance(scan_vertices_normalized, body)   # median/p95/max + misaligned
+
+``--no-body`` means callers pass ``None`` wherever a Body is expected. docs/body.md has the rules.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from .classes import CLASS_ID
+from .scans import MESH_EXTS, ScanError
+
+DATA_DIR = Path(__file__).resolve().parent / "data"
+TOPOLOGY = {6890: "smpl", 10475: "smplx"}  # vertex count -> topology
+# Vertex groups (hcdata/data/regions_<kind>.npy) whose centroids give the aiming joints.
+REGION = {"other": 0, "head": 1, "neck": 2, "chest": 3, "pelvis": 4}
+AIM_JOINTS = ("pelvis", "chest", "neck", "head")
+BODY_CLASSES = tuple(CLASS_ID[n] for n in (
+    "Face_Neck", "Torso", "Left_Upper_Arm", "Right_Upper_Arm", "Left_Lower_Arm", "Right_Lower_Arm",
+    "Left_Hand", "Right_Hand", "Left_Upper_Leg", "Right_Upper_Leg", "Left_Lower_Leg",
+    "Right_Lower_Leg", "Left_Foot", "Right_Foot"))
+# A fit is flagged misaligned when the scan sits this far from it (fractions of the body size).
+MISALIGNED_MEDIAN = 0.025
+MISALIGNED_P95 = 0.08
+
+
+class BodyError(ScanError):
+    """A bad body file (wrong topology, bad params, missing model files)."""
+
+
+@dataclass
+class Body:
+    kind: str  # 'smpl' | 'smplx' | 'mesh'  (topology: see ``topology``)
+    vertices: np.ndarray  # V×3 float64, source units (or normalized after ``transformed``)
+    faces: np.ndarray  # F×3 int64
+    parts: np.ndarray  # V uint8 Sapiens class ids
+    joints: dict[str, np.ndarray]  # at least pelvis, chest, neck, head; parametric adds skel_*
+    topology: str = ""  # 'smpl' | 'smplx'
+    source: Path | None = None
+    info: dict = field(default_factory=dict)
+
+    @property
+    def size(self) -> float:
+        """Largest bounding-box extent: the height for a standing body (T-pose: ~ arm span)."""
+        return float(np.ptp(self.vertices, axis=0).max())
+
+    def transformed(self, T: np.ndarray) -> "Body":
+        """The same body under a 4×4 affine (e.g. Normalization.matrix); parts unchanged."""
+        T = np.asarray(T, dtype=np.float64)
+        f = lambda p: np.asarray(p, np.float64) @ T[:3, :3].T + T[:3, 3]  # noqa: E731
+        return replace(self, vertices=f(self.vertices),
+                       joints={k: f(v[None])[0] for k, v in self.joints.items()})
+
+    def to_npz_dict(self) -> dict:
+        """The arrays of docs/format.md's body.npz."""
+        return {"vertices": self.vertices.astype(np.float32), "faces": self.faces.astype(np.int32),
+                "parts": self.parts.astype(np.uint8), "kind": np.array(self.kind)}
+
+
+# ----------------------------------------------------------------------------- tables
+
+@lru_cache(maxsize=None)
+def part_table(topology: str) -> np.ndarray:
+    """Per-vertex Sapiens class ids for a topology (geometric rules, tools/make_part_tables.py)."""
+    t = np.load(DATA_DIR / f"parts_{topology}.npy")
+    t.setflags(write=False)
+    return t
+
+
+@lru_cache(maxsize=None)
+def region_table(topology: str) -> np.ndarray:
+    t = np.load(DATA_DIR / f"regions_{topology}.npy")
+    t.setflags(write=False)
+    return t
+
+
+def aim_joints(vertices: np.ndarray, topology: str) -> dict[str, np.ndarray]:
+    """pelvis/chest/neck/head = centroids of fixed vertex groups: valid in any pose and units."""
+    reg = region_table(topology)
+    return {name: vertices[reg == REGION[name]].mean(0) for name in AIM_JOINTS}
+
+
+# ----------------------------------------------------------------------------- mesh bodies
+
+def read_obj_vertices_faces(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """OBJ ``v`` and ``f`` lines in file order (trimesh would split vertices on UV seams)."""
+    verts, faces = [], []
+    try:
+        with open(path, "r", encoding="utf-8", errors="replace") as fh:
+            for ln in fh:
+                if ln.startswith("v "):
+                    verts.append(ln.split()[1:4])
+                elif ln.startswith("f "):
+                    idx = [int(t.split("/")[0]) for t in ln.split()[1:]]
+                    for k in range(1, len(idx) - 1):  # fan-triangulate polygons
+                        faces.append((idx[0], idx[k], idx[k + 1]))
+    except (OSError, ValueError) as e:
+        raise BodyError(path, f"unreadable OBJ ({e})") from None
+    try:
+        v = np.array(verts, dtype=np.float64).reshape(-1, 3)
+    except ValueError as e:
+        raise BodyError(path, f"bad vertex line ({e})") from None
+    f = np.array(faces, dtype=np.int64).reshape(-1, 3)
+    f = np.where(f < 0, f + len(v), f - 1)  # OBJ: 1-based, negative = relative to the end
+    return v, f
+
+
+def _read_mesh_vertices(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    if path.suffix.lower() == ".obj":
+        return read_obj_vertices_faces(path)
+    import trimesh
+
+    try:
+        m = trimesh.load(path, process=False, force="mesh")
+    except Exception as e:
+        raise BodyError(path, f"unreadable body mesh ({type(e).__name__}: {e})") from None
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+
+
+def body_from_vertices(vertices: np.ndarray, faces: np.ndarray, kind: str, path=None,
+                       parts: np.ndarray | None = None) -> Body:
+    v = np.asarray(vertices, np.float64)
+    topo = TOPOLOGY.get(len(v))
+    if topo is None:
+        raise BodyError(path or "<vertices>", f"{len(v)} vertices: a body mesh needs SMPL (6890) or "
+                                               f"SMPL-X (10475) topology")
+    if not np.isfinite(v).all():
+        raise BodyError(path or "<vertices>", "body vertices contain NaN/Inf")
+    if np.ptp(v, axis=0).max() <= 0:
+        raise BodyError(path or "<vertices>", "degenerate body: zero extent")
+    f = np.asarray(faces, np.int64)
+    if len(f) == 0 or f.min() < 0 or f.max() >= len(v):
+        raise BodyError(path or "<vertices>", "body mesh has no valid faces")
+    p = part_table(topo).copy() if parts is None else np.asarray(parts, np.uint8)
+    return Body(kind=kind, vertices=v, faces=f, parts=p, joints=aim_joints(v, topo), topology=topo,
+                source=Path(path) if path else None)
+
+
+def load_body_mesh(path: str | Path) -> Body:
+    """A pre-fitted SMPL / SMPL-X topology mesh in any pose and units; the count decides."""
+    path = Path(path)
+    if not path.is_file():
+        raise BodyError(path, "body file not found")
+    v, f = _read_mesh_vertices(path)
+    return body_from_vertices(v, f, "mesh", path)
+
+
+# ----------------------------------------------------------------------------- dispatch
+
+def load_body(path: str | Path, kind_hint: str | None = None, model_dir: str | Path | None = None,
+              gender: str | None = None, flat_hand_mean: bool = False) -> Body:
+    """Body from a body mesh or from fitted params (+ user model files in ``model_dir``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise BodyError(path, "body file not found")
+    if kind_hint == "mesh" or path.suffix.lower() in MESH_EXTS:
+        return load_body_mesh(path)
+    if model_dir is None:
+        raise BodyError(path, "fitted body params need the SMPL/SMPL-X model files: pass --body-models "
+                              "DIR (or use a body mesh, or --no-body)")
+    from . import bodymodel
+
+    return bodymodel.body_from_params(path, Path(model_dir), kind_hint=kind_hint, gender=gender,
+                                      flat_hand_mean=flat_hand_mean)
+
+
+# ----------------------------------------------------------------------------- alignment
+
+def _sample_surface(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    idx = rng.choice(len(f), size=n, p=area / area.sum())
+    r1, r2 = rng.random((2, n))
+    s = np.sqrt(r1)
+    w = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    return np.einsum("nk,nkd->nd", w, tri[idx])
+
+
+def scan_to_body_distance(scan_vertices: np.ndarray, body: Body, n_samples: int = 200_000,
+                          max_scan_points: int = 200_000, seed: int = 0) -> dict:
+    """Distances from scan vertices to the body surface, in the inputs' units.
+
+    The surface is approximated by ``n_samples`` area-uniform points plus the body vertices
+    (spacing ~3 mm on a 1.7 m body, so distances are over-estimated by about that much); at most
+    ``max_scan_points`` scan vertices (a fixed random subset) are measured. ``misaligned`` is set
+    when median > 2.5 % or p95 > 8 % of the body size (largest bbox extent).
+    """
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    pts = np.asarray(scan_vertices, np.float64)
+    if len(pts) > max_scan_points:
+        pts = pts[rng.choice(len(pts), max_scan_points, replace=False)]
+    surf = np.concatenate([_sample_surface(body.vertices, body.faces, n_samples, rng), body.vertices])
+    d, _ = cKDTree(surf).query(pts, k=1)
+    med, p95, mx = (float(x) for x in (np.median(d), np.percentile(d, 95), d.max()))
+    size = body.size
+    return {"median": med, "p95": p95, "max": mx,
+            "misaligned": bool(med > MISALIGNED_MEDIAN * size or p95 > MISALIGNED_P95 * size)}
