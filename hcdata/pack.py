@@ -102,8 +102,11 @@ def compression_kwargs(name: str) -> dict:
             import hdf5plugin
         except ImportError:
             raise ValueError(f"compression {name!r} needs the hdf5plugin package") from None
-        cls = hdf5plugin.Blosc2 if m.group(1) == "blosc2" else hdf5plugin.Blosc
-        kw = dict(cls(cname=m.group(2), clevel=int(m.group(3) or 5), filters=cls.SHUFFLE))
+        level = int(m.group(3) or 5)
+        if m.group(1) == "blosc2":
+            kw = dict(hdf5plugin.Blosc2(cname=m.group(2), clevel=level, filters=hdf5plugin.Blosc2.SHUFFLE))
+        else:
+            kw = dict(hdf5plugin.Blosc(cname=m.group(2), clevel=level, shuffle=hdf5plugin.Blosc.SHUFFLE))
         shuffle = False
     elif m := re.fullmatch(r"zstd(?:-(\d+))?", base):
         try:
@@ -392,6 +395,15 @@ def _scan_entry(s: LoadedScan, shard: str) -> dict:
             "packed_at": _now()}
 
 
+def _supersede(m: dict, sid: str) -> None:
+    """A scan gets a newer copy: its old shard keeps the bytes, the manifest marks them stale."""
+    old = m["scans"].get(sid)
+    if old is not None and old["shard"] in m["shards"]:
+        sup = m["shards"][old["shard"]].setdefault("superseded", [])
+        if sid not in sup:
+            sup.append(sid)
+
+
 def _apply_split(m: dict) -> None:
     sp = m["split"] or {"method": "hash", "val_ratio": DEFAULT_VAL_RATIO, "seed": DEFAULT_SEED}
     m["split"] = sp
@@ -502,6 +514,7 @@ def _fold(index: dict, part: dict, out_dir: Path, report: PackReport) -> None:
             index["scans"][sid] = e
         elif e["packed_at"] > cur["packed_at"]:
             report.notes.append(f"merge: {sid}: newer copy in {e['shard']} replaces {cur['shard']}")
+            _supersede(index, sid)
             index["scans"][sid] = e
     index["rigs"].update(part.get("rigs", {}))
     if index["split"] is None and part.get("split"):
@@ -667,6 +680,7 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
             _hook("shard_renamed", name=writer.name, path=writer.final)
             m["shards"][writer.name] = info
             for s in pending:
+                _supersede(m, s.scan_id)
                 m["scans"][s.scan_id] = _scan_entry(s, writer.name)
                 m["rigs"][_rig_id(s.meta.get("rig"))] = s.meta.get("rig")
                 report.packed.append(s.scan_id)

@@ -92,7 +92,10 @@ def _mesh_points(name: str, n_points: int):
         scale = 1.0 / (np.ptp(v, axis=0).max() / 2)
         mesh.vertices = (v - center) * scale
         pts, fi = trimesh.sample.sample_surface(mesh, n_points, seed=0)
-        nrm = mesh.face_normals[fi]
+        # Smooth (interpolated vertex) normals, as a renderer produces.
+        bary = trimesh.triangles.points_to_barycentric(mesh.triangles[fi], pts)
+        nrm = (mesh.vertex_normals[mesh.faces[fi]] * bary[:, :, None]).sum(1)
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
         x, y = pts[:, 0], pts[:, 1]
         # Coarse Sapiens-like parts from position: enough structure for realistic compression.
         side = x > 0
@@ -109,7 +112,7 @@ def _mesh_view(cam: Camera, rng: np.random.Generator, name: str) -> dict[str, np
     pts, nrm, parts_v, _, _ = _mesh_points(name, max(200_000, 3 * h * w))
     R = cam.w2c[:3, :3]
     cam_n = nrm @ R.T
-    front = cam_n[:, 2] < 0
+    front = cam_n[:, 2] < 0.2  # smooth normals: keep grazing samples, the z-buffer sorts it out
     uv, z = geometry.project(cam.K, cam.w2c, pts[front])
     ix, iy = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
     ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h) & (z > 0)

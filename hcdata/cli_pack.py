@@ -1,0 +1,96 @@
+"""`hcdata pack` and `hcdata verify` (registered by hcdata/cli.py).
+
+    app.command("pack")(pack_command)
+    app.command("verify")(verify_command)
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+from . import format as fmt
+
+_err = Console(stderr=True)
+
+
+def pack_command(
+    renders_dir: Annotated[Optional[Path], typer.Argument(
+        help="Renders folder written by `hcdata render` (one sub-folder per scan). Not needed with --merge.",
+        show_default=False)] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Shards folder (created; appended to on later runs).")] = Path("shards"),
+    shard_mb: Annotated[float, typer.Option("--shard-mb", help="Close a shard once it reaches this size in MB; a scan is never split.")] = 1024.0,
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Threads reading and decoding PNGs (one writer thread).")] = 1,
+    part: Annotated[Optional[str], typer.Option("--part", metavar="I/N", help=(
+        "Pack only part I of N (0-based; scans assigned by a hash of their id). Writes shards "
+        "pIIIofNNN-*.h5 and its own manifest index.pIIIofNNN.json, so cluster jobs never collide; "
+        "then run `hcdata pack --merge`."))] = None,
+    val_ratio: Annotated[Optional[float], typer.Option("--val-ratio", help=(
+        "Fraction of scans in val, by a hash of (seed, scan id): adding scans never moves old ones. "
+        "Default: keep the manifest's (first run: 0.05)."))] = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of the hash split. Default: keep the manifest's (first run: 0).")] = None,
+    val_list: Annotated[Optional[Path], typer.Option("--val-list", help=(
+        "File of val scan ids, one per line (# comments allowed), e.g. THuman's 200 test ids; "
+        "every other scan is train. Overrides --val-ratio/--seed and is kept in the manifest."))] = None,
+    passes: Annotated[Optional[str], typer.Option("--passes", help=(
+        f"Comma-separated passes to pack (default: all the scan has). Known: {', '.join(fmt.PASSES)}."))] = None,
+    compression: Annotated[str, typer.Option("--compression", help=(
+        "HDF5 codec: none, lzf, gzip-<0..9>, with optional +shuffle (see docs/shards.md for measurements)."))] = "lzf",
+    repack_changed: Annotated[bool, typer.Option("--repack-changed", help=(
+        "Scans whose renders changed since they were packed get a new copy in a new shard "
+        "(default: report them only)."))] = False,
+    merge: Annotated[bool, typer.Option("--merge", help=(
+        "Only fold the part manifests (index.p*of*.json) into index.json, then exit. "
+        "Idempotent; also done by every run without --part."))] = False,
+    strict: Annotated[bool, typer.Option("--strict", help="Exit 1 when any scan was skipped as invalid or changed.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Pack rendered scans into HDF5 shards plus a manifest (shards/index.json).
+
+    Resumable and append-only: scans already packed are skipped, new ones go to new shards,
+    a killed run leaves no half shard in the manifest. Incomplete or invalid scans are reported
+    one line each and skipped.
+    """
+    from .pack import merge as merge_parts
+    from .pack import pack
+
+    try:
+        if merge:
+            report = merge_parts(out)
+        else:
+            if renders_dir is None:
+                raise typer.BadParameter("RENDERS_DIR is required (or use --merge)")
+            report = pack(renders_dir, out, target_shard_mb=shard_mb, workers=workers, part=part,
+                          val_ratio=val_ratio, seed=seed, val_list=val_list,
+                          passes=[p.strip() for p in passes.split(",") if p.strip()] if passes else None,
+                          progress=not quiet, compression=compression, repack_changed=repack_changed)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        if isinstance(e, typer.BadParameter):
+            raise
+        _err.print(f"[red]error:[/red] {e}")
+        raise typer.Exit(2) from None
+    for line in report.lines():
+        style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:")) else None
+        _err.print(line, style=style, markup=False, highlight=False)
+    if strict and (report.invalid or report.changed):
+        raise typer.Exit(1)
+
+
+def verify_command(
+    shards_dir: Annotated[Path, typer.Argument(help="Shards folder (with index.json) to check.")] = Path("shards"),
+    quick: Annotated[bool, typer.Option("--quick", help="Checksums and schema only; skip per-pixel checks (label ids, depths).")] = False,
+) -> None:
+    """Check shards: checksums, schema and version, label ids (0..27 or 255), finite depths and
+    cameras, orthonormal rotations, manifest consistency. One line per problem; exit 1 on any.
+    """
+    from .verify import verify
+
+    problems = verify(shards_dir, data=not quick)
+    for p in problems:
+        typer.echo(str(p))
+    if problems:
+        _err.print(f"[red]{len(problems)} problem(s)[/red] in {shards_dir}")
+        raise typer.Exit(1)
+    _err.print(f"[green]ok[/green]: {shards_dir}")
