@@ -1,0 +1,279 @@
+"""`hcdata render`: scans -> normalized, 36-view renders with every pass (docs/format.md).
+
+One scan is rendered by :func:`render_scan` into a temporary folder that is renamed into place
+when complete; :func:`render_all` runs many scans with worker processes (each holding one GL
+renderer), resumes by skipping finished scans, and records failures without stopping.
+"""
+from __future__ import annotations
+
+import hashlib
+import multiprocessing as mp
+import os
+import shutil
+import time
+import traceback
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, format as fmt, geometry, shading
+from .renders import Camera, Normalization
+from .rig import RigConfig, build_cameras
+
+
+@dataclass
+class RenderOptions:
+    rig: RigConfig = field(default_factory=RigConfig)
+    passes: tuple[str, ...] = fmt.DEFAULT_PASSES
+    lit: bool = False  # also write rgb_lit
+    no_body: bool = False
+    body_models: Path | None = None  # SMPL/SMPL-X model files for parametric fits
+    double_sided: str = "auto"  # auto (if not watertight) | always | never
+
+    def resolved_passes(self, has_body: bool) -> tuple[str, ...]:
+        passes = [p for p in self.passes if has_body or p not in fmt.BODY_PASSES]
+        if self.lit and "rgb_lit" not in passes:
+            passes.append("rgb_lit")
+        return tuple(passes)
+
+
+@dataclass
+class ScanResult:
+    scan_id: str
+    status: str  # rendered | skipped | failed
+    reason: str = ""
+    seconds: float = 0.0
+    warnings: list[str] = field(default_factory=list)
+    n_views: int = 0
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def normalization_for(vertices: np.ndarray) -> Normalization:
+    """Centre the bounding box, scale its largest half-extent to 1 (docs/format.md)."""
+    lo, hi = vertices.min(0), vertices.max(0)
+    half = float((hi - lo).max()) / 2.0
+    if not np.isfinite(half) or half <= 0:
+        raise ValueError("scan has zero extent")
+    return Normalization(center=(lo + hi) / 2.0, scale=1.0 / half)
+
+
+def _scan_surface(scan_mesh, norm: Normalization) -> tuple[shading.Surface, bool]:
+    verts = geometry.transform_points(norm.matrix, scan_mesh.vertices)
+    surf = shading.Surface.from_arrays(verts, scan_mesh.faces, vertex_colors=scan_mesh.vertex_colors,
+                                       uv=scan_mesh.uv, texture=scan_mesh.texture)
+    return surf, shading.is_closed(shading.weld(surf.vertices, surf.faces))
+
+
+def _body_surface(body) -> shading.Surface:
+    return shading.Surface.from_arrays(body.vertices, body.faces, vertex_labels=np.asarray(body.parts, np.uint8))
+
+
+def _load_body(source, opts: RenderOptions):
+    if opts.no_body or source.body_path is None:
+        return None
+    from . import body as body_mod
+
+    return body_mod.load_body(source.body_path, model_dir=opts.body_models, kind_hint=source.body_kind_hint)
+
+
+def render_views(renderer, scan: shading.Surface, body: shading.Surface | None,
+                 cameras: list[Camera], passes: tuple[str, ...], scan_double_sided: bool):
+    """Yield (camera, {pass: decoded array}) for each camera. The renderer is reused."""
+    renderer.set_mesh("scan", scan.vertices, scan.faces, double_sided=scan_double_sided)
+    if body is not None:
+        renderer.set_mesh("body", body.vertices, body.faces, double_sided=False)
+    for cam in cameras:
+        out: dict[str, np.ndarray] = {}
+        ids = renderer.face_ids("scan", cam.K, cam.w2c)
+        hits = shading.intersect(scan, ids, cam.K, cam.w2c)
+        out["alpha"] = (hits.mask * 255).astype(np.uint8)
+        out["depth"] = shading.scatter(hits, hits.depth.astype(np.float32), 0.0)
+        n = shading.normals(scan, hits)
+        if "normal" in passes:
+            out["normal"] = shading.scatter(hits, n.astype(np.float32), 0.0)
+        if "rgb" in passes or "rgb_lit" in passes:
+            rgb = shading.albedo(scan, hits)
+            out["rgb"] = shading.scatter(hits, rgb, 0)
+            if "rgb_lit" in passes:
+                out["rgb_lit"] = shading.scatter(hits, shading.headlight(rgb, n, hits), 0)
+        if body is not None and any(p in passes for p in fmt.BODY_PASSES):
+            bids = renderer.face_ids("body", cam.K, cam.w2c)
+            bh = shading.intersect(body, bids, cam.K, cam.w2c)
+            out["body_depth"] = shading.scatter(bh, bh.depth.astype(np.float32), 0.0)
+            out["body_normal"] = shading.scatter(bh, shading.normals(body, bh).astype(np.float32), 0.0)
+            out["parts"] = shading.scatter(bh, shading.labels(body, bh), 255, np.uint8)
+        yield cam, {p: out[p] for p in passes}
+
+
+def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanResult:
+    """Render one scan into ``out_root/<scan_id>`` atomically. Raises on bad input."""
+    from .scans import load_scan_mesh
+
+    t0 = time.perf_counter()
+    warnings: list[str] = []
+    source.check()
+    scan_mesh = load_scan_mesh(source.mesh_path)
+    warnings += list(getattr(scan_mesh, "warnings", []))
+    body = _load_body(source, opts)
+    norm = normalization_for(scan_mesh.vertices)
+    scan, watertight = _scan_surface(scan_mesh, norm)
+    body_meta = None
+    joints = None
+    if body is not None:
+        from .body import scan_to_body_distance
+
+        body = body.transformed(norm.matrix)
+        joints = body.joints
+        dist = scan_to_body_distance(scan.vertices, body)
+        if dist.get("misaligned"):
+            warnings.append(f"body fit looks misaligned: scan-to-body distance median "
+                            f"{dist['median']:.3f}, p95 {dist['p95']:.3f} (normalized units)")
+        body_meta = {"kind": body.kind, "topology": body.topology, "n_vertices": int(len(body.vertices)),
+                     "scan_to_body": {k: float(v) for k, v in dist.items() if k != "misaligned"},
+                     "misaligned": bool(dist.get("misaligned", False)),
+                     "joints": {k: np.asarray(v).tolist() for k, v in joints.items()}}
+    body_surf = _body_surface(body) if body is not None else None
+
+    cameras = build_cameras(opts.rig, scan.vertices, joints)
+    passes = opts.resolved_passes(body is not None)
+    double = {"always": True, "never": False}.get(opts.double_sided, not watertight)
+
+    out_root = Path(out_root)
+    out_root.mkdir(parents=True, exist_ok=True)
+    tmp = out_root / f".tmp-{source.scan_id}-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        # PNG encoding releases the GIL: overlap it with the next view's GL and shading work.
+        with ThreadPoolExecutor(max_workers=2) as writer:
+            pending = []
+            for cam, images in render_views(renderer, scan, body_surf, cameras, passes, double):
+                for p, img in images.items():
+                    pending.append(writer.submit(fmt.write_png, fmt.pass_path(tmp, p, cam.name),
+                                                 fmt.encode(p, img)))
+                # keep memory bounded: wait for all but the last view's files
+                while len(pending) > 4 * len(images):
+                    pending.pop(0).result()
+            for fut in pending:
+                fut.result()
+        if body is not None:
+            np.savez(tmp / fmt.BODY_FILE, **body.to_npz_dict())
+        meta = {
+            "format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "scan_id": source.scan_id,
+            "passes": list(passes), "normalization": norm.to_json(),
+            "cameras": [c.to_json() for c in cameras], "rig": opts.rig.to_json(),
+            "source": {
+                "layout": source.layout, "mesh": str(source.mesh_path),
+                "mesh_sha256": sha256_file(Path(source.mesh_path)),
+                "body": None if body is None else {
+                    "kind": body.kind, "path": str(source.body_path),
+                    "sha256": sha256_file(Path(source.body_path))},
+            },
+            "body": body_meta,
+            "stats": {"n_vertices": int(len(scan.vertices)), "n_faces": int(len(scan.faces)),
+                      "textured": scan.texture is not None, "double_sided": double,
+                      "render_s": round(time.perf_counter() - t0, 3), "warnings": warnings},
+            "tool": {"name": "hcdata", "version": __version__},
+        }
+        fmt.atomic_write_json(tmp / fmt.META_FILE, meta)
+        fmt.publish_dir(tmp, out_root / source.scan_id)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return ScanResult(source.scan_id, "rendered", seconds=time.perf_counter() - t0,
+                      warnings=warnings, n_views=len(cameras))
+
+
+# ---------------------------------------------------------------- many scans
+def select_part(sources: list, part: tuple[int, int] | None) -> list:
+    """Deterministic ``i/n`` share of the scans (sorted by id, every n-th from i) for job arrays."""
+    if part is None:
+        return list(sources)
+    i, n = part
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"--part {i}/{n}: need 0 <= i < n")
+    return [s for k, s in enumerate(sorted(sources, key=lambda s: s.scan_id)) if k % n == i]
+
+
+def _one_line(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    return msg if type(e).__name__ in ("ScanError", "BodyError") else f"{type(e).__name__}: {msg}"
+
+
+_WORKER_RENDERER = None
+
+
+def _worker_init(width: int, height: int) -> None:
+    global _WORKER_RENDERER
+    from .raster_gl import FaceIdRenderer
+
+    _WORKER_RENDERER = FaceIdRenderer(width, height)
+
+
+def _render_guarded(args) -> ScanResult:
+    source, out_root, opts = args
+    t0 = time.perf_counter()
+    try:
+        return render_scan(source, out_root, opts, _WORKER_RENDERER)
+    except Exception as e:  # one bad scan never stops the others
+        return ScanResult(source.scan_id, "failed", _one_line(e), time.perf_counter() - t0,
+                          warnings=[traceback.format_exc(limit=3)])
+
+
+def is_done(out_root: Path, scan_id: str) -> bool:
+    return (Path(out_root) / scan_id / fmt.META_FILE).is_file()
+
+
+def render_all(sources: list, out_root: Path, opts: RenderOptions, workers: int = 1,
+               force: bool = False, on_result=None) -> list[ScanResult]:
+    """Render every source not yet finished (or all with ``force``); returns one result each.
+
+    ``on_result(result, done, total)`` is called as results arrive (the CLI's progress bar).
+    """
+    out_root = Path(out_root)
+    out_root.mkdir(parents=True, exist_ok=True)
+    results: list[ScanResult] = []
+    todo = []
+    for s in sources:
+        if not force and is_done(out_root, s.scan_id):
+            results.append(ScanResult(s.scan_id, "skipped", "already rendered"))
+        else:
+            todo.append(s)
+    total = len(sources)
+    if on_result:
+        for r in results:
+            on_result(r, len(results), total)
+    size = (opts.rig.width, opts.rig.height)
+    tasks = [(s, out_root, opts) for s in todo]
+    if workers <= 1 or len(tasks) <= 1:
+        _worker_init(*size)
+        try:
+            for t in tasks:
+                results.append(_render_guarded(t))
+                if on_result:
+                    on_result(results[-1], len(results), total)
+        finally:
+            _WORKER_RENDERER.close()
+    elif tasks:
+        # spawn: a forked child must not inherit the parent's GL/EGL state.
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(workers, len(tasks)), initializer=_worker_init, initargs=size) as pool:
+            for r in pool.imap_unordered(_render_guarded, tasks):
+                results.append(r)
+                if on_result:
+                    on_result(r, len(results), total)
+    by_id = {s.scan_id: s for s in sources}
+    failures = [{"scan_id": r.scan_id, "reason": r.reason,
+                 "source": str(by_id[r.scan_id].mesh_path or by_id[r.scan_id].scan_id)}
+                for r in results if r.status == "failed"]
+    fmt.atomic_write_json(out_root / "failures.json", failures)
+    return results

@@ -1,0 +1,66 @@
+"""Shared fixtures: synthetic scans and their renders, built once per test session."""
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+os.environ.setdefault("PYGLET_HEADLESS", "1")
+
+SHARED_BODY = Path(__file__).resolve().parents[1].parent / "shared" / "testdata" / "body"
+TEST_SIZE = 128
+
+
+def small_rig(size: int = TEST_SIZE):
+    from hcdata.rig import RigConfig
+
+    return RigConfig(width=size, height=size)
+
+
+@pytest.fixture(scope="session")
+def shared_body_dir() -> Path:
+    if not SHARED_BODY.is_dir():
+        pytest.skip(f"shared test meshes not found at {SHARED_BODY}")
+    return SHARED_BODY
+
+
+@pytest.fixture(scope="session")
+def sample_scans(tmp_path_factory) -> Path:
+    """Three synthetic humans: SMPL male PLY, SMPL female PLY, SMPL-X textured OBJ."""
+    from hcdata.synth import write_samples
+
+    root = tmp_path_factory.mktemp("samples")
+    write_samples(root, 3, seed=0)
+    return root
+
+
+@pytest.fixture(scope="session")
+def rendered(sample_scans, tmp_path_factory) -> Path:
+    """The synthetic samples rendered with the full 36-view rig at 128²."""
+    from hcdata.render import RenderOptions, render_all
+    from hcdata.scans import discover_scans
+
+    out = tmp_path_factory.mktemp("renders")
+    results = render_all(discover_scans(sample_scans), out, RenderOptions(rig=small_rig(), lit=True))
+    assert all(r.status == "rendered" for r in results), [(r.scan_id, r.reason) for r in results]
+    return out
+
+
+@pytest.fixture(scope="session")
+def body_as_scan(shared_body_dir, tmp_path_factory) -> Path:
+    """The shared SMPL male mesh used as its own scan and as its own body, rendered."""
+    from hcdata.render import RenderOptions, render_all
+    from hcdata.scans import discover_scans
+
+    scans = tmp_path_factory.mktemp("bodyscan")
+    d = scans / "man"
+    d.mkdir()
+    shutil.copy(shared_body_dir / "human_man.obj", d / "man.obj")
+    shutil.copy(shared_body_dir / "human_man.obj", d / "body.obj")
+    out = tmp_path_factory.mktemp("bodyscan_renders")
+    results = render_all(discover_scans(scans), out, RenderOptions(rig=small_rig()))
+    assert results[0].status == "rendered", results[0].reason
+    return out / "man"
