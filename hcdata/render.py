@@ -212,8 +212,12 @@ def _one_line(e: BaseException) -> str:
 _WORKER_RENDERER = None
 
 
-def _worker_init(width: int, height: int) -> None:
+def _worker_init(width: int, height: int, gl_threads: int | None = None) -> None:
     global _WORKER_RENDERER
+    if gl_threads:
+        # llvmpipe starts one raster thread per core in every process: with one process per
+        # core that oversubscribes the machine, so each worker keeps to its share.
+        os.environ["LP_NUM_THREADS"] = str(gl_threads)
     from .raster_gl import FaceIdRenderer
 
     _WORKER_RENDERER = FaceIdRenderer(width, height)
@@ -266,7 +270,9 @@ def render_all(sources: list, out_root: Path, opts: RenderOptions, workers: int 
     elif tasks:
         # spawn: a forked child must not inherit the parent's GL/EGL state.
         ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, len(tasks)), initializer=_worker_init, initargs=size) as pool:
+        n = min(workers, len(tasks))
+        gl_threads = max(1, (os.cpu_count() or 1) // n)
+        with ctx.Pool(n, initializer=_worker_init, initargs=(*size, gl_threads)) as pool:
             for r in pool.imap_unordered(_render_guarded, tasks):
                 results.append(r)
                 if on_result:
