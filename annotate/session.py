@@ -172,6 +172,7 @@ class Annotation:
             else:
                 views = select_views(self.scan, views)
         self.views: list[str] = list(views)
+        self.progress["total"] = len(self.views)
         for v in self.views:
             self.scan.camera(v)
         self.state = {"format": PROMPTS_FORMAT, "version": PROMPTS_VERSION,
@@ -579,9 +580,10 @@ class Annotation:
                 out.append(p)
         return out
 
-    def flush(self, all_views: bool = False) -> list[Path]:
+    def flush(self, all_views: bool = False, prompts: bool = True) -> list[Path]:
         """Everything to disk now: prompts, dirty (or all) label maps, the record."""
-        self.save_prompts()
+        if prompts:
+            self.save_prompts()
         paths = self.write_labels(self.views if all_views else None)
         self.write_record()
         return paths

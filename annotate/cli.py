@@ -1,0 +1,101 @@
+"""``hcdata annotate``: the command (registered by hcdata/cli.py; also ``python -m annotate``)."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import typer
+
+
+def annotate_command(
+    scan: str = typer.Option(..., "--scan", help="Scan id: the folder name under --renders."),
+    renders: Path = typer.Option(Path("renders"), "--renders", "-r", exists=True, file_okay=False,
+                                 help="Renders folder written by `hcdata render`."),
+    encoder: Path = typer.Option(None, "--encoder", exists=True, dir_okay=False,
+                                 help="SAM/MobileSAM/SAM2 image encoder .onnx (see docs/annotate.md)."),
+    decoder: Path = typer.Option(None, "--decoder", exists=True, dir_okay=False,
+                                 help="Matching prompt decoder .onnx (official SAM export or samexporter SAM2)."),
+    models: Path = typer.Option(None, "--models", exists=True, file_okay=False,
+                                help="Folder holding one *encoder*.onnx and one *decoder*.onnx."),
+    prompts: Path = typer.Option(None, "--prompts", exists=True, dir_okay=False,
+                                 help="Prompt file to load (the JSON the UI saves); with --no-ui it is replayed."),
+    no_ui: bool = typer.Option(False, "--no-ui", help="Headless: replay --prompts (or the saved prompts) and write the label maps."),
+    auto: bool = typer.Option(False, "--auto", help="Headless: write body-prior labels only (no clicks, no model)."),
+    views: str = typer.Option(None, "--views",
+                              help="Views to label: N (full tier, evenly in azimuth), 'all', or names "
+                                   "a,b,c. Default: 8 full-body views every 45°."),
+    port: int = typer.Option(8765, "--port", min=0, max=65535, help="Port on 127.0.0.1 (0 picks a free one)."),
+    no_prior: bool = typer.Option(False, "--no-prior", help="Do not start views from the body part map."),
+    depth_tol: float = typer.Option(None, "--depth-tol", min=0.0,
+                                    help="Visibility depth tolerance in normalized units (default 0.02)."),
+    cache: Path = typer.Option(None, "--cache", file_okay=False,
+                               help="Embedding cache folder (default renders/<ID>/annotation/cache)."),
+    threads: int = typer.Option(None, "--threads", min=1, help="onnxruntime intra-op threads (default: all cores)."),
+    fresh: bool = typer.Option(False, "--fresh", help="Ignore the saved session (prompts.json) and start over."),
+):
+    """Label 28 body-part classes on a scan's views with SAM point prompts, 3D-consistent across views.
+
+    Opens a browser UI on 127.0.0.1 (left click positive, right click negative; docs/annotate.md),
+    or runs headless with --no-ui / --auto. Writes renders/<ID>/labels/<view>.png,
+    annotation/prompts.json and annotation/record.json.
+    """
+    from . import consistency
+    from .engine import EngineError, make_engine
+    from .session import Annotation, AnnotationError, resolve_scan_dir
+
+    try:
+        scan_dir = resolve_scan_dir(renders, scan)
+        engine = make_engine(encoder, decoder, models, threads)
+        ann = Annotation(scan_dir, engine, views=views, cache_dir=cache, prior=not no_prior,
+                         depth_tol=consistency.DEPTH_TOL if depth_tol is None else depth_tol,
+                         autosave=not (no_ui or auto), resume=not (fresh or auto))
+        if prompts is not None:
+            ann.load_prompts(json.loads(Path(prompts).read_text()))
+    except (AnnotationError, EngineError, json.JSONDecodeError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"engine: {engine.name}" + ("" if engine.family != "classical" else
+               "  (no --encoder/--decoder given: classical fallback)"), err=True)
+
+    if auto or no_ui:
+        t0 = time.perf_counter()
+        if auto:  # body prior only; a saved prompts.json is left untouched
+            ann.load_prompts({}, replace=True)
+            ann.record["mode"] = "auto (body prior only)"
+        try:
+            paths = ann.flush(all_views=True, prompts=not auto)
+        except (AnnotationError, EngineError) as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+        typer.echo(f"wrote {len(paths)} label maps to {scan_dir / 'labels'} "
+                   f"in {time.perf_counter() - t0:.1f} s", err=True)
+        for p in paths:
+            typer.echo(str(p))
+        return
+
+    from .server import serve_background
+
+    try:
+        srv, thread = serve_background(ann, port)
+    except OSError as e:
+        typer.echo(f"error: cannot listen on 127.0.0.1:{port} ({e}); try --port 0", err=True)
+        raise typer.Exit(2) from None
+    url = f"http://127.0.0.1:{srv.server_address[1]}/"
+    typer.echo(f"annotating {scan} ({len(ann.views)} views) at {url}  (Ctrl+C to stop)", err=True)
+    typer.echo(url)
+    try:
+        while thread.is_alive():
+            thread.join(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        srv.shutdown()
+        ann.close()
+        typer.echo(f"saved {ann.prompts_path}", err=True)
+
+
+def main() -> None:
+    app = typer.Typer(add_completion=False)
+    app.command()(annotate_command)
+    app()

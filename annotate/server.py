@@ -1,0 +1,275 @@
+"""Local web server for the annotator: static UI files + a small JSON API (stdlib only).
+
+Binds 127.0.0.1 only. Serves exactly one scan; every path is matched segment by segment against
+that scan's id and view names, so nothing outside the scan folder (and annotate/static) is read,
+and writes go only to labels/ and annotation/ through the Annotation object.
+
+API (all JSON; ``S`` = scan id, ``V`` = view name):
+  GET  /api/scans                          {"scans": [S]} (the one scan being annotated)
+  GET  /api/scan/S/session                 engine, views, classes, encoding progress
+  GET  /api/scan/S/view/V/image.png        the view's rgb
+  GET  /api/scan/S/view/V/state            points, objects, done, label map (base64 uint8)
+  POST /api/scan/S/view/V/click            {x, y, positive, class, object?, propagate?}
+  POST /api/scan/S/view/V/delete           {id}
+  POST /api/scan/S/view/V/cycle            {class, object?, step?}
+  POST /api/scan/S/view/V/stroke           {class|null, radius, points}
+  POST /api/scan/S/view/V/done             {done}
+  POST /api/scan/S/view/V/prior            {sources?: [V...]}  (default: the done views)
+  POST /api/scan/S/undo | redo             {view}
+  POST /api/scan/S/save                    write everything now
+"""
+from __future__ import annotations
+
+import base64
+import json
+import re
+import threading
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+from hcdata import format as fmt
+from hcdata.classes import CLASS_NAMES, PALETTE
+
+from .engine import EngineError
+from .session import Annotation, AnnotationError
+
+STATIC_DIR = Path(__file__).parent / "static"
+HOST = "127.0.0.1"
+MAX_BODY = 1 << 20
+_SEGMENT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
+          ".css": "text/css; charset=utf-8", ".png": "image/png", ".svg": "image/svg+xml"}
+
+
+class HttpError(Exception):
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+
+
+def view_state(ann: Annotation, view: str) -> dict:
+    """What the UI needs to draw one view; the label map as base64 raw uint8 (exact, no PNG)."""
+    with ann.lock:
+        lab = ann.labels(view)
+        vs = ann.state["views"][view]
+        objects = [{"key": k, "class": c, "choice": i, "n": n}
+                   for k, c, _m, i, n in ann.masks(view)]
+        cam = ann.scan.camera(view)
+        return {
+            "view": view, "width": cam.width, "height": cam.height,
+            "points": vs["points"], "strokes": len(vs["strokes"]), "done": vs["done"],
+            "prior_from": vs["prior_from"], "objects": objects,
+            "labels": base64.b64encode(lab.tobytes()).decode("ascii"),
+            "undo": len(ann.history), "redo": len(ann.future),
+            "views": {v: {"done": ann.state["views"][v]["done"],
+                          "points": len(ann.state["views"][v]["points"])} for v in ann.views},
+        }
+
+
+class Handler(BaseHTTPRequestHandler):
+    server_version = "hcdata-annotate/1"
+    protocol_version = "HTTP/1.1"  # keep-alive: one TCP connection for all clicks
+    disable_nagle_algorithm = True  # headers and body go out as separate writes
+    ann: Annotation  # set on the subclass made by make_server
+    quiet = True
+
+    def log_message(self, fmt_, *args):  # noqa: N802 - stdlib name
+        if not self.quiet:
+            super().log_message(fmt_, *args)
+
+    # ------------------------------------------------------------ plumbing
+    def _send(self, status: int, body: bytes, ctype: str) -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        if getattr(self, "_closing", False):
+            self.send_header("Connection", "close")
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def _json(self, obj, status: int = 200) -> None:
+        self._send(status, json.dumps(obj, separators=(",", ":")).encode(), "application/json")
+
+    def _segments(self) -> list[str]:
+        """The path as checked segments. Percent-escapes, dot segments, empty segments and
+        backslashes are refused outright: no legitimate URL of this API needs them."""
+        path = self.path.split("?", 1)[0].split("#", 1)[0]
+        if "%" in path or "\\" in path or not path.startswith("/"):
+            raise HttpError(400, "escaped or malformed path")
+        segs = path.split("/")[1:]
+        if segs == [""]:
+            return []
+        for s in segs:
+            if not _SEGMENT.match(s) or ".." in s:
+                raise HttpError(400, f"bad path segment {s!r}")
+        return segs
+
+    def _check_host(self) -> None:
+        # Refuse other Host names (DNS rebinding: a web page must not reach this server).
+        host = (self.headers.get("Host") or "").lower()
+        port = self.server.server_address[1]
+        if host not in {f"127.0.0.1:{port}", f"localhost:{port}"}:
+            raise HttpError(403, "unexpected Host header")
+
+    def _body(self) -> bytes:
+        try:
+            n = int(self.headers.get("Content-Length") or 0)
+        except ValueError:
+            n = -1
+        if not 0 <= n <= MAX_BODY:
+            self._closing = True  # the body stays unread: this connection cannot go on
+            raise HttpError(413 if n > 0 else 400, "bad or too large Content-Length")
+        return self.rfile.read(n)
+
+    def _json_body(self, raw: bytes) -> dict:
+        if (self.headers.get("Content-Type") or "").split(";")[0].strip() != "application/json":
+            raise HttpError(415, "POST bodies are application/json")
+        try:
+            data = json.loads(raw or b"{}")
+        except json.JSONDecodeError as e:
+            raise HttpError(400, f"bad JSON: {e}") from None
+        if not isinstance(data, dict):
+            raise HttpError(400, "expected a JSON object")
+        return data
+
+    def _handle(self, method: str) -> None:
+        self._closing = False
+        try:
+            raw = self._body() if method == "POST" else b""  # first: keeps keep-alive in sync
+            self._check_host()
+            segs = self._segments()
+            self._route(method, segs, self._json_body(raw) if method == "POST" else {})
+        except HttpError as e:
+            self._json({"error": str(e)}, e.status)
+        except AnnotationError as e:
+            self._json({"error": str(e)}, 400)
+        except EngineError as e:
+            self._json({"error": str(e)}, 500)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        except Exception as e:  # report, keep serving
+            self._json({"error": f"{type(e).__name__}: {e}"}, 500)
+
+    def do_GET(self):  # noqa: N802
+        self._handle("GET")
+
+    def do_HEAD(self):  # noqa: N802
+        self._handle("GET")
+
+    def do_POST(self):  # noqa: N802
+        self._handle("POST")
+
+    # ------------------------------------------------------------ routes
+    def _route(self, method: str, segs: list[str], body: dict) -> None:
+        ann = self.ann
+        if method == "GET" and segs == ["favicon.ico"]:
+            return self._send(204, b"", "image/x-icon")
+        if method == "GET" and segs in ([], ["index.html"]):
+            return self._static("index.html")
+        if method == "GET" and len(segs) == 2 and segs[0] == "static":
+            return self._static(segs[1])
+        if method == "GET" and segs == ["api", "scans"]:
+            return self._json({"scans": [ann.scan.scan_id]})
+        if len(segs) < 4 or segs[:2] != ["api", "scan"]:
+            raise HttpError(404, "not found")
+        if segs[2] != ann.scan.scan_id:
+            raise HttpError(404, f"this server annotates scan {ann.scan.scan_id!r} only")
+        rest = segs[3:]
+        if method == "GET" and rest == ["session"]:
+            return self._json(self._session())
+        if method == "POST" and rest in (["undo"], ["redo"]):
+            touched = ann.undo() if rest[0] == "undo" else ann.redo()
+            view = body.get("view")
+            out = view_state(ann, view) if view in ann.views else {}
+            return self._json(dict(out, touched=touched))
+        if method == "POST" and rest == ["save"]:
+            paths = ann.flush(all_views=bool(body.get("all", True)))
+            return self._json({"written": [str(p.relative_to(ann.scan_dir)) for p in paths]})
+        if len(rest) == 3 and rest[0] == "view":
+            view, action = rest[1], rest[2]
+            if view not in ann.views:
+                raise HttpError(404, f"no view {view!r} in this session")
+            return self._view(method, view, action, body)
+        raise HttpError(404, "not found")
+
+    def _view(self, method: str, view: str, action: str, body: dict) -> None:
+        ann = self.ann
+        if method == "GET" and action == "image.png":
+            data = fmt.pass_path(ann.scan_dir, "rgb", view).read_bytes()
+            return self._send(200, data, "image/png")
+        if method == "GET" and action == "state":
+            return self._json(view_state(ann, view))
+        if method != "POST":
+            raise HttpError(405 if action in {"click", "delete", "cycle", "stroke", "done", "prior"}
+                            else 404, "not found")
+        try:
+            extra = {}
+            if action == "click":
+                extra = ann.click(view, float(body["x"]), float(body["y"]), bool(body.get("positive", True)),
+                                  body["class"], int(body.get("object", 0)),
+                                  propagate=bool(body.get("propagate", True)))
+            elif action == "delete":
+                extra = {"touched": ann.delete_point(view, str(body["id"]))}
+            elif action == "cycle":
+                extra = {"choice": ann.cycle_mask(view, body["class"], int(body.get("object", 0)),
+                                                  int(body.get("step", 1)))}
+            elif action == "stroke":
+                extra = {"id": ann.stroke(view, body.get("class"), float(body.get("radius", 5)),
+                                          body["points"])}
+            elif action == "done":
+                ann.set_done(view, bool(body.get("done", True)))
+            elif action == "prior":
+                extra = {"prior_from": ann.set_prior_from(view, body.get("sources"))}
+            else:
+                raise HttpError(404, "not found")
+        except (KeyError, TypeError, ValueError) as e:
+            raise HttpError(400, f"bad request body: {e!r}") from None
+        self._json(dict(view_state(ann, view), **extra))
+
+    def _session(self) -> dict:
+        ann = self.ann
+        return {
+            "scan_id": ann.scan.scan_id, "engine": ann.engine.describe(),
+            "views": [{"name": v, "width": ann.scan.camera(v).width,
+                       "height": ann.scan.camera(v).height, "tier": ann.scan.camera(v).tier,
+                       "azimuth_deg": ann.scan.camera(v).azimuth_deg,
+                       "done": ann.state["views"][v]["done"]} for v in ann.views],
+            "classes": [{"id": i, "name": n, "color": PALETTE[i].tolist()}
+                        for i, n in enumerate(CLASS_NAMES)],
+            "progress": ann.progress, "prior": ann.use_prior, "depth_tol": ann.depth_tol,
+        }
+
+    def _static(self, name: str) -> None:
+        p = STATIC_DIR / name
+        if p.suffix not in _TYPES or not p.is_file() or p.parent != STATIC_DIR:
+            raise HttpError(404, "not found")
+        self._send(200, p.read_bytes(), _TYPES[p.suffix])
+
+
+class AnnotateServer(ThreadingHTTPServer):
+    daemon_threads = True
+    allow_reuse_address = False
+
+
+def make_server(ann: Annotation, port: int = 0, quiet: bool = True) -> AnnotateServer:
+    """A server bound to 127.0.0.1:port (0 picks a free port) for one Annotation."""
+    handler = type("BoundHandler", (Handler,), {"ann": ann, "quiet": quiet})
+    return AnnotateServer((HOST, int(port)), handler)
+
+
+def serve_background(ann: Annotation, port: int = 0, encode: bool = True,
+                     writer: bool = True) -> tuple[AnnotateServer, threading.Thread]:
+    """Start the server (and the encoder and autosave threads) without blocking."""
+    srv = make_server(ann, port)
+    if encode:
+        threading.Thread(target=ann.encode_all, name="annotate-encoder", daemon=True).start()
+    if writer:
+        ann.start_writer()
+    t = threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.1},
+                         name="annotate-http", daemon=True)
+    t.start()
+    return srv, t
