@@ -325,3 +325,66 @@ def test_headless_replay_matches(models, toy, tmp_path):
         rep.load_prompts({"views": {"full_045": []}})
     with pytest.raises(AnnotationError, match="class"):
         rep.load_prompts({"full_000": [{"x": 1, "y": 1, "positive": True, "class": 99}]})
+
+
+# ---------------------------------------------------------------- a synthetic human, really rendered
+@pytest.fixture(scope="module")
+def human(tmp_path_factory):
+    import os
+
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    os.environ.setdefault("PYGLET_HEADLESS", "1")
+    synth = pytest.importorskip("hcdata.synth")
+    render = pytest.importorskip("hcdata.render")
+    from hcdata.renders import list_scans
+    from hcdata.rig import RigConfig
+    from hcdata.scans import discover_scans
+
+    root = tmp_path_factory.mktemp("human")
+    synth.write_samples(root / "samples", 1, seed=0)
+    res = render.render_all(discover_scans(root / "samples"), root / "renders",
+                            render.RenderOptions(rig=RigConfig(width=128, height=128),
+                                                 passes=("rgb", "alpha", "depth", "parts")))
+    if res[0].status != "rendered":
+        pytest.fail(f"rendering the synthetic human failed: {res[0].reason}")
+    return list_scans(root / "renders")[0]
+
+
+def test_left_hand_click_propagates_on_synthetic_human(human):
+    """A positive click on the subject's left hand lands on the left hand (per the body part
+    map) in the other views that see it, and is dropped where it is occluded."""
+    import cv2
+
+    scan = load_scan(human)
+    ann = Annotation(human, ClassicalEngine(), autosave=False)
+    hand = CLASS_ID["Left_Hand"]
+    # The source: the labelled view that shows most of the left hand; click its most interior pixel.
+    src = max(ann.views, key=lambda v: (scan.read(v, "parts") == hand).sum())
+    m = (scan.read(src, "parts") == hand).astype(np.uint8)
+    dist = cv2.distanceTransform(np.pad(m, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    iy, ix = np.unravel_index(np.argmax(dist), dist.shape)
+    res = ann.click(src, ix + 0.5, iy + 0.5, True, "Left_Hand")
+    landed = {p["view"]: (p["x"], p["y"]) for p in res["propagated"]}
+    assert landed, "the click reached no other view"
+    for v, (x, y) in landed.items():
+        assert scan.read(v, "parts")[int(y), int(x)] == hand, (v, x, y)
+    # Every view it skipped really does not see that surface point: it is out of frame, or the
+    # view's depth there is nearer (something occludes it). At least one skip is an occlusion.
+    cam = scan.camera(src)
+    X = consistency.lift(cam.K, cam.w2c, scan.read(src, "depth"), ix + 0.5, iy + 0.5)
+    occluded = []
+    for v in ann.views:
+        if v == src or v in landed:
+            continue
+        c = scan.camera(v)
+        from hcdata.geometry import project
+        (uv,), (z,) = project(c.K, c.w2c, X[None])
+        jx, jy = int(np.floor(uv[0])), int(np.floor(uv[1]))
+        if not (0 <= jx < c.width and 0 <= jy < c.height):
+            continue
+        d = scan.read(v, "depth")[max(jy - 1, 0):jy + 2, max(jx - 1, 0):jx + 2]
+        assert (d[d > 0] < z - consistency.DEPTH_TOL).all(), (v, z, d)
+        occluded.append(v)
+    assert occluded, "expected the hand to be hidden in some labelled view"
+    hidden = [v for v in ann.views if (scan.read(v, "parts") == hand).sum() == 0]
+    assert set(hidden) <= set(occluded)
