@@ -1,13 +1,14 @@
 """The `hcdata` command line: render, preview, synth, annotate, pack, verify, demo."""
 from __future__ import annotations
 
-import json
-import sys
 from pathlib import Path
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from annotate.cli import annotate_command
+from .cli_pack import pack_command, verify_command
 
 app = typer.Typer(help="HumanCrafter data toolkit: render scans, annotate parts, pack shards.",
                   no_args_is_help=True, add_completion=False)
@@ -115,6 +116,11 @@ def synth(
 
     for p in write_samples(out, count, seed):
         console.print(str(p))
+
+
+app.command("annotate")(annotate_command)
+app.command("pack")(pack_command)
+app.command("verify")(verify_command)
 
 
 if __name__ == "__main__":  # pragma: no cover
