@@ -36,6 +36,19 @@ def _pyrender():
     return pyrender
 
 
+def _read_color(renderer) -> np.ndarray:
+    from OpenGL import GL
+
+    w, h = renderer._main_fb_dims
+    GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, renderer._main_fb_ms)
+    GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, renderer._main_fb)
+    # MSAA is off under SEG, so every sample holds the same id and NEAREST resolves it exactly.
+    GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
+    GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, renderer._main_fb)
+    buf = GL.glReadPixels(0, 0, w, h, GL.GL_RGB, GL.GL_UNSIGNED_BYTE)
+    return np.flip(np.frombuffer(buf, np.uint8).reshape(h, w, 3), axis=0)
+
+
 class _KCamera:
     """A pyrender camera whose projection is exactly the OpenCV K (via hcdata.geometry)."""
 
@@ -64,8 +77,11 @@ class FaceIdRenderer:
         except Exception as e:  # pragma: no cover - machine dependent
             raise RenderBackendError(f"cannot create an offscreen EGL context: {e}") from e
         # Our face-id shaders replace pyrender's SEG program.
-        self._r._renderer._program_cache = pyrender.shader_program.ShaderProgramCache(
-            shader_dir=str(SHADER_DIR))
+        renderer = self._r._renderer
+        renderer._program_cache = pyrender.shader_program.ShaderProgramCache(shader_dir=str(SHADER_DIR))
+        # pyrender reads back and linearizes the depth buffer on every render (~half the GL
+        # time at 512²); we only need the id colours (pyrender 0.1.45 internals, pinned).
+        renderer._read_main_framebuffer = lambda scene, flags: (_read_color(renderer), None)
         self.scene = pyrender.Scene(bg_color=np.zeros(4))
         self._cam_node = None
         self._meshes: dict[str, tuple[object, int]] = {}
