@@ -37,7 +37,8 @@ def pack_command(
     passes: Annotated[Optional[str], typer.Option("--passes", help=(
         f"Comma-separated passes to pack (default: all the scan has). Known: {', '.join(fmt.PASSES)}."))] = None,
     compression: Annotated[str, typer.Option("--compression", help=(
-        "HDF5 codec: none, lzf, gzip-<0..9>, with optional +shuffle (see docs/shards.md for measurements)."))] = "lzf",
+        "HDF5 codec: auto (zstd-1 when hdf5plugin is installed, else lzf), none, lzf, gzip-<0..9>, "
+        "zstd-<1..22>, blosc-<lz4|zstd>[-level], with optional +shuffle. Measurements: docs/shards.md."))] = "auto",
     repack_changed: Annotated[bool, typer.Option("--repack-changed", help=(
         "Scans whose renders changed since they were packed get a new copy in a new shard "
         "(default: report them only)."))] = False,
@@ -65,7 +66,8 @@ def pack_command(
             report = pack(renders_dir, out, target_shard_mb=shard_mb, workers=workers, part=part,
                           val_ratio=val_ratio, seed=seed, val_list=val_list,
                           passes=[p.strip() for p in passes.split(",") if p.strip()] if passes else None,
-                          progress=not quiet, compression=compression, repack_changed=repack_changed)
+                          progress=not quiet,
+                          compression=None if compression == "auto" else compression, repack_changed=repack_changed)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         if isinstance(e, typer.BadParameter):
             raise

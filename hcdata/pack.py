@@ -23,7 +23,7 @@ import os
 import re
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -41,9 +41,14 @@ from .shards import (BODY_GROUP, INDEX_FILE, INDEX_FORMAT, LABEL_VIEWS, LABELS, 
                      SCANS_GROUP, SHARD_FORMAT, SHARD_VERSION, ShardError, read_index,
                      sha256_file)
 
-# Chosen by bench/bench_compression.py (table in docs/shards.md): lzf gives most of gzip's
-# size reduction at ~2x its write speed and needs no plugin.
-DEFAULT_COMPRESSION = "lzf"
+# Chosen by bench/bench_compression.py (table in docs/shards.md): zstd level 1 (hdf5plugin) is
+# ~16 % smaller than lzf and 3x faster to write and read; lzf is the best codec built into h5py.
+try:
+    import hdf5plugin as _hdf5plugin  # noqa: F401
+
+    DEFAULT_COMPRESSION = "zstd-1"
+except ImportError:  # pragma: no cover - depends on the environment
+    DEFAULT_COMPRESSION = "lzf"
 DEFAULT_SHARD_MB = 1024.0
 DEFAULT_VAL_RATIO = 0.05
 DEFAULT_SEED = 0
@@ -349,10 +354,11 @@ class ShardWriter:
         self.scan_ids.append(s.scan_id)
 
     def size(self) -> int:
-        self.f.flush()
+        # The file's allocated size (no flush: flushing after every scan costs write speed).
         return self.f.id.get_filesize()
 
-    def finish(self) -> dict:
+    def finish(self, hash: bool = True) -> dict:
+        """Mark complete, fsync, rename into place; the manifest entry (sha256 None if not hash)."""
         self.f.attrs["scan_ids"] = self.scan_ids
         self.f.attrs["complete"] = True
         self.f.close()
@@ -360,7 +366,7 @@ class ShardWriter:
             os.fsync(fh.fileno())
         os.replace(self.tmp, self.final)
         _fsync_dir(self.out_dir)
-        return {"size": self.final.stat().st_size, "sha256": sha256_file(self.final),
+        return {"size": self.final.stat().st_size, "sha256": sha256_file(self.final) if hash else None,
                 "scans": list(self.scan_ids), "compression": self.compression, "created": _now()}
 
     def abort(self) -> None:
@@ -595,7 +601,7 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
          workers: int = 1, part: tuple[int, int] | str | None = None, val_ratio: float | None = None,
          seed: int | None = None, val_list: str | Path | None = None,
          passes: Iterable[str] | None = None, progress: bool = True,
-         compression: str = DEFAULT_COMPRESSION, repack_changed: bool = False) -> PackReport:
+         compression: str | None = None, repack_changed: bool = False) -> PackReport:
     """Pack every finished, valid scan of ``renders_dir`` not yet in ``out_dir`` into new shards.
 
     - ``target_shard_mb``: a shard is closed once it reaches this size (scans are never split).
@@ -605,6 +611,7 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
     - ``val_ratio``/``seed``: hash split; ``val_list``: file of val ids (the rest is train).
       None keeps the manifest's settings (first run: 0.05 / 0).
     - ``passes``: subset to pack (default: every pass the scan has).
+    - ``compression``: codec name (:func:`compression_kwargs`); None = DEFAULT_COMPRESSION.
     - ``repack_changed``: scans whose sources changed since packing get a new copy in a new
       shard (the manifest points at it); by default they are only reported.
     """
@@ -617,6 +624,7 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
         bad = [p for p in passes if p not in fmt.PASSES]
         if bad:
             raise ValueError(f"unknown passes {bad} (known: {list(fmt.PASSES)})")
+    compression = compression or DEFAULT_COMPRESSION
     compression_kwargs(compression)  # fail early on a bad name
     prt = _parse_part(part)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -674,19 +682,32 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
         writer: ShardWriter | None = None
         pending: list[LoadedScan] = []
 
+        # A finished shard is hashed in a thread while the next one is written (hashlib and
+        # h5py both release the GIL); it enters the manifest once hashed, in order. A kill in
+        # between leaves a renamed, unlisted shard: the next run adopts it.
+        hashing: list[tuple[str, dict, list[dict], Future]] = []
+
+        def register(block: bool) -> None:
+            while hashing and (block or hashing[0][3].done()):
+                name, info, entries, fut = hashing.pop(0)
+                info["sha256"] = fut.result()
+                m["shards"][name] = info
+                for e in entries:
+                    _supersede(m, e["id"])
+                    m["rigs"][e["entry"]["rig"]] = e["rig"]
+                    m["scans"][e["id"]] = e["entry"]
+                    report.packed.append(e["id"])
+                _write_manifest(mpath, m)
+                report.shards.append(name)
+                report.bytes_out += info["size"]
+
         def close_shard():
             nonlocal writer, seq
-            info = writer.finish()
+            info = writer.finish(hash=False)
             _hook("shard_renamed", name=writer.name, path=writer.final)
-            m["shards"][writer.name] = info
-            for s in pending:
-                _supersede(m, s.scan_id)
-                m["scans"][s.scan_id] = _scan_entry(s, writer.name)
-                m["rigs"][_rig_id(s.meta.get("rig"))] = s.meta.get("rig")
-                report.packed.append(s.scan_id)
-            _write_manifest(mpath, m)
-            report.shards.append(writer.name)
-            report.bytes_out += info["size"]
+            entries = [{"id": s.scan_id, "entry": _scan_entry(s, writer.name), "rig": s.meta.get("rig")}
+                       for s in pending]
+            hashing.append((writer.name, info, entries, hasher.submit(sha256_file, writer.final)))
             pending.clear()
             writer, seq = None, seq + 1
 
@@ -698,7 +719,7 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
 
         prog = _progress(progress, len(todo))
         try:
-            with ThreadPoolExecutor(max(1, workers)) as pool, prog as bar:
+            with ThreadPoolExecutor(max(1, workers)) as pool, ThreadPoolExecutor(1) as hasher, prog as bar:
                 task = bar.add_task("pack", total=len(todo)) if bar else None
                 window = max(1, workers) + 1  # bounded read-ahead: a 512² scan is ~200 MB in memory
                 futures = [pool.submit(load, d) for d in todo[:window]]
@@ -720,10 +741,12 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
                         _hook("scan_written", scan_id=res.scan_id, shard=writer.name, n=len(pending))
                         if writer.size() >= target:
                             close_shard()
+                    register(block=False)
                     if bar:
                         bar.update(task, advance=1, description=f"pack {d.name}")
-            if writer is not None:
-                close_shard()
+                if writer is not None:
+                    close_shard()
+                register(block=True)
         except BaseException:
             if writer is not None:
                 writer.abort()

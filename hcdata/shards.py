@@ -45,6 +45,11 @@ class ShardError(RuntimeError):
     """A shards folder that is missing, inconsistent or fails validation."""
 
 
+def needs_plugin(compression: str) -> bool:
+    """Whether shards written with this codec need the hdf5plugin package to be read."""
+    return compression.removesuffix("+shuffle").startswith(("blosc", "zstd"))
+
+
 def sha256_file(path: Path, bufsize: int = 1 << 22) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -92,6 +97,8 @@ class ShardSet:
         self._pid = os.getpid()
         self._files: dict[str, h5py.File] = {}
         self._groups: dict[str, h5py.Group] = {}
+        # Dataset objects cached: h5py's g[name] lookup costs more than reading a small chunk.
+        self._datasets: dict[tuple[str, str], h5py.Dataset] = {}
         self._lock = threading.Lock()
 
     def __getstate__(self):
@@ -122,6 +129,10 @@ class ShardSet:
                     f = h5py.File(path, "r")
                 except OSError as e:
                     raise ShardError(f"{path}: cannot open ({e})") from None
+                comp = str(f.attrs.get("compression", "none"))
+                if hdf5plugin is None and needs_plugin(comp):
+                    f.close()
+                    raise ShardError(f"{path}: compressed with {comp}: pip install hdf5plugin to read it")
                 self._files[entry["shard"]] = f
             try:
                 g = f[SCANS_GROUP][scan_id]
@@ -129,6 +140,14 @@ class ShardSet:
                 raise ShardError(f"{f.filename}: scan {scan_id!r} listed in the index is missing") from None
             self._groups[scan_id] = g
         return g
+
+    def _dataset(self, scan_id: str, name: str) -> h5py.Dataset:
+        self._check_pid()
+        ds = self._datasets.get((scan_id, name))
+        if ds is None:
+            ds = self._group(scan_id)[name]
+            self._datasets[scan_id, name] = ds
+        return ds
 
     def close(self) -> None:
         """Close this process's files (they reopen on the next access)."""
@@ -205,7 +224,6 @@ class ShardSet:
     def read_stored(self, scan_id: str, views: Sequence[int | str] | None = None,
                     passes: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """Pass -> stored integers [n,H,W(,C)], exactly as in the renders PNGs."""
-        g = self._group(scan_id)
         idx = self.view_indices(scan_id, views)
         have = self.info(scan_id)["passes"]
         passes = list(have if passes is None else ([passes] if isinstance(passes, str) else passes))
@@ -213,12 +231,15 @@ class ShardSet:
         for p in passes:
             if p not in have:
                 raise KeyError(f"scan {scan_id!r}: pass {p!r} not packed (have {have})")
-            ds = g[p]
-            arr = np.empty((len(idx),) + ds.shape[1:], ds.dtype)
-            for k, i in enumerate(idx):
-                # One chunk per view: read_direct decompresses straight into the output.
-                ds.read_direct(arr, np.s_[i], np.s_[k])
-            out[p] = arr
+            ds = self._dataset(scan_id, p)
+            # One chunk per view; ds[i] measured faster than read_direct for whole chunks.
+            if len(idx) == 1:
+                out[p] = ds[idx[0]][None]
+            else:
+                arr = np.empty((len(idx),) + ds.shape[1:], ds.dtype)
+                for k, i in enumerate(idx):
+                    arr[k] = ds[i]
+                out[p] = arr
         return out
 
     def read(self, scan_id: str, views: Sequence[int | str] | None = None,
@@ -241,20 +262,19 @@ class ShardSet:
         idx = self.view_indices(scan_id, views)
         slot = {self.view_indices(scan_id, [v])[0]: k for k, v in enumerate(e["labelled_views"])}
         out = np.full((len(idx), e["height"], e["width"]), 255, np.uint8)
-        g = self._group(scan_id) if slot else None
+        ds = self._dataset(scan_id, LABELS) if any(i in slot for i in idx) else None
         for k, i in enumerate(idx):
             if i in slot:
-                g[LABELS].read_direct(out, np.s_[slot[i]], np.s_[k])
+                out[k] = ds[slot[i]]
             elif not fill_unlabelled:
                 raise KeyError(f"scan {scan_id!r}: view {e['views'][i]!r} has no labels")
         return out
 
     def cameras(self, scan_id: str, views: Sequence[int | str] | None = None) -> dict:
         """{"names", "tiers", "K" float64 [n,3,3], "w2c" float64 [n,4,4] (OpenCV), "width", "height"}."""
-        g = self._group(scan_id)
         e = self.info(scan_id)
         idx = self.view_indices(scan_id, views)
-        K, w2c = g["K"][()], g["w2c"][()]
+        K, w2c = self._dataset(scan_id, "K")[()], self._dataset(scan_id, "w2c")[()]
         return {"names": [e["views"][i] for i in idx], "tiers": [e["tiers"][i] for i in idx],
                 "K": K[idx], "w2c": w2c[idx], "width": e["width"], "height": e["height"]}
 

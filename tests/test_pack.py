@@ -324,3 +324,19 @@ def test_cli_pack_help_and_run(renders, tmp_path):
     assert json.loads((out / "index.json").read_text())["split"]["val_ratio"] == 0.3
     cp = subprocess.run([sys.executable, "-c", code, "verify", str(out)], capture_output=True, text=True, cwd=ROOT, env=env)
     assert cp.returncode == 0 and cp.stdout == ""
+
+
+@pytest.mark.parametrize("codec", ["none", "lzf", "gzip-1+shuffle", "zstd-1"])
+def test_round_trip_each_codec(renders, tmp_path, codec):
+    if codec.startswith("zstd"):
+        pytest.importorskip("hdf5plugin")
+    out = tmp_path / "shards"
+    pack(renders, out, progress=False, compression=codec)
+    index = read_index(out)
+    assert {s["compression"] for s in index["shards"].values()} == {codec}
+    ss = open_shards(out)
+    scan = load_scan(renders / "s02")
+    got = ss.read("s02", [1, 3])
+    for p in scan.passes:
+        assert np.array_equal(got[p], np.stack([scan.read(v, p) for v in ("full_001", "full_003")]))
+    assert verify(out) == []
