@@ -85,6 +85,17 @@ class ModelConfig:
 class DataConfig:
     resolution: int = 256               # stage resolution is overridden by train.stages
     k_v: int = 1                        # input views (paper ablates 1 and 2)
+    # --- view sampling (docs/training.md) -- added by hcmodel.data --------------------------
+    input_tiers: list[str] = field(default_factory=lambda: ["full"])
+    input_policy: str = "random"        # random | spread (evenly spaced azimuths, random start)
+    target_tiers: list[str] = field(default_factory=lambda: ["full", "upper", "face"])
+    num_targets: int = 4                # novel views rendered per sample (L_render, L_dist)
+    targets_exclude_inputs: bool = True
+    num_label_views: int = 2            # k_s labelled views per sample (CE) when the scan has any
+    normal_space: str = "camera"        # body-normal prior fed as camera- or world-space normals
+    num_workers: int = 2                # DataLoader workers per process (0 = in-process)
+    eval_input_views: list[str] = field(default_factory=lambda: ["full_000", "full_006"])
+    eval_view_stride: int = 3           # eval targets: every 3rd view of target_tiers + labelled
 
 
 @dataclass
@@ -94,6 +105,10 @@ class LossConfig:
     lpips: float = 0.1                  # lambda_p
     dist: float = 0.5                   # lambda_dist, 1 - cos(rendered, DINO of the GT view)
     seg: float = 0.5                    # lambda_seg (paper: "lambda_dist and lambda_dist2 = 0.5")
+    lpips_missing: str = "warn"         # lpips > 0 but weights absent: warn (term off) | error
+    lpips_vgg_weights: Optional[str] = None   # torchvision vgg16-397923af.pth; env HC_LPIPS_VGG
+    lpips_lin_weights: Optional[str] = None   # lpips package weights/v0.1/vgg.pth; env HC_LPIPS_LIN
+    lpips_random_init: bool = False     # tests only: random VGG + linear heads
 
 
 @dataclass
@@ -114,6 +129,19 @@ class TrainConfig:
                                                                StageConfig(20_000, 512)])
     grad_clip: float = 1.0
     precision: str = "bf16"             # autocast dtype; the rasterizer runs in fp32
+    # --- loop (hcmodel.train) -------------------------------------------------------------
+    min_lr: float = 0.0                 # cosine floor
+    batch_size: int = 8                 # per process
+    seed: int = 0
+    max_steps: Optional[int] = None     # stop early (schedule still spans all stages)
+    log_every: int = 10
+    image_every: int = 500              # TensorBoard images (render vs GT vs segmentation)
+    val_every: int = 2000
+    val_scans: int = 16                 # val scans per periodic validation (0 = all)
+    ckpt_every: int = 1000
+    keep_ckpts: int = 3
+    progress: bool = True               # rich progress bar (rank 0)
+    device: str = "auto"                # auto (cuda:LOCAL_RANK if available, else cpu) | cpu | cuda
 
 
 @dataclass
