@@ -41,8 +41,8 @@ from .shards import (BODY_GROUP, INDEX_FILE, INDEX_FORMAT, LABEL_VIEWS, LABELS, 
                      SCANS_GROUP, SHARD_FORMAT, SHARD_VERSION, ShardError, read_index,
                      sha256_file)
 
-# Chosen by bench/bench_compression.py (table in docs/shards.md): zstd level 1 (hdf5plugin) is
-# ~16 % smaller than lzf and 3x faster to write and read; lzf is the best codec built into h5py.
+# Chosen by bench/bench_compression.py (table in docs/shards.md): zstd level 1 (hdf5plugin) makes
+# 12 % smaller files than lzf on real renders and writes/reads ~3x faster; lzf is the best codec built into h5py.
 try:
     import hdf5plugin as _hdf5plugin  # noqa: F401
 

@@ -340,3 +340,24 @@ def test_round_trip_each_codec(renders, tmp_path, codec):
     for p in scan.passes:
         assert np.array_equal(got[p], np.stack([scan.read(v, p) for v in ("full_001", "full_003")]))
     assert verify(out) == []
+
+
+def test_real_renders_round_trip(tmp_path):
+    """hcdata synth + hcdata render (64², EGL) -> pack -> reader equals RenderedScan, verify clean."""
+    env = {**os.environ, "PYOPENGL_PLATFORM": os.environ.get("PYOPENGL_PLATFORM", "egl"), "PYGLET_HEADLESS": "1"}
+    for args in (["synth", "-o", str(tmp_path / "samples"), "-n", "1"],
+                 ["render", str(tmp_path / "samples"), "-o", str(tmp_path / "renders"), "--size", "64"]):
+        cp = subprocess.run([sys.executable, "-m", "hcdata", *args], capture_output=True, text=True, cwd=ROOT, env=env)
+        if cp.returncode != 0:
+            pytest.skip(f"renderer unavailable here: {cp.stderr.strip()[-200:]}")
+    out = tmp_path / "shards"
+    rep = pack(tmp_path / "renders", out, progress=False)
+    assert len(rep.packed) == 1 and not rep.invalid
+    ss = open_shards(out, validate=True)
+    sid = rep.packed[0]
+    scan = load_scan(tmp_path / "renders" / sid)
+    got = ss.read(sid)
+    for p in scan.passes:
+        assert np.array_equal(got[p], np.stack([scan.read(v, p) for v in scan.view_names])), p
+    assert np.array_equal(ss.cameras(sid)["w2c"], np.stack([c.w2c for c in scan.cameras]))
+    assert verify(out) == []
