@@ -50,17 +50,19 @@ def rendered(sample_scans, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def body_as_scan(shared_body_dir, tmp_path_factory) -> Path:
-    """The shared SMPL male mesh used as its own scan and as its own body, rendered."""
+def body_as_scan(shared_body_dir, tmp_path_factory) -> list[Path]:
+    """The shared SMPL male and SMPL-X neutral meshes, each used as its own scan and as its own
+    body, rendered."""
     from hcdata.render import RenderOptions, render_all
     from hcdata.scans import discover_scans
 
     scans = tmp_path_factory.mktemp("bodyscan")
-    d = scans / "man"
-    d.mkdir()
-    shutil.copy(shared_body_dir / "human_man.obj", d / "man.obj")
-    shutil.copy(shared_body_dir / "human_man.obj", d / "body.obj")
+    for name in ("human_man", "human_neutral"):
+        d = scans / name
+        d.mkdir()
+        shutil.copy(shared_body_dir / f"{name}.obj", d / f"{name}.obj")
+        shutil.copy(shared_body_dir / f"{name}.obj", d / "body.obj")
     out = tmp_path_factory.mktemp("bodyscan_renders")
     results = render_all(discover_scans(scans), out, RenderOptions(rig=small_rig()))
-    assert results[0].status == "rendered", results[0].reason
-    return out / "man"
+    assert all(r.status == "rendered" for r in results), [r.reason for r in results]
+    return [out / "human_man", out / "human_neutral"]

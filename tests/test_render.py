@@ -104,7 +104,11 @@ def test_scan_normals_agree_with_depth_normals(rendered):
 
 
 def test_body_used_as_its_own_scan(body_as_scan):
-    scan = load_scan(body_as_scan)
+    for scan_dir in body_as_scan:
+        check_body_as_scan(load_scan(scan_dir))
+
+
+def check_body_as_scan(scan):
     assert scan.meta["body"]["scan_to_body"]["median"] < 1e-3
     for view in scan.view_names:
         m_scan = scan.read(view, "alpha") > 0
@@ -150,38 +154,64 @@ def test_texture_and_vertex_colours_agree(tmp_path):
         assert np.median(diff) < 10, (view, np.median(diff))
 
 
-def test_bad_scans_are_reported_and_never_stop_the_others(sample_scans, tmp_path):
+def _make_bad(scans, kind, good_ply):
+    d = scans / kind
+    d.mkdir()
+    if kind == "empty":
+        (d / "empty.ply").write_bytes(b"")
+    elif kind == "nan":
+        (d / "nan.obj").write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
+    elif kind == "unreadable":
+        (d / "unreadable.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\n\x00\xff garbage")
+    elif kind == "missing_texture":
+        (d / "missing_texture.obj").write_text("mtllib m.mtl\nusemtl a\nv 0 0 0\nv 1 0 0\nv 0 1 0\n"
+                                               "vt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\n")
+        (d / "m.mtl").write_text("newmtl a\nKd 1 1 1\nmap_Kd gone.png\n")
+    elif kind == "wrong_body":
+        shutil.copy(good_ply, d / "wrong_body.ply")
+        (d / "body.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    return d
+
+
+BAD_KINDS = {"empty": "empty", "nan": "nan", "unreadable": "unreadable",
+             "missing_texture": "gone.png", "wrong_body": "3 vertices"}
+
+
+@pytest.mark.parametrize("kind", list(BAD_KINDS))
+def test_each_bad_scan_gets_one_clear_line(sample_scans, tmp_path, kind):
     scans = tmp_path / "scans"
     shutil.copytree(sample_scans / "synth_000_000", scans / "good")
     (scans / "good" / "synth_000_000.ply").rename(scans / "good" / "good.ply")
-    (scans / "empty").mkdir()
-    (scans / "empty" / "empty.ply").write_bytes(b"")
-    (scans / "nan").mkdir()
-    (scans / "nan" / "nan.obj").write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
-    (scans / "wrongbody").mkdir()
-    shutil.copy(scans / "good" / "good.ply", scans / "wrongbody" / "wrongbody.ply")
-    (scans / "wrongbody" / "body.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    _make_bad(scans, kind, scans / "good" / "good.ply")
     out = tmp_path / "out"
     results = {r.scan_id: r for r in render_all(discover_scans(scans), out, RenderOptions(rig=small_rig(64)))}
     assert results["good"].status == "rendered"
-    for bad in ("empty", "nan", "wrongbody"):
-        assert results[bad].status == "failed"
-        assert "\n" not in results[bad].reason and results[bad].reason
-        assert not (out / bad).exists()
-    assert "3 vertices" in results["wrongbody"].reason or "6890" in results["wrongbody"].reason
+    bad = results[kind]
+    assert bad.status == "failed" and bad.reason and "\n" not in bad.reason
+    assert BAD_KINDS[kind] in bad.reason.lower() or BAD_KINDS[kind] in bad.reason, bad.reason
+    assert kind in bad.reason  # names the file
+    assert not (out / kind).exists()
     failures = json.loads((out / "failures.json").read_text())
-    assert {f["scan_id"] for f in failures} == {"empty", "nan", "wrongbody"}
+    assert [f["scan_id"] for f in failures] == [kind]
     assert [p.name for p in list_scans(out)] == ["good"]
-    assert not [p for p in out.iterdir() if p.name.startswith(".tmp")]
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
 
-    # resume: finished scans are skipped; --force re-renders; a failing forced re-render
-    # leaves the previous good output untouched.
-    again = {r.scan_id: r for r in render_all(discover_scans(scans), out, RenderOptions(rig=small_rig(64)))}
-    assert again["good"].status == "skipped"
+
+def test_resume_skip_force_and_failed_rerender_keeps_old_output(sample_scans, tmp_path):
+    scans = tmp_path / "scans"
+    shutil.copytree(sample_scans / "synth_000_000", scans / "good")
+    (scans / "good" / "synth_000_000.ply").rename(scans / "good" / "good.ply")
+    out = tmp_path / "out"
+    opts = RenderOptions(rig=small_rig(64))
+    assert render_all(discover_scans(scans), out, opts)[0].status == "rendered"
+    assert render_all(discover_scans(scans), out, opts)[0].status == "skipped"
+    before = (out / "good" / "meta.json").read_bytes()
+    assert render_all(discover_scans(scans), out, opts, force=True)[0].status == "rendered"
+    # a forced re-render that fails leaves the previous output untouched
     before = (out / "good" / "meta.json").read_bytes()
     (scans / "good" / "good.ply").write_bytes(b"ply\nformat ascii 1.0\nend_header\ngarbage")
-    forced = {r.scan_id: r for r in render_all(discover_scans(scans), out, RenderOptions(rig=small_rig(64)), force=True)}
-    assert forced["good"].status == "failed"
+    forced = render_all(discover_scans(scans), out, opts, force=True)
+    assert forced[0].status == "failed"
     assert (out / "good" / "meta.json").read_bytes() == before
     load_scan(out / "good").read("full_000", "rgb")
 
