@@ -51,16 +51,28 @@ class Embedding:
     resized: tuple[int, int]  # (H, W) inside the 1024² encoder frame
 
 
-@dataclass
 class Prediction:
-    masks: np.ndarray  # K×H×W bool, the candidate masks
-    scores: np.ndarray  # K predicted IoU (0 for the classical engine)
-    low_res: np.ndarray  # K×256×256 float32 logits, fed back as mask_input (zeros if unused)
-    best: int  # the candidate SAM itself would pick
+    """Candidate masks of one prompt set. Full-size masks are made on demand, one candidate at a
+    time: a click only ever needs the chosen one (cycling makes the next)."""
+
+    def __init__(self, masks, scores, low_res, best, make=None, n=None):
+        self.scores = np.asarray(scores, np.float32)  # K predicted IoU (0 for classical)
+        self.low_res = low_res  # K×256×256 float32 logits, fed back as mask_input
+        self.best = int(best)  # the candidate SAM itself would pick
+        self.n = int(n if n is not None else len(masks))
+        self._masks = {} if masks is None else dict(enumerate(masks))
+        self._make = make
+
+    def mask(self, i: int) -> np.ndarray:
+        """H×W bool mask of candidate i."""
+        if i not in self._masks:
+            self._masks[i] = self._make(i)
+        return self._masks[i]
 
     @property
-    def n(self) -> int:
-        return int(self.masks.shape[0])
+    def masks(self) -> np.ndarray:
+        """All candidates, K×H×W bool."""
+        return np.stack([self.mask(i) for i in range(self.n)])
 
 
 def file_sha256(path: Path, _memo: dict = {}) -> str:
@@ -108,6 +120,7 @@ class Engine:
     def __init__(self) -> None:
         self.encode_calls = 0
         self.decode_calls = 0
+        self.decode_s = 0.0  # time inside the decoder session, for Server-Timing and benches
 
     @property
     def model_hash(self) -> str:
@@ -248,12 +261,20 @@ class OnnxSamEngine(Engine):
         return np.stack([(c[:, 0] - 0.5) * (LONG_SIDE / w), (c[:, 1] - 0.5) * (LONG_SIDE / h)], 1)
 
     def _low_res_to_image(self, low: np.ndarray, emb: Embedding) -> np.ndarray:
+        """256×256 logits -> H×W logits.
+
+        SAM upsamples to 1024², crops the resized image's part and resizes that to H×W; we do the
+        same sampling in one bilinear warp straight from 256² (same pixel-centre mapping, no
+        4 MB intermediate per candidate; boundary pixels agree to within the bilinear blur).
+        """
         h, w = emb.size
-        if self.family == "sam2":
-            return cv2.resize(low, (w, h), interpolation=cv2.INTER_LINEAR)
-        rh, rw = emb.resized
-        up = cv2.resize(low, (LONG_SIDE, LONG_SIDE), interpolation=cv2.INTER_LINEAR)
-        return cv2.resize(up[:rh, :rw], (w, h), interpolation=cv2.INTER_LINEAR)
+        rh, rw = emb.resized if self.family == "sam" else (LONG_SIDE, LONG_SIDE)
+        # Output pixel centre j+0.5 -> 1024-frame (j+0.5)·rw/w -> low-res index that/4 - 0.5.
+        sx, sy = rw / w / 4.0, rh / h / 4.0
+        M = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5]])
+        return cv2.warpAffine(np.ascontiguousarray(low, np.float32), M, (w, h),
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
 
     def predict(self, emb, coords, labels, mask_input=None, region=None) -> Prediction:
         coords = self.to_model_coords(emb, coords).astype(np.float32)
@@ -271,7 +292,9 @@ class OnnxSamEngine(Engine):
         feed.update(emb.arrays)
         if self.family == "sam":
             feed["orig_im_size"] = np.array(emb.size, np.float32)
+        t0 = time.perf_counter()
         outs = dict(zip(self.dec_outputs, self.dec.run(None, feed)))
+        self.decode_s += time.perf_counter() - t0
         self.decode_calls += 1
         scores = np.asarray(outs["iou_predictions"], np.float32).reshape(-1)
         if self.family == "sam2":
@@ -284,25 +307,31 @@ class OnnxSamEngine(Engine):
         if low is not None:
             # Rebuild full-size masks from the 256² logits ourselves: segment-anything 1.0's
             # export freezes its crop to the tracing dummy's aspect ratio (samexporter notes it).
-            logits = np.stack([self._low_res_to_image(m, emb) for m in low])
+            low = np.ascontiguousarray(low, np.float32)
+
+            def logits(i):
+                return self._low_res_to_image(low[i], emb)
         else:
-            logits = outs["masks"][0]
-            if logits.shape[-2:] != (h, w):
-                logits = np.stack([cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)
-                                   for m in logits])
-            low = np.zeros((logits.shape[0], LOW_RES, LOW_RES), np.float32)
-        masks = logits > MASK_THRESHOLD
-        if region is not None:
-            masks &= region[None]
+            full = outs["masks"][0]
+            low = np.zeros((full.shape[0], LOW_RES, LOW_RES), np.float32)
+
+            def logits(i):
+                m = full[i]
+                return m if m.shape == (h, w) else cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)
+
+        def make(i):
+            m = logits(i) > MASK_THRESHOLD
+            return m & region if region is not None else m
+
         n_real = int((labels >= 0).sum())
-        k = masks.shape[0]
+        k = low.shape[0]
         if self.family == "sam" and k == 4:
             # SAM's own rule (SamOnnxModel.select_masks): one point -> best multimask output,
             # more points -> the single-mask token output 0.
             best = 1 + int(np.argmax(scores[1:])) if n_real <= 1 else 0
         else:
             best = int(np.argmax(scores))
-        return Prediction(masks, scores, np.ascontiguousarray(low, np.float32), best)
+        return Prediction(None, scores, low, best, make=make, n=k)
 
 
 class ClassicalEngine(Engine):

@@ -24,6 +24,8 @@ import base64
 import json
 import re
 import threading
+import time
+import zlib
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -49,7 +51,8 @@ class HttpError(Exception):
 
 
 def view_state(ann: Annotation, view: str) -> dict:
-    """What the UI needs to draw one view; the label map as base64 raw uint8 (exact, no PNG)."""
+    """What the UI needs to draw one view. The label map travels as base64 of zlib-compressed
+    raw uint8 (exact; ~4 KB instead of 350 KB of base64 for 512², and 3× cheaper to make)."""
     with ann.lock:
         lab = ann.labels(view)
         vs = ann.state["views"][view]
@@ -60,7 +63,7 @@ def view_state(ann: Annotation, view: str) -> dict:
             "view": view, "width": cam.width, "height": cam.height,
             "points": vs["points"], "strokes": len(vs["strokes"]), "done": vs["done"],
             "prior_from": vs["prior_from"], "objects": objects,
-            "labels": base64.b64encode(lab.tobytes()).decode("ascii"),
+            "labels": base64.b64encode(zlib.compress(lab.tobytes(), 1)).decode("ascii"),
             "undo": len(ann.history), "redo": len(ann.future),
             "views": {v: {"done": ann.state["views"][v]["done"],
                           "points": len(ann.state["views"][v]["points"])} for v in ann.views},
@@ -87,6 +90,10 @@ class Handler(BaseHTTPRequestHandler):
         self.send_header("X-Content-Type-Options", "nosniff")
         if getattr(self, "_closing", False):
             self.send_header("Connection", "close")
+        if hasattr(self, "_t0"):  # handler time and the decoder's share of it, in ms
+            total = 1e3 * (time.perf_counter() - self._t0)
+            dec = 1e3 * (self.ann.engine.decode_s - self._d0)
+            self.send_header("Server-Timing", f"app;dur={total:.2f}, decode;dur={dec:.2f}")
         self.end_headers()
         if self.command != "HEAD":
             self.wfile.write(body)
@@ -138,11 +145,13 @@ class Handler(BaseHTTPRequestHandler):
 
     def _handle(self, method: str) -> None:
         self._closing = False
+        self._t0, self._d0 = time.perf_counter(), self.ann.engine.decode_s
         try:
             raw = self._body() if method == "POST" else b""  # first: keeps keep-alive in sync
             self._check_host()
             segs = self._segments()
             self._route(method, segs, self._json_body(raw) if method == "POST" else {})
+            self.ann.save_pending()  # after the reply is out: durable without adding latency
         except HttpError as e:
             self._json({"error": str(e)}, e.status)
         except AnnotationError as e:
@@ -265,6 +274,7 @@ def serve_background(ann: Annotation, port: int = 0, encode: bool = True,
                      writer: bool = True) -> tuple[AnnotateServer, threading.Thread]:
     """Start the server (and the encoder and autosave threads) without blocking."""
     srv = make_server(ann, port)
+    ann.defer_prompt_save = True
     if encode:
         threading.Thread(target=ann.encode_all, name="annotate-encoder", daemon=True).start()
     if writer:

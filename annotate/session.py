@@ -31,7 +31,7 @@ from hcdata.classes import CLASS_ID, CLASS_NAMES, IGNORE, NUM_CLASSES
 from hcdata.renders import RenderedScan, load_scan
 
 from . import consistency
-from .engine import Embedding, EmbeddingCache, Engine, Prediction
+from .engine import Embedding, EmbeddingCache, Engine, Prediction, image_sha256
 
 PROMPTS_FORMAT = "humancrafter-prompts"
 PROMPTS_VERSION = 1
@@ -149,6 +149,7 @@ class Annotation:
         self.cache = EmbeddingCache(engine, cache_dir if cache_dir is not None
                                     else self.ann_dir / "cache")
         self.lock = threading.RLock()
+        self._io_lock = threading.Lock()
         self._pred = _LRU(48)  # full predictions of the latest prompt sets
         self._low = _LRU(1024)  # low-res logits along each object's click chain
         self._labels: dict[str, np.ndarray] = {}
@@ -162,6 +163,8 @@ class Annotation:
         self._stop = False
         self._last_edit = time.monotonic()
         self.progress = {"encoded": 0, "total": 0, "error": None}
+        self._prompts_dirty = False
+        self.defer_prompt_save = False  # the server sets it and calls save_pending per reply
 
         saved = None
         if resume and self.prompts_path.is_file():
@@ -200,7 +203,10 @@ class Annotation:
             raise AnnotationError(f"view {view!r} is not among the views being labelled")
 
     def embedding(self, view: str) -> Embedding:
-        return self.cache.get(self.pixels(view)["rgb"])
+        px = self.pixels(view)
+        if "key" not in px:  # hash the image once, not on every click
+            px["key"] = image_sha256(px["rgb"])
+        return self.cache.get(px["rgb"], px["key"])
 
     def encode_all(self) -> None:
         """Encode every view once (the background job behind the UI's progress bar)."""
@@ -322,18 +328,21 @@ class Annotation:
             if pred is None:
                 continue
             idx = choices.get(key, pred.best) % pred.n
-            out.append((key, pts[0]["class"], pred.masks[idx], idx, pred.n))
+            out.append((key, pts[0]["class"], pred.mask(idx), idx, pred.n))
         return out
 
     # ------------------------------------------------------------ composing labels
     def base_labels(self, view: str) -> np.ndarray:
+        """Layers 1-2: 0 outside the scan mask, the body part map inside (255 off the body)."""
         px = self.pixels(view)
-        lab = np.full(px["alpha"].shape, IGNORE, np.uint8)
-        lab[~px["alpha"]] = 0
-        if self.use_prior and px["parts"] is not None:
-            m = px["alpha"] & (px["parts"] < NUM_CLASSES)
-            lab[m] = px["parts"][m]
-        return lab
+        if "base" not in px:
+            lab = np.full(px["alpha"].shape, IGNORE, np.uint8)
+            lab[~px["alpha"]] = 0
+            if self.use_prior and px["parts"] is not None:
+                m = px["alpha"] & (px["parts"] < NUM_CLASSES)
+                lab[m] = px["parts"][m]
+            px["base"] = lab
+        return px["base"].copy()
 
     def _compose(self, view: str, propagated: bool) -> np.ndarray:
         px = self.pixels(view)
@@ -345,7 +354,7 @@ class Annotation:
             lab[m] = warped[m]
         base = lab.copy()
         for _key, cls, mask, _i, _n in self.masks(view):
-            lab[mask & px["alpha"]] = cls
+            np.copyto(lab, np.uint8(cls), where=mask)  # masks are already clipped to alpha
         for s in vs["strokes"]:
             m = stroke_mask(s, lab.shape) & px["alpha"]
             lab[m] = base[m] if s["class"] is None else s["class"]
@@ -396,8 +405,10 @@ class Annotation:
                                         + min(now - self._last_edit, IDLE_CAP_S), 3)
         self._last_edit = now
         self._invalidate(views_touched)
+        self._prompts_dirty = True
         if self.autosave:
-            self.save_prompts()
+            if not self.defer_prompt_save:
+                self.save_prompts()
             self._wake.set()
 
     def _snapshot(self) -> None:
@@ -538,8 +549,19 @@ class Annotation:
 
     # ------------------------------------------------------------ saving
     def save_prompts(self) -> None:
-        with self.lock:
-            fmt.atomic_write_json(self.prompts_path, self.state)
+        # Serialize under the state lock, write under the I/O lock only: a slow disk never
+        # blocks a click, and writes stay in order (no older state lands after a newer one).
+        with self._io_lock:
+            with self.lock:
+                self._prompts_dirty = False
+                data = json.dumps(self.state, indent=1) + "\n"
+            fmt.atomic_write_bytes(self.prompts_path, data.encode())
+
+    def save_pending(self) -> None:
+        """Write prompts.json if an edit is not on disk yet (the server calls it right after
+        each reply, so the write is not on the click's latency path)."""
+        if self._prompts_dirty and self.autosave:
+            self.save_prompts()
 
     def _load_record(self) -> dict:
         rec = {}
@@ -554,17 +576,22 @@ class Annotation:
         return rec
 
     def write_record(self) -> None:
-        with self.lock:
-            rec = self.record
-            rec.update({"scan_id": self.scan.scan_id, "updated": _now(),
-                        "engine": self.engine.describe(), "views": self.views,
-                        "done": [v for v in self.views if self.state["views"][v]["done"]],
-                        "n_points": {v: len(self.state["views"][v]["points"]) for v in self.views},
-                        "prompts": str(self.prompts_path.relative_to(self.scan_dir)),
-                        "labels": {v: str(fmt.label_path(Path("."), v)) for v in self.views}})
-            rec["encode_s_per_view"] = {k[:16]: round(s, 4) for k, s in self.cache.encode_s.items()}
-            rec["sessions"][-1]["ended"] = _now()
-            fmt.atomic_write_json(self.record_path, rec)
+        with self._io_lock:
+            with self.lock:
+                data = json.dumps(self._update_record(), indent=1) + "\n"
+            fmt.atomic_write_bytes(self.record_path, data.encode())
+
+    def _update_record(self) -> dict:
+        rec = self.record
+        rec.update({"scan_id": self.scan.scan_id, "updated": _now(),
+                    "engine": self.engine.describe(), "views": self.views,
+                    "done": [v for v in self.views if self.state["views"][v]["done"]],
+                    "n_points": {v: len(self.state["views"][v]["points"]) for v in self.views},
+                    "prompts": str(self.prompts_path.relative_to(self.scan_dir)),
+                    "labels": {v: str(fmt.label_path(Path("."), v)) for v in self.views}})
+        rec["encode_s_per_view"] = {k[:16]: round(s, 4) for k, s in self.cache.encode_s.items()}
+        rec["sessions"][-1]["ended"] = _now()
+        return rec
 
     def write_labels(self, views=None) -> list[Path]:
         """Compose and write labels/<view>.png (atomic) for the given (default: dirty) views."""
@@ -593,16 +620,17 @@ class Annotation:
         def run():
             while not self._stop:
                 self._wake.wait(timeout=5.0)
-                self._wake.clear()
                 if self._stop:
                     break
+                # Debounce: the click's reply goes out first, a burst of edits is one write.
+                time.sleep(interval)
+                self._wake.clear()
                 try:
                     if self._dirty:
                         self.write_labels()
                         self.write_record()
                 except Exception as e:  # keep autosaving; the next edit retries
                     print(f"annotate: autosave failed: {e}")
-                time.sleep(interval)
         self._writer = threading.Thread(target=run, name="annotate-writer", daemon=True)
         self._writer.start()
 

@@ -8,6 +8,7 @@ import os
 import socket
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -65,7 +66,8 @@ class Client:
 
 
 def labels_of(st):
-    return np.frombuffer(base64.b64decode(st["labels"]), np.uint8).reshape(st["height"], st["width"])
+    raw = zlib.decompress(base64.b64decode(st["labels"]))
+    return np.frombuffer(raw, np.uint8).reshape(st["height"], st["width"])
 
 
 def test_server_binds_loopback_only(served):
@@ -142,8 +144,13 @@ def test_autosave_and_resume(served, models):
     c = Client(srv)
     st = c.json("POST", "/api/scan/toy/view/full_000/click",
                 {"x": 30.5, "y": 50.5, "positive": True, "class": "Apparel", "propagate": False})
-    # prompts.json is written before the reply; the label map follows within the writer interval.
-    saved = json.loads((scan / "annotation" / "prompts.json").read_text())
+    # prompts.json is written right after the reply; the label map within the writer interval.
+    pf = scan / "annotation" / "prompts.json"
+    for _ in range(100):
+        if pf.is_file() and json.loads(pf.read_text())["views"]["full_000"]["points"]:
+            break
+        time.sleep(0.02)
+    saved = json.loads(pf.read_text())
     assert saved["views"]["full_000"]["points"][0]["class"] == CLASS_ID["Apparel"]
     p = fmt.label_path(scan, "full_000")
     for _ in range(100):

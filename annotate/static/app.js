@@ -36,7 +36,7 @@ async function act(method, path, body) {
     ui.busy = true;
     const t0 = performance.now();
     const st = await call(method, path, body);
-    if (st.labels !== undefined) setState(st);
+    if (st.labels !== undefined) await setState(st);
     status(`saved · ${Math.round(performance.now() - t0)} ms`);
     return st;
   } catch (e) {
@@ -121,14 +121,22 @@ async function showView(name) {
   if (st) status(`${name}`);
 }
 
-function setState(st) {
+async function inflate(b64) {
+  // Label maps come as base64(zlib(uint8 H×W)): exact class ids, a few KB per view.
+  const bin = atob(b64);
+  const z = new Uint8Array(bin.length);
+  for (let i = 0; i < bin.length; i++) z[i] = bin.charCodeAt(i);
+  const stream = new Blob([z]).stream().pipeThrough(new DecompressionStream("deflate"));
+  return new Uint8Array(await new Response(stream).arrayBuffer());
+}
+
+async function setState(st) {
+  if (st.view !== ui.view) return;
+  const lab = await inflate(st.labels);
   if (st.view !== ui.view) return;
   ui.state = st;
   const c = $("canvas");
   if (c.width !== st.width || c.height !== st.height) { c.width = st.width; c.height = st.height; }
-  const raw = atob(st.labels);
-  const lab = new Uint8Array(raw.length);
-  for (let i = 0; i < raw.length; i++) lab[i] = raw.charCodeAt(i);
   ui.labels = lab;
   buildOverlay();
   for (const t of document.querySelectorAll("#strip .thumb")) {
