@@ -85,10 +85,13 @@ def decode(pass_name: str, stored: np.ndarray) -> np.ndarray:
     if pass_name in ("depth", "body_depth"):
         return stored.astype(np.float32) / np.float32(DEPTH_SCALE)
     if pass_name in ("normal", "body_normal"):
-        n = stored.astype(np.float32) * np.float32(2.0 / NORMAL_SCALE) - 1.0
-        length = np.linalg.norm(n, axis=-1, keepdims=True)
-        # Background is stored as the zero vector (32768 each): any short vector decodes to 0.
-        return np.where(length > 0.5, n / np.maximum(length, 1e-12), 0.0).astype(np.float32)
+        n = stored.astype(np.float32)
+        n *= np.float32(2.0 / NORMAL_SCALE)
+        n -= np.float32(1.0)
+        # Unit normals come back within 3e-5 of unit length, so no renormalization; background
+        # is stored as the zero vector (32768 each) and any short vector decodes to exactly 0.
+        n[np.einsum("...c,...c->...", n, n) < 0.25] = 0.0
+        return n
     return stored
 
 
