@@ -26,7 +26,6 @@ import re
 import threading
 import time
 import zlib
-from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 

@@ -19,7 +19,6 @@ from pathlib import Path
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("PYGLET_HEADLESS", "1")
 
-import numpy as np  # noqa: E402
 
 from hcdata import format as fmt  # noqa: E402
 from hcdata.raster_gl import FaceIdRenderer  # noqa: E402

@@ -15,6 +15,7 @@ Every pass is stored as a PNG whose integer values decode losslessly to what rea
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -140,19 +141,34 @@ def atomic_write_json(path: Path, obj) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=1) + "\n").encode())
 
 
-def read_meta(scan_dir: Path) -> dict:
-    path = Path(scan_dir) / META_FILE
+def sha256_file(path: Path, bufsize: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(bufsize):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_checked_json(path: Path, name: str, version: int, error=None, missing: str = "missing") -> dict:
+    """A JSON file whose "format" and "version" fields must be ``name`` and ``version``;
+    every problem raises ``error`` (FormatError by default) naming the file."""
+    error = error or FormatError
     try:
-        meta = json.loads(path.read_text())
+        obj = json.loads(Path(path).read_text())
     except FileNotFoundError:
-        raise FormatError(f"{path}: missing (scan not rendered, or rendering did not finish)") from None
+        raise error(f"{path}: {missing}") from None
     except json.JSONDecodeError as e:
-        raise FormatError(f"{path}: not valid JSON ({e})") from None
-    if meta.get("format") != FORMAT_NAME:
-        raise FormatError(f"{path}: format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
-    if meta.get("version") != FORMAT_VERSION:
-        raise FormatError(f"{path}: version {meta.get('version')} not supported (reader is v{FORMAT_VERSION})")
-    return meta
+        raise error(f"{path}: not valid JSON ({e})") from None
+    if obj.get("format") != name:
+        raise error(f"{path}: format is {obj.get('format')!r}, expected {name!r}")
+    if obj.get("version") != version:
+        raise error(f"{path}: version {obj.get('version')} not supported (reader is v{version})")
+    return obj
+
+
+def read_meta(scan_dir: Path) -> dict:
+    return read_checked_json(Path(scan_dir) / META_FILE, FORMAT_NAME, FORMAT_VERSION,
+                             missing="missing (scan not rendered, or rendering did not finish)")
 
 
 def publish_dir(tmp_dir: Path, final_dir: Path) -> None:

@@ -36,10 +36,10 @@ import numpy as np
 from . import __version__ as _tool_version
 from . import format as fmt
 from .classes import IGNORE, NUM_CLASSES
+from .format import sha256_file
 from .geometry import is_rotation
 from .shards import (BODY_GROUP, INDEX_FILE, INDEX_FORMAT, LABEL_VIEWS, LABELS, META_JSON,
-                     SCANS_GROUP, SHARD_FORMAT, SHARD_VERSION, ShardError, read_index,
-                     sha256_file)
+                     SCANS_GROUP, SHARD_FORMAT, SHARD_VERSION, ShardError, read_index)
 
 # Chosen by bench/bench_compression.py (table in docs/shards.md): zstd level 1 (hdf5plugin) makes
 # 12 % smaller files than lzf on real renders and writes/reads ~3x faster; lzf is the best codec built into h5py.

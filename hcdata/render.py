@@ -6,14 +6,13 @@ renderer), resumes by skipping finished scans, and records failures without stop
 """
 from __future__ import annotations
 
-import hashlib
 import multiprocessing as mp
 import os
 import shutil
 import time
 import traceback
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -47,14 +46,6 @@ class ScanResult:
     seconds: float = 0.0
     warnings: list[str] = field(default_factory=list)
     n_views: int = 0
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def normalization_for(vertices: np.ndarray) -> Normalization:
@@ -173,10 +164,10 @@ def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanRe
             "cameras": [c.to_json() for c in cameras], "rig": opts.rig.to_json(),
             "source": {
                 "layout": source.layout, "mesh": str(source.mesh_path),
-                "mesh_sha256": sha256_file(Path(source.mesh_path)),
+                "mesh_sha256": fmt.sha256_file(Path(source.mesh_path)),
                 "body": None if body is None else {
                     "kind": body.kind, "path": str(source.body_path),
-                    "sha256": sha256_file(Path(source.body_path))},
+                    "sha256": fmt.sha256_file(Path(source.body_path))},
             },
             "body": body_meta,
             "stats": {"n_vertices": int(len(scan.vertices)), "n_faces": int(len(scan.faces)),

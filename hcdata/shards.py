@@ -12,7 +12,6 @@ to torch DataLoader workers as is.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import threading
@@ -50,27 +49,9 @@ def needs_plugin(compression: str) -> bool:
     return compression.removesuffix("+shuffle").startswith(("blosc", "zstd"))
 
 
-def sha256_file(path: Path, bufsize: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(bufsize):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def read_index(shards_dir: str | Path) -> dict:
-    path = Path(shards_dir) / INDEX_FILE
-    try:
-        index = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ShardError(f"{path}: missing (run hcdata pack first)") from None
-    except json.JSONDecodeError as e:
-        raise ShardError(f"{path}: not valid JSON ({e})") from None
-    if index.get("format") != INDEX_FORMAT:
-        raise ShardError(f"{path}: format is {index.get('format')!r}, expected {INDEX_FORMAT!r}")
-    if index.get("version") != SHARD_VERSION:
-        raise ShardError(f"{path}: version {index.get('version')} not supported (reader is v{SHARD_VERSION})")
-    return index
+    return fmt.read_checked_json(Path(shards_dir) / INDEX_FILE, INDEX_FORMAT, SHARD_VERSION, ShardError,
+                                 missing="missing (run hcdata pack first)")
 
 
 def _strs(values) -> list[str]:
@@ -315,7 +296,7 @@ class ShardSet:
                 raise ShardError(f"{path}: listed in the index but missing")
             if path.stat().st_size != s["size"]:
                 raise ShardError(f"{path}: size {path.stat().st_size} != index {s['size']}")
-            if sha256_file(path) != s["sha256"]:
+            if fmt.sha256_file(path) != s["sha256"]:
                 raise ShardError(f"{path}: sha256 does not match the index")
 
     def __repr__(self) -> str:

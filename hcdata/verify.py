@@ -20,9 +20,10 @@ import numpy as np
 
 from . import format as fmt
 from .classes import IGNORE, NUM_CLASSES
+from .format import sha256_file
 from .geometry import is_rotation
 from .shards import (INDEX_FILE, LABEL_VIEWS, LABELS, META_JSON, SCANS_GROUP, SHARD_FORMAT,
-                     SHARD_VERSION, ShardError, _strs, read_index, sha256_file)
+                     SHARD_VERSION, ShardError, _strs, read_index)
 
 
 @dataclass(frozen=True)

@@ -2,14 +2,13 @@
 from __future__ import annotations
 
 import pickle
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
 
-from hcdata.body import (AIM_JOINTS, BODY_CLASSES, Body, BodyError, load_body, load_body_mesh,
+from hcdata.body import (AIM_JOINTS, BODY_CLASSES, BodyError, load_body, load_body_mesh,
                          part_table, read_obj_vertices_faces, region_table, scan_to_body_distance)
 from hcdata.classes import CLASS_ID, CLASS_NAMES
 from hcdata.renders import Normalization
@@ -159,7 +158,7 @@ def test_scan_to_body_distance_and_misaligned_flag():
 
 from hcdata import safe_pickle  # noqa: E402
 from hcdata.bodymodel import (JOINT_TO_PART, SMPL_JOINTS, SMPL_PARENTS, SMPLX_JOINTS,  # noqa: E402
-                              SMPLX_PARENTS, BodyModel, body_from_params, rodrigues)
+                              SMPLX_PARENTS, BodyModel, rodrigues)
 
 
 def fake_model(v: np.ndarray, f: np.ndarray, parents: np.ndarray, n_shape: int, seed=0,

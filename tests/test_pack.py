@@ -20,7 +20,8 @@ from hcdata import format as fmt  # noqa: E402
 from hcdata import pack as packmod  # noqa: E402
 from hcdata.pack import hash_split, merge, pack, part_of  # noqa: E402
 from hcdata.renders import load_scan  # noqa: E402
-from hcdata.shards import open_shards, read_index, sha256_file  # noqa: E402
+from hcdata.format import sha256_file  # noqa: E402
+from hcdata.shards import open_shards, read_index  # noqa: E402
 from hcdata.verify import verify  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -19,7 +19,6 @@ def draw(out: Path) -> None:
     h = make_human(0, template="smpl_male")
     norm = normalization_for(h["scan_vertices"])
     verts = geometry.transform_points(norm.matrix, h["scan_vertices"])
-    from hcdata.body import load_body_mesh  # noqa: F401  (joints from the body like the renderer)
     from hcdata.body import body_from_vertices
 
     body = body_from_vertices(h["body_vertices"], h["faces"], "mesh").transformed(norm.matrix)
