@@ -112,6 +112,29 @@ def choose_targets(rng: np.random.Generator, tiers: Sequence[str], inputs: list[
     return targets, use_labels
 
 
+def make_prior(cfg: Config, raw: torch.Tensor | None, K: torch.Tensor, w2c: torch.Tensor,
+               size: int) -> torch.Tensor:
+    """Body-prior input [n,C,size,size] for ``model.body_prior`` from the decoded pass ``raw``
+    (body_normal [n,H,W,3] world-space, or body_depth [n,H,W]; None = no body: zeros).
+    K must already be scaled to ``size``."""
+    mcfg = cfg.model
+    n = K.shape[0]
+    if mcfg.body_prior == "none":
+        return torch.zeros(n, 0, size, size)
+    if raw is None:  # rendered --no-body: the "0 where no body" convention
+        return torch.zeros(n, mcfg.prior_channels, size, size)
+    if mcfg.body_prior == "normal":
+        nrm = resize_images(raw.permute(0, 3, 1, 2).float(), size)           # world, [n,3,S,S]
+        if cfg.data.normal_space == "camera":
+            nrm = torch.einsum("vij,vjhw->vihw", w2c[:, :3, :3].float(), nrm)
+        return nrm.contiguous()
+    depth = resize_nearest(raw.float(), size)                                 # [n,S,S]
+    if mcfg.body_prior == "depth":
+        return depth[:, None].contiguous()
+    xyz = unproject_depth(depth, K.float(), w2c.float())                      # [n,S,S,3]
+    return (xyz * (depth > 0)[..., None]).permute(0, 3, 1, 2).contiguous()
+
+
 # ----------------------------------------------------------------------------------- datasets
 class ShardViews(Dataset):
     """Samples over one split of a shards folder (see the module docstring).
@@ -185,24 +208,10 @@ class ShardViews(Dataset):
         nv = len(inputs)
 
         prior_pass = PRIOR_PASS[mcfg.body_prior]
-        if prior_pass is None:
-            prior = torch.zeros(nv, 0, S, S)
-        elif prior_pass not in have:   # rendered --no-body: the "0 where no body" convention
-            prior = torch.zeros(nv, mcfg.prior_channels, S, S)
-        else:
+        raw = None
+        if prior_pass is not None and prior_pass in have:
             raw = torch.from_numpy(ss.read(sid, inputs, [prior_pass])[prior_pass])
-            if prior_pass == "body_normal":
-                n = resize_images(raw.permute(0, 3, 1, 2).float(), S)           # world, [nv,3,S,S]
-                if self.cfg.data.normal_space == "camera":
-                    n = torch.einsum("vij,vjhw->vihw", w2c[:nv, :3, :3], n)
-                prior = n
-            else:
-                depth = resize_nearest(raw.float(), S)                           # [nv,S,S]
-                if mcfg.body_prior == "depth":
-                    prior = depth[:, None]
-                else:
-                    xyz = unproject_depth(depth, K[:nv], w2c[:nv])               # [nv,S,S,3]
-                    prior = (xyz * (depth > 0)[..., None]).permute(0, 3, 1, 2)
+        prior = make_prior(self.cfg, raw, K[:nv], w2c[:nv], S)
 
         labels = torch.full((len(targets), S, S), IGNORE, dtype=torch.long)
         lab_idx = [k for k, u in enumerate(use_labels) if u]

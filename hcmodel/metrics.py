@@ -33,8 +33,9 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, window: int = 11, sigma: floa
     """Per-image SSIM [...] (Wang et al. 2004): 11x11 Gaussian window, sigma 1.5, 'valid' windows,
     mean over channels and window positions. Images smaller than the window use a window of
     their size."""
-    x = pred.float().reshape(-1, *pred.shape[-3:])
-    y = target.float().reshape(-1, *target.shape[-3:])
+    # float64: E[x²] - E[x]² cancels badly in float32 (1e-4 SSIM error on flat regions)
+    x = pred.double().reshape(-1, *pred.shape[-3:])
+    y = target.double().reshape(-1, *target.shape[-3:])
     n, c, h, w = x.shape
     win = min(window, h, w)
     g = _gauss_window(win, sigma, x.device, x.dtype)
@@ -49,7 +50,7 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, window: int = 11, sigma: floa
     syy = filt(y * y) - my * my
     sxy = filt(x * y) - mx * my
     s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
-    return s.flatten(1).mean(1).reshape(pred.shape[:-3])
+    return s.flatten(1).mean(1).reshape(pred.shape[:-3]).to(torch.float32)
 
 
 def confusion_matrix(pred: torch.Tensor, target: torch.Tensor, num_classes: int,
