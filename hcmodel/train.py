@@ -241,7 +241,8 @@ def train(cfg: Config, shards_dir: str | os.PathLike, out_dir: str | os.PathLike
     if cfg.loss.dist > 0 and model.dino is None:
         say("NOTE: loss.dist > 0 but model.use_dino is false: L_dist is off (no DINO target).")
         notes.append("dist term off: model.use_dino=false")
-    fwd = RenderForward(model)
+    # no DINO pass over the targets when L_dist is off (it is the costliest part of a CPU step)
+    fwd = RenderForward(model, with_dino_target=cfg.loss.dist > 0)
     net = fwd
     if di.ddp:
         from torch.nn.parallel import DistributedDataParallel as DDP
