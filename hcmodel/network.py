@@ -92,7 +92,8 @@ class HumanCrafter(nn.Module):
         start = dict(zip(layout, torch.tensor([0, *layout.values()]).cumsum(0).tolist()))
         bias[start["opacity"]] = -2.0            # start semi-transparent (sigmoid -> 0.12)
         bias[start["quat"]] = 1.0                # identity rotation
-        self.decoder.bias.data.copy_(bias.repeat(self.cfg.patch_size ** 2))
+        # pixel_shuffle reads each output channel from P² consecutive input channels
+        self.decoder.bias.data.copy_(bias.repeat_interleave(self.cfg.patch_size ** 2))
 
     # -- frozen DINO is neither trained nor checkpointed --------------------------------------
     def train(self, mode: bool = True):

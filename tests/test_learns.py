@@ -2,11 +2,13 @@
 
 Measured on this 2-core machine (6 synthetic scans rendered at 64², 4 train / 2 val, trained and
 evaluated at 32², val = held-out scans, targets = 11 non-input full-body views per scan):
-300 steps, ~86 s of training when the machine is not shared. Measured once (the CPU run is
-deterministic for a given thread count): novel-view PSNR 9.66 -> 14.82 dB (+5.2); mIoU on the
-held-out scans' labelled views 0.0547 vs 0.0475 for the majority class (Background) everywhere
-(1.15x; pixel accuracy 0.725 vs 0.712). Segmentation starts beating the majority only after
-~250 steps (at 200 steps it is at the baseline), hence 300. Thresholds: +3 dB and 1.05x.
+600 steps, ~90 s of training when the machine is not shared. The untrained model gives PSNR
+12.60 dB and mIoU 0.014; predicting the majority class (Background) everywhere gives mIoU
+0.047 and pixel accuracy 0.712. Five runs after training (CPU runs are not bit-identical
+between processes: threaded scatter-adds in the rasterizer, and a short run amplifies that):
+PSNR 15.19 / 16.22 / 16.82 / 16.94 / 16.97 dB, mIoU 0.063 / 0.108 / 0.123 / 0.127 / 0.123,
+accuracy 0.717 / 0.813 / 0.864 / 0.855 / 0.864. Thresholds sit below the worst run:
++2 dB PSNR and mIoU above 1.25x the majority baseline.
 """
 from pathlib import Path
 
@@ -18,8 +20,8 @@ from hcmodel.evaluate import evaluate, evaluate_model
 from hcmodel.train import seed_everything, train
 
 DEMO = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
-PSNR_GAIN_DB = 3.0          # measured +5.2 dB
-MIOU_OVER_MAJORITY = 1.05   # measured 1.15x
+PSNR_GAIN_DB = 2.0          # measured +2.6 to +4.4 dB
+MIOU_OVER_MAJORITY = 1.25   # measured 1.34x to 2.7x
 
 
 @pytest.fixture(scope="session")
@@ -43,3 +45,4 @@ def test_demo_config_learns(shards, tmp_path):
           f"Acc {after['acc']:.3f} (majority {after['majority_acc']:.3f})")
     assert after["psnr"] > before["psnr"] + PSNR_GAIN_DB
     assert after["miou"] > after["majority_miou"] * MIOU_OVER_MAJORITY
+    assert after["acc"] > after["majority_acc"]

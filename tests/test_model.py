@@ -55,6 +55,26 @@ def test_config_rejects_bad_overrides(bad, err):
 
 
 # ---------------------------------------------------------------------------------------- geometry
+def test_yaml_exponent_floats_are_numbers(tmp_path):
+    path = tmp_path / "cfg.yaml"
+    path.write_text("train:\n  lr: 1e-4\n")  # YAML 1.1 reads this as the string "1e-4"
+    assert load_config(path, ["loss.mask=2e-1"]).train.lr == 1e-4
+    assert load_config(path, ["loss.mask=2e-1"]).loss.mask == 0.2
+
+
+def test_initial_gaussians_start_semi_transparent_with_identity_rotation():
+    """The decoder bias is laid out for pixel_shuffle: every pixel of a patch starts at
+    opacity sigmoid(-2) and quaternion (1, 0, 0, 0)."""
+    cfg = tiny_config(["model.dino_random_init=true", "model.body_prior=none"])
+    model = HumanCrafter(cfg)
+    K, w2c = cameras(1, 1)
+    with torch.no_grad():
+        out = model(torch.rand(1, 1, 3, H, W), K, w2c, None)
+    g = out.gaussians
+    assert torch.allclose(g.opacities, torch.sigmoid(torch.tensor(-2.0)), atol=0.03)
+    assert (g.quats[..., 0] > 0.95).all()
+
+
 def test_unprojection_roundtrip():
     g = torch.Generator().manual_seed(0)
     K = torch.tensor([[30.0, 0, 7.3], [0, 28.0, 9.1], [0, 0, 1]], dtype=torch.float64)
