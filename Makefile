@@ -27,7 +27,7 @@ test: setup
 	$(PY) -m pytest -q
 
 demo: setup
-	$(PY) -m hcdata demo --out demo_out
+	PATH="$(abspath $(VENV))/bin:$$PATH" bash tools/demo.sh demo_out
 
 bench: setup
 	for b in bench/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

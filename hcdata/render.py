@@ -145,7 +145,7 @@ def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanRe
     tmp.mkdir()
     try:
         # PNG encoding releases the GIL: overlap it with the next view's GL and shading work.
-        with ThreadPoolExecutor(max_workers=2) as writer:
+        with ThreadPoolExecutor(max_workers=_WRITER_THREADS) as writer:
             pending = []
             for cam, images in render_views(renderer, scan, body_surf, cameras, passes, double):
                 for p, img in images.items():
@@ -201,11 +201,15 @@ def _one_line(e: BaseException) -> str:
 
 
 _WORKER_RENDERER = None
+# PNG writer threads per process: two overlap encoding with shading in a lone process; in a
+# pool of one process per core, more threads than cores only add contention.
+_WRITER_THREADS = 2
 
 
 def _worker_init(width: int, height: int, gl_threads: int | None = None) -> None:
-    global _WORKER_RENDERER
+    global _WORKER_RENDERER, _WRITER_THREADS
     if gl_threads:
+        _WRITER_THREADS = 1
         # llvmpipe starts one raster thread per core in every process: with one process per
         # core that oversubscribes the machine, so each worker keeps to its share.
         os.environ["LP_NUM_THREADS"] = str(gl_threads)
