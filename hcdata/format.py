@@ -99,9 +99,11 @@ def decode(pass_name: str, stored: np.ndarray) -> np.ndarray:
 def write_png(path: Path, stored: np.ndarray) -> None:
     """Write an encoded array as PNG atomically (RGB order in memory, as everywhere)."""
     img = stored[..., ::-1] if stored.ndim == 3 else stored
-    # Level 1 + RLE: measured ~17 % faster than level 1 default at about the same size.
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, 1,
-                                                               cv2.IMWRITE_PNG_STRATEGY, 3])
+    # Level 1, "up" filter, RLE: measured 2x faster than level 1 with adaptive filters at
+    # 5 % more bytes, on the 7 passes of a 512² view (50.6 -> 25.6 ms, 1077 -> 1133 KB).
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [
+        cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP,
+        cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
     if not ok:
         raise FormatError(f"{path}: PNG encoding failed")
     atomic_write_bytes(path, buf.tobytes())
