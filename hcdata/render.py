@@ -61,7 +61,7 @@ def _scan_surface(scan_mesh, norm: Normalization) -> tuple[shading.Surface, bool
     verts = geometry.transform_points(norm.matrix, scan_mesh.vertices)
     surf = shading.Surface.from_arrays(verts, scan_mesh.faces, vertex_colors=scan_mesh.vertex_colors,
                                        uv=scan_mesh.uv, texture=scan_mesh.texture)
-    return surf, shading.is_closed(shading.weld(surf.vertices, surf.faces))
+    return surf, shading.is_closed(surf.welded_faces)
 
 
 def _body_surface(body) -> shading.Surface:
@@ -113,7 +113,7 @@ def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanRe
     warnings: list[str] = []
     source.check()
     scan_mesh = load_scan_mesh(source.mesh_path)
-    warnings += list(getattr(scan_mesh, "warnings", []))
+    warnings += scan_mesh.warnings
     body = _load_body(source, opts)
     norm = normalization_for(scan_mesh.vertices)
     scan, watertight = _scan_surface(scan_mesh, norm)

@@ -26,6 +26,7 @@ class Surface:
     uv: np.ndarray | None = None  # V×2 (OBJ convention: v up)
     texture: np.ndarray | None = None  # H×W×3 uint8
     vertex_labels: np.ndarray | None = None  # V uint8 class ids
+    welded_faces: np.ndarray | None = None  # faces over position-unique vertices (see weld)
 
     def __post_init__(self):
         # Per-face tables so that each pixel needs one gather per attribute (the hot path).
@@ -47,7 +48,8 @@ class Surface:
     def from_arrays(cls, vertices, faces, **kw) -> "Surface":
         vertices = np.asarray(vertices, np.float64)
         faces = np.asarray(faces, np.int64)
-        return cls(vertices, faces, vertex_normals(vertices, faces), **kw)
+        welded = weld(vertices, faces)
+        return cls(vertices, faces, vertex_normals(vertices, faces, welded), welded_faces=welded, **kw)
 
 
 def weld(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -69,9 +71,9 @@ def is_closed(faces: np.ndarray) -> bool:
     return bool((counts == 2).all())
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, welded: np.ndarray | None = None) -> np.ndarray:
     """Area-weighted vertex normals over the welded mesh (unit; zero for isolated vertices)."""
-    welded = weld(vertices, faces)
+    welded = weld(vertices, faces) if welded is None else welded
     fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
     vn = np.zeros((int(welded.max()) + 1, 3))
     for k in range(3):
