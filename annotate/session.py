@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from hcdata import format as fmt
-from hcdata.classes import CLASS_ID, CLASS_NAMES, IGNORE, NUM_CLASSES
+from hcdata.classes import CLASS_ID, CLASS_NAMES, IGNORE, NUM_CLASSES, body_prior_labels
 from hcdata.renders import RenderedScan, load_scan
 
 from . import consistency
@@ -336,12 +336,10 @@ class Annotation:
         """Layers 1-2: 0 outside the scan mask, the body part map inside (255 off the body)."""
         px = self.pixels(view)
         if "base" not in px:
-            lab = np.full(px["alpha"].shape, IGNORE, np.uint8)
-            lab[~px["alpha"]] = 0
             if self.use_prior and px["parts"] is not None:
-                m = px["alpha"] & (px["parts"] < NUM_CLASSES)
-                lab[m] = px["parts"][m]
-            px["base"] = lab
+                px["base"] = body_prior_labels(px["alpha"], px["parts"])
+            else:
+                px["base"] = np.where(px["alpha"], IGNORE, 0).astype(np.uint8)
         return px["base"].copy()
 
     def _compose(self, view: str, propagated: bool) -> np.ndarray:

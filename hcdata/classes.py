@@ -48,3 +48,13 @@ def colorize(labels: np.ndarray) -> np.ndarray:
     lut = np.zeros((256, 3), np.uint8)
     lut[:NUM_CLASSES] = PALETTE
     return lut[labels]
+
+
+def body_prior_labels(mask: np.ndarray, parts: np.ndarray) -> np.ndarray:
+    """Pre-labels from the body prior: Background (0) outside the scan mask, the body part
+    class inside it, IGNORE where the scan has no body part under it (clothes, hair, ...)."""
+    lab = np.full(parts.shape, IGNORE, np.uint8)
+    lab[~mask] = 0
+    inside = mask & (parts < NUM_CLASSES)
+    lab[inside] = parts[inside]
+    return lab

@@ -309,7 +309,7 @@ def auto_labels(scan_dir, views: Sequence[str] = DEFAULT_LABEL_VIEWS) -> list[st
     from pathlib import Path
 
     from hcdata import format as fmt
-    from hcdata.classes import NUM_CLASSES
+    from hcdata.classes import body_prior_labels
     scan_dir = Path(scan_dir)
     done = []
     for v in views:
@@ -318,11 +318,7 @@ def auto_labels(scan_dir, views: Sequence[str] = DEFAULT_LABEL_VIEWS) -> list[st
             continue
         parts = fmt.decode("parts", fmt.read_png(ppath))
         alpha = fmt.decode("alpha", fmt.read_png(fmt.pass_path(scan_dir, "alpha", v))) > 0
-        lab = np.full(parts.shape, IGNORE, np.uint8)
-        lab[~alpha] = 0
-        m = alpha & (parts < NUM_CLASSES)
-        lab[m] = parts[m]
-        fmt.write_png(fmt.label_path(scan_dir, v), lab)
+        fmt.write_png(fmt.label_path(scan_dir, v), body_prior_labels(alpha, parts))
         done.append(v)
     return done
 

@@ -15,10 +15,11 @@ hcdata synth --out "$OUT/samples" --count "$N_SCANS" --seed 0
 step "2/8 render 36 views per scan at ${SIZE}²"
 hcdata render "$OUT/samples" --out "$OUT/renders" --size "$SIZE" --workers 2 --strict
 
-step "3/8 body-prior labels (hcdata annotate --auto)"
+step "3/8 body-prior labels (hcdata annotate --auto) on 8 views of all three tiers"
+LABEL_VIEWS=full_000,full_003,full_006,full_009,upper_000,upper_006,face_000,face_006
 ids=$(cd "$OUT/renders" && ls -d */ | tr -d /)
 for id in $ids; do
-  hcdata annotate --scan "$id" --renders "$OUT/renders" --auto > /dev/null
+  hcdata annotate --scan "$id" --renders "$OUT/renders" --auto --views "$LABEL_VIEWS" > /dev/null
 done
 
 step "4/8 contact sheets -> $OUT/pictures/"
