@@ -329,8 +329,8 @@ def train(cfg: Config, shards_dir: str | os.PathLike, out_dir: str | os.PathLike
         m.pop("confusion", None)
         runlog.event({"type": "val", "step": step_now, **m})
         runlog.scalars("val", m, step_now)
-        lp = "n/a" if m["lpips"] != m["lpips"] else f"{m['lpips']:.3f}"  # NaN: no LPIPS weights
-        say(f"val @ {step_now}: PSNR {m['psnr']:.2f} SSIM {m['ssim']:.3f} LPIPS {lp} "
+        lpips_txt = "n/a" if m["lpips"] != m["lpips"] else f"{m['lpips']:.3f}"  # NaN: no weights
+        say(f"val @ {step_now}: PSNR {m['psnr']:.2f} SSIM {m['ssim']:.3f} LPIPS {lpips_txt} "
             f"mIoU {m['miou']:.3f} Acc {m['acc']:.3f}")
         return m
 
