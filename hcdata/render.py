@@ -140,8 +140,11 @@ def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanRe
 
     out_root = Path(out_root)
     out_root.mkdir(parents=True, exist_ok=True)
+    # A killed run leaves its temp folder behind; a scan belongs to one job (--part), so any
+    # earlier temp folder of this scan is dead and can go.
+    for stale in out_root.glob(f".tmp-{source.scan_id}-*"):
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = out_root / f".tmp-{source.scan_id}-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
         # PNG encoding releases the GIL: overlap it with the next view's GL and shading work.
@@ -151,7 +154,7 @@ def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanRe
                 for p, img in images.items():
                     pending.append(writer.submit(fmt.write_png, fmt.pass_path(tmp, p, cam.name),
                                                  fmt.encode(p, img)))
-                # keep memory bounded: wait for all but the last view's files
+                # keep memory bounded: at most ~4 views of images waiting to be written
                 while len(pending) > 4 * len(images):
                     pending.pop(0).result()
             for fut in pending:

@@ -203,7 +203,9 @@ def test_resume_skip_force_and_failed_rerender_keeps_old_output(sample_scans, tm
     (scans / "good" / "synth_000_000.ply").rename(scans / "good" / "good.ply")
     out = tmp_path / "out"
     opts = RenderOptions(rig=small_rig(64))
+    (out / ".tmp-good-99999" / "rgb").mkdir(parents=True)  # left by a killed run
     assert render_all(discover_scans(scans), out, opts)[0].status == "rendered"
+    assert not (out / ".tmp-good-99999").exists()
     assert render_all(discover_scans(scans), out, opts)[0].status == "skipped"
     before = (out / "good" / "meta.json").read_bytes()
     assert render_all(discover_scans(scans), out, opts, force=True)[0].status == "rendered"
