@@ -45,8 +45,9 @@ def _read_color(renderer) -> np.ndarray:
     # MSAA is off under SEG, so every sample holds the same id and NEAREST resolves it exactly.
     GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
     GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, renderer._main_fb)
-    buf = GL.glReadPixels(0, 0, w, h, GL.GL_RGB, GL.GL_UNSIGNED_BYTE)
-    return np.flip(np.frombuffer(buf, np.uint8).reshape(h, w, 3), axis=0)
+    # RGBA so that each pixel is one little-endian uint32: R | G << 8 | B << 16 | A << 24.
+    buf = GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE)
+    return np.frombuffer(buf, "<u4").reshape(h, w)[::-1]
 
 
 class _KCamera:
@@ -107,15 +108,14 @@ class FaceIdRenderer:
 
     def face_ids(self, key: str, K: np.ndarray, w2c: np.ndarray, znear: float = 0.01,
                  zfar: float = 20.0) -> np.ndarray:
-        """H×W int64 triangle index per pixel, -1 on background (reversed copies folded back)."""
+        """H×W int32 triangle index per pixel, -1 on background (reversed copies folded back)."""
         node, n_faces = self._meshes[key]
         if self._cam_node is not None:
             self.scene.remove_node(self._cam_node)
         cam = _KCamera(K, self.width, self.height, znear, zfar)
         self._cam_node = self.scene.add(cam, pose=geometry.opencv_to_opengl_pose(w2c))
-        color, _ = self._r.render(self.scene, flags=self._pr.RenderFlags.SEG, seg_node_map={node: 255})
-        c = color.astype(np.int64)
-        ids = (c[..., 0] | (c[..., 1] << 8) | (c[..., 2] << 16)) - 1
+        packed, _ = self._r.render(self.scene, flags=self._pr.RenderFlags.SEG, seg_node_map={node: 255})
+        ids = (packed & 0xFFFFFF).astype(np.int32) - 1
         back = ids >= n_faces
         ids[back] -= n_faces
         return ids
