@@ -20,7 +20,6 @@ import re
 import threading
 import time
 from collections import OrderedDict
-from datetime import datetime, timezone
 from pathlib import Path
 
 import cv2
@@ -106,10 +105,6 @@ def _class_id(value) -> int:
 
 def empty_view() -> dict:
     return {"points": [], "strokes": [], "choices": {}, "prior_from": [], "done": False}
-
-
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
 class _LRU(OrderedDict):
@@ -568,9 +563,9 @@ class Annotation:
                 rec = json.loads(self.record_path.read_text())
             except json.JSONDecodeError:
                 rec = {}
-        rec.setdefault("created", _now())
+        rec.setdefault("created", fmt.utc_now())
         rec.setdefault("active_s", 0.0)
-        rec["sessions"] = rec.get("sessions", []) + [{"started": _now()}]
+        rec["sessions"] = rec.get("sessions", []) + [{"started": fmt.utc_now()}]
         return rec
 
     def write_record(self) -> None:
@@ -581,14 +576,14 @@ class Annotation:
 
     def _update_record(self) -> dict:
         rec = self.record
-        rec.update({"scan_id": self.scan.scan_id, "updated": _now(),
+        rec.update({"scan_id": self.scan.scan_id, "updated": fmt.utc_now(),
                     "engine": self.engine.describe(), "views": self.views,
                     "done": [v for v in self.views if self.state["views"][v]["done"]],
                     "n_points": {v: len(self.state["views"][v]["points"]) for v in self.views},
                     "prompts": str(self.prompts_path.relative_to(self.scan_dir)),
                     "labels": {v: str(fmt.label_path(Path("."), v)) for v in self.views}})
         rec["encode_s_per_view"] = {k[:16]: round(s, 4) for k, s in self.cache.encode_s.items()}
-        rec["sessions"][-1]["ended"] = _now()
+        rec["sessions"][-1]["ended"] = fmt.utc_now()
         return rec
 
     def write_labels(self, views=None) -> list[Path]:

@@ -26,7 +26,6 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 
 import cv2
@@ -64,10 +63,6 @@ def _hook(event: str, **info) -> None:
 
 
 # ---------------------------------------------------------------- small helpers
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
 def _u64(text: str) -> int:
     return int(hashlib.sha256(text.encode()).hexdigest()[:16], 16)
 
@@ -318,7 +313,7 @@ class ShardWriter:
         self.compression = compression
         self.f = h5py.File(self.tmp, "w", libver=LIBVER)
         self.f.attrs.update(format=SHARD_FORMAT, version=SHARD_VERSION, name=name, complete=False,
-                            compression=compression, created=_now(), tool=f"hcdata {_tool_version}")
+                            compression=compression, created=fmt.utc_now(), tool=f"hcdata {_tool_version}")
         self.scans = self.f.create_group(SCANS_GROUP)
         self.scan_ids: list[str] = []
 
@@ -367,7 +362,7 @@ class ShardWriter:
         os.replace(self.tmp, self.final)
         _fsync_dir(self.out_dir)
         return {"size": self.final.stat().st_size, "sha256": sha256_file(self.final) if hash else None,
-                "scans": list(self.scan_ids), "compression": self.compression, "created": _now()}
+                "scans": list(self.scan_ids), "compression": self.compression, "created": fmt.utc_now()}
 
     def abort(self) -> None:
         try:
@@ -398,7 +393,7 @@ def _scan_entry(s: LoadedScan, shard: str) -> dict:
     return {"shard": shard, "split": None, "views": s.views, "tiers": s.tiers, "n_views": len(s.views),
             "height": s.height, "width": s.width, "passes": s.passes, "labelled_views": s.labelled,
             "rig": _rig_id(s.meta.get("rig")), "source_digest": source_digest(s.sources),
-            "packed_at": _now()}
+            "packed_at": fmt.utc_now()}
 
 
 def _supersede(m: dict, sid: str) -> None:
@@ -428,7 +423,7 @@ def _apply_split(m: dict) -> None:
 
 def _write_manifest(path: Path, m: dict) -> None:
     _apply_split(m)
-    m["updated"] = _now()
+    m["updated"] = fmt.utc_now()
     fmt.atomic_write_json(path, m)
 
 
@@ -590,7 +585,7 @@ def _adopt_orphans(out_dir: Path, prefix: str, m: dict, known: dict, report: Pac
             path.unlink()
             continue
         m["shards"][path.name] = {"size": path.stat().st_size, "sha256": sha256_file(path),
-                                  "scans": sorted(entries), "compression": comp, "created": _now()}
+                                  "scans": sorted(entries), "compression": comp, "created": fmt.utc_now()}
         for sid, e in entries.items():
             if sid not in m["scans"]:
                 m["scans"][sid] = e

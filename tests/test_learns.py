@@ -13,7 +13,6 @@ accuracy 0.717 / 0.813 / 0.864 / 0.855 / 0.864. Thresholds sit below the worst r
 from pathlib import Path
 
 import pytest
-import torch
 
 from hcmodel.config import load_config
 from hcmodel.evaluate import evaluate, evaluate_model

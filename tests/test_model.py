@@ -3,7 +3,6 @@ import math
 
 import pytest
 import torch
-import torch.nn.functional as F
 import yaml
 
 from hcmodel.cameras import intrinsics, look_at_w2c, pixel_rays, plucker_embedding, project_points, unproject_depth
