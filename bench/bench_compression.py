@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from hcdata.pack import compression_kwargs, load_scan_for_pack  # noqa: E402
+from hcdata.shards.pack import compression_kwargs, load_scan_for_pack  # noqa: E402
 from hcdata.renders import list_scans  # noqa: E402
 
 CODECS = ["none", "lzf", "lzf+shuffle", "gzip-1", "gzip-4", "gzip-1+shuffle", "gzip-4+shuffle",

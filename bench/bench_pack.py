@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from hcdata.pack import DEFAULT_COMPRESSION, ShardWriter, load_scan_for_pack, pack  # noqa: E402
+from hcdata.shards.pack import DEFAULT_COMPRESSION, ShardWriter, load_scan_for_pack, pack  # noqa: E402
 from hcdata.renders import list_scans  # noqa: E402
 from hcdata.shards import open_shards  # noqa: E402
 
@@ -77,7 +77,7 @@ def bench_write(scans, renders: Path, tmp: Path, codec: str) -> dict:
         return run
 
     def raw_h5_codec():
-        from hcdata.pack import compression_kwargs
+        from hcdata.shards.pack import compression_kwargs
         kw = compression_kwargs(codec)
         p = tmp / "rawc.h5"
         with h5py.File(p, "w") as f:

@@ -21,9 +21,9 @@ os.environ.setdefault("PYGLET_HEADLESS", "1")
 
 
 from hcdata import format as fmt  # noqa: E402
-from hcdata.raster_gl import FaceIdRenderer  # noqa: E402
-from hcdata.render import RenderOptions, render_all, render_scan, render_views  # noqa: E402
-from hcdata.rig import RigConfig  # noqa: E402
+from hcdata.render.raster_gl import FaceIdRenderer  # noqa: E402
+from hcdata.render.run import RenderOptions, render_all, render_scan, render_views  # noqa: E402
+from hcdata.render.rig import RigConfig  # noqa: E402
 from hcdata.scans import discover_scans, load_scan_mesh  # noqa: E402
 from hcdata.synth import make_human, write_human  # noqa: E402
 
@@ -64,8 +64,8 @@ def time_ours(src, opts, out) -> float:
 def naive_ms_per_view(src, opts, out, n_views: int) -> float:
     """Same work per view, but the renderer is created and destroyed for each view."""
     from hcdata.body import load_body
-    from hcdata.render import _body_surface, _scan_surface, normalization_for
-    from hcdata.rig import build_cameras
+    from hcdata.render.run import _body_surface, _scan_surface, normalization_for
+    from hcdata.render.rig import build_cameras
 
     sm = load_scan_mesh(src.mesh_path)
     norm = normalization_for(sm.vertices)
@@ -84,8 +84,8 @@ def naive_ms_per_view(src, opts, out, n_views: int) -> float:
 
 def gl_only_ms_per_view(src, opts) -> float:
     from hcdata.body import load_body
-    from hcdata.render import _body_surface, _scan_surface, normalization_for
-    from hcdata.rig import build_cameras
+    from hcdata.render.run import _body_surface, _scan_surface, normalization_for
+    from hcdata.render.rig import build_cameras
 
     sm = load_scan_mesh(src.mesh_path)
     norm = normalization_for(sm.vertices)

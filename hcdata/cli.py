@@ -28,7 +28,7 @@ def parse_part(part: str | None) -> tuple[int, int] | None:
 
 
 def load_rig(path: Path | None, size: int | None):
-    from .rig import RigConfig
+    from .render.rig import RigConfig
 
     cfg = RigConfig()
     if path is not None:
@@ -100,7 +100,7 @@ def preview(
     cell: int = typer.Option(128, "--cell", help="Pixel size of one cell."),
 ):
     """Write a contact sheet (views × passes) of one rendered scan."""
-    from .preview import write_preview
+    from .render.preview import write_preview
 
     console.print(str(write_preview(scan_dir, out, all_views, cell)))
 

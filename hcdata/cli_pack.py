@@ -54,8 +54,8 @@ def pack_command(
     a killed run leaves no half shard in the manifest. Incomplete or invalid scans are reported
     one line each and skipped.
     """
-    from .pack import merge as merge_parts
-    from .pack import pack
+    from .shards.pack import merge as merge_parts
+    from .shards.pack import pack
 
     try:
         if merge:
@@ -87,7 +87,7 @@ def verify_command(
     """Check shards: checksums, schema and version, label ids (0..27 or 255), finite depths and
     cameras, orthonormal rotations, manifest consistency. One line per problem; exit 1 on any.
     """
-    from .verify import verify
+    from .shards.verify import verify
 
     problems = verify(shards_dir, data=not quick)
     for p in problems:

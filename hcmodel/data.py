@@ -334,9 +334,9 @@ def sample_shards(work_dir, n_scans: int = 6, size: int = 64, seed: int = 0, val
     from pathlib import Path
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     os.environ.setdefault("PYGLET_HEADLESS", "1")
-    from hcdata.pack import pack
+    from hcdata.shards.pack import pack
     from hcdata.render import RenderOptions, render_all
-    from hcdata.rig import RigConfig
+    from hcdata.render.rig import RigConfig
     from hcdata.scans import discover_scans
     from hcdata.synth import write_samples
     work = Path(work_dir)

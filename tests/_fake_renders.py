@@ -2,7 +2,7 @@
 
 Two styles:
 - ``"blob"``: an ellipsoid-ish body drawn analytically (fast; tests use 32² images).
-- ``"mesh"``: a point-splat z-buffer of a real body mesh (../shared/testdata/body), with
+- ``"mesh"``: a point-splat z-buffer of a real body mesh (tests/data/body), with
   part labels and a noisy albedo: close enough to real renders for compression measurements.
 """
 from __future__ import annotations
@@ -16,7 +16,7 @@ from hcdata import format as fmt
 from hcdata import geometry
 from hcdata.renders import Camera, Normalization
 
-TESTDATA_BODY = Path(__file__).resolve().parents[1].parent / "shared" / "testdata" / "body"
+TESTDATA_BODY = Path(__file__).resolve().parent / "data" / "body"  # CC BY 4.0, see its README.md
 
 
 def _rng(scan_id: str, salt: str = "") -> np.random.Generator:

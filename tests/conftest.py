@@ -10,21 +10,20 @@ import pytest
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("PYGLET_HEADLESS", "1")
 
-SHARED_BODY = Path(__file__).resolve().parents[1].parent / "shared" / "testdata" / "body"
+TEST_BODY = Path(__file__).resolve().parent / "data" / "body"  # CC BY 4.0, see its README.md
 TEST_SIZE = 128
 
 
 def small_rig(size: int = TEST_SIZE):
-    from hcdata.rig import RigConfig
+    from hcdata.render.rig import RigConfig
 
     return RigConfig(width=size, height=size)
 
 
 @pytest.fixture(scope="session")
-def shared_body_dir() -> Path:
-    if not SHARED_BODY.is_dir():
-        pytest.skip(f"shared test meshes not found at {SHARED_BODY}")
-    return SHARED_BODY
+def body_mesh_dir() -> Path:
+    assert TEST_BODY.is_dir(), f"test meshes missing: {TEST_BODY}"
+    return TEST_BODY
 
 
 @pytest.fixture(scope="session")
@@ -50,8 +49,8 @@ def rendered(sample_scans, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def body_as_scan(shared_body_dir, tmp_path_factory) -> list[Path]:
-    """The shared SMPL male and SMPL-X neutral meshes, each used as its own scan and as its own
+def body_as_scan(body_mesh_dir, tmp_path_factory) -> list[Path]:
+    """The SMPL male and SMPL-X neutral test meshes, each used as its own scan and as its own
     body, rendered."""
     from hcdata.render import RenderOptions, render_all
     from hcdata.scans import discover_scans
@@ -60,8 +59,8 @@ def body_as_scan(shared_body_dir, tmp_path_factory) -> list[Path]:
     for name in ("human_man", "human_neutral"):
         d = scans / name
         d.mkdir()
-        shutil.copy(shared_body_dir / f"{name}.obj", d / f"{name}.obj")
-        shutil.copy(shared_body_dir / f"{name}.obj", d / "body.obj")
+        shutil.copy(body_mesh_dir / f"{name}.obj", d / f"{name}.obj")
+        shutil.copy(body_mesh_dir / f"{name}.obj", d / "body.obj")
     out = tmp_path_factory.mktemp("bodyscan_renders")
     results = render_all(discover_scans(scans), out, RenderOptions(rig=small_rig()))
     assert all(r.status == "rendered" for r in results), [r.reason for r in results]

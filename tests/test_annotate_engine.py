@@ -337,7 +337,7 @@ def human(tmp_path_factory):
     synth = pytest.importorskip("hcdata.synth")
     render = pytest.importorskip("hcdata.render")
     from hcdata.renders import list_scans
-    from hcdata.rig import RigConfig
+    from hcdata.render.rig import RigConfig
     from hcdata.scans import discover_scans
 
     root = tmp_path_factory.mktemp("human")

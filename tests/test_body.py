@@ -13,7 +13,7 @@ from hcdata.body import (AIM_JOINTS, BODY_CLASSES, BodyError, load_body, load_bo
 from hcdata.classes import CLASS_ID, CLASS_NAMES
 from hcdata.renders import Normalization
 
-BODY = Path(__file__).resolve().parents[1] / ".." / "shared" / "testdata" / "body"
+BODY = Path(__file__).resolve().parent / "data" / "body"  # CC BY 4.0, see its README.md
 MESHES = {"human_man.obj": "smpl", "human_woman.obj": "smpl", "human_neutral.obj": "smplx"}
 
 
@@ -25,7 +25,7 @@ def _bbox_normalization(v: np.ndarray) -> Normalization:
 # ----------------------------------------------------------------------------- mesh bodies
 
 @pytest.mark.parametrize("name,topo", sorted(MESHES.items()))
-def test_shared_meshes_load_with_plausible_parts(name, topo):
+def test_test_meshes_load_with_plausible_parts(name, topo):
     b = load_body_mesh(BODY / name)
     assert b.kind == "mesh" and b.topology == topo
     assert b.vertices.shape == ({"smpl": 6890, "smplx": 10475}[topo], 3)
@@ -156,8 +156,8 @@ def test_scan_to_body_distance_and_misaligned_flag():
 
 # ----------------------------------------------------------------------------- parametric
 
-from hcdata import safe_pickle  # noqa: E402
-from hcdata.bodymodel import (JOINT_TO_PART, SMPL_JOINTS, SMPL_PARENTS, SMPLX_JOINTS,  # noqa: E402
+from hcdata.body import safe_pickle  # noqa: E402
+from hcdata.body.model import (JOINT_TO_PART, SMPL_JOINTS, SMPL_PARENTS, SMPLX_JOINTS,  # noqa: E402
                               SMPLX_PARENTS, BodyModel, rodrigues)
 
 
@@ -400,7 +400,7 @@ def test_thuman_pkl_with_trackedarray_scale_and_pca_hands(smplx_models, tmp_path
     np.testing.assert_allclose(body.vertices, body45.vertices, atol=1e-10)
     # body = SMPLX(params) * scale + translation
     m = BodyModel.load(root / "smplx" / "SMPLX_MALE.npz")
-    from hcdata.bodymodel import full_pose, load_params
+    from hcdata.body.model import full_pose, load_params
     raw, _ = m.forward(p["betas"], full_pose(m, load_params(path)), p["expression"])
     np.testing.assert_allclose(body.vertices, raw * 0.9 + [0.1, -0.2, 0.3], atol=1e-10)
     assert not np.allclose(raw, m.forward(p["betas"], full_pose(m, load_params(path)))[0])  # expr used

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from hcdata import geometry
-from hcdata.rig import RigConfig, build_cameras
+from hcdata.render.rig import RigConfig, build_cameras
 
 
 def random_pose(rng):

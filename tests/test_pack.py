@@ -17,12 +17,12 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _fake_renders import make_renders, write_scan  # noqa: E402
 
 from hcdata import format as fmt  # noqa: E402
-from hcdata import pack as packmod  # noqa: E402
-from hcdata.pack import hash_split, merge, pack, part_of  # noqa: E402
+from hcdata.shards import pack as packmod  # noqa: E402
+from hcdata.shards.pack import hash_split, merge, pack, part_of  # noqa: E402
 from hcdata.renders import load_scan  # noqa: E402
 from hcdata.format import sha256_file  # noqa: E402
 from hcdata.shards import open_shards, read_index  # noqa: E402
-from hcdata.verify import verify  # noqa: E402
+from hcdata.shards.verify import verify  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 IDS = [f"s{i:02d}" for i in range(6)]
@@ -208,7 +208,7 @@ def test_verify_catches_bad_values(renders, tmp_path):
 
 _KILL_SCRIPT = """
 import os, signal, sys
-from hcdata import pack as P
+from hcdata.shards import pack as P
 def hook(event, **info):
     if event == sys.argv[3] and info.get("n", 1) >= int(sys.argv[4]):
         os.kill(os.getpid(), signal.SIGKILL)

@@ -137,7 +137,7 @@ def test_texture_and_vertex_colours_agree(tmp_path):
     """The same synthetic human as textured OBJ and as coloured PLY renders the same albedo
     (catches flipped or shifted UVs)."""
     from hcdata.render import render_scan
-    from hcdata.raster_gl import FaceIdRenderer
+    from hcdata.render.raster_gl import FaceIdRenderer
     from hcdata.synth import make_human, write_human
 
     h = make_human(7, template="smplx_neutral")

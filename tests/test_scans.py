@@ -12,7 +12,7 @@ from PIL import Image
 
 from hcdata.scans import ScanError, discover_scans, load_scan_mesh
 
-BODY = Path(__file__).resolve().parents[1] / ".." / "shared" / "testdata" / "body"
+BODY = Path(__file__).resolve().parent / "data" / "body"  # CC BY 4.0, see its README.md
 MAN = BODY / "human_man.obj"
 
 

@@ -12,7 +12,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from _fake_renders import make_renders  # noqa: E402
 
-from hcdata.pack import pack  # noqa: E402
+from hcdata.shards.pack import pack  # noqa: E402
 from hcdata.renders import load_scan  # noqa: E402
 from hcdata.shards import ShardError, ShardSet, open_shards  # noqa: E402
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from hcdata import geometry
 from hcdata.render import normalization_for
-from hcdata.rig import RigConfig, build_cameras
+from hcdata.render.rig import RigConfig, build_cameras
 from hcdata.synth import make_human
 
 COLORS = {"full": (200, 80, 30), "upper": (40, 160, 40), "face": (30, 60, 220)}  # BGR

@@ -1,6 +1,6 @@
-"""Generate the per-topology body-part tables in hcdata/data/ from the shared T-pose templates.
+"""Generate the per-topology body-part tables in hcdata/body/data/ from the T-pose test meshes.
 
-    .venv/bin/python tools/make_part_tables.py [--body-dir ../shared/testdata/body] [--png DIR]
+    .venv/bin/python tools/make_part_tables.py [--body-dir tests/data/body] [--png DIR]
 
 Writes parts_smpl.npy (6890 uint8 Sapiens class ids), parts_smplx.npy (10475), and
 regions_smpl.npy / regions_smplx.npy (uint8 REGION ids used for joint centroids: head, neck,
@@ -153,8 +153,8 @@ def picture(v: np.ndarray, parts: np.ndarray, path: Path, size: int = 640) -> No
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--body-dir", type=Path, default=ROOT.parent / "shared" / "testdata" / "body")
-    ap.add_argument("--out", type=Path, default=ROOT / "hcdata" / "data")
+    ap.add_argument("--body-dir", type=Path, default=ROOT / "tests" / "data" / "body")
+    ap.add_argument("--out", type=Path, default=ROOT / "hcdata" / "body" / "data")
     ap.add_argument("--png", type=Path, default=None, help="also write check pictures here")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)

@@ -14,8 +14,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import geometry
-from .renders import Camera
+from hcdata import geometry
+from hcdata.renders import Camera
 
 
 @dataclass

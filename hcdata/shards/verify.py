@@ -18,12 +18,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import format as fmt
-from .classes import IGNORE, NUM_CLASSES
-from .format import sha256_file
-from .geometry import is_rotation
-from .shards import (INDEX_FILE, LABEL_VIEWS, LABELS, META_JSON, SCANS_GROUP, SHARD_FORMAT,
-                     SHARD_VERSION, ShardError, _strs, read_index)
+from hcdata import format as fmt
+from hcdata.classes import IGNORE, NUM_CLASSES
+from hcdata.format import sha256_file
+from hcdata.geometry import is_rotation
+from .schema import (INDEX_FILE, LABEL_VIEWS, LABELS, META_JSON, SCANS_GROUP, SHARD_FORMAT,
+                     SHARD_VERSION, ShardError, decode_strs, read_index)
 
 
 @dataclass(frozen=True)
@@ -45,10 +45,10 @@ def _check_scan(g: h5py.Group, entry: dict, where: str, out: list[Problem]) -> N
 
     a = g.attrs
     try:
-        views = _strs(a["view_names"])
-        passes = _strs(a["passes"])
+        views = decode_strs(a["view_names"])
+        passes = decode_strs(a["passes"])
         H, W = int(a["height"]), int(a["width"])
-        labelled = _strs(a["labelled_views"])
+        labelled = decode_strs(a["labelled_views"])
     except KeyError as e:
         return bad(f"missing attribute {e}")
     V = len(views)
@@ -118,7 +118,7 @@ def _check_scan(g: h5py.Group, entry: dict, where: str, out: list[Problem]) -> N
             bad(f"meta.json scan_id {meta.get('scan_id')!r} != group name")
     except (KeyError, ValueError) as e:
         bad(f"meta_json missing or not JSON ({e})")
-    files, shas = _strs(a.get("source_files", [])), _strs(a.get("source_sha256", []))
+    files, shas = decode_strs(a.get("source_files", [])), decode_strs(a.get("source_sha256", []))
     if len(files) != len(shas) or not files:
         bad("source checksums missing or malformed")
     if a.get("source_digest") != entry.get("source_digest"):

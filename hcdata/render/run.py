@@ -17,8 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, format as fmt, geometry, shading
-from .renders import Camera, Normalization
+from hcdata import __version__, format as fmt, geometry
+from hcdata.renders import Camera, Normalization
+
+from . import shading
 from .rig import RigConfig, build_cameras
 
 
@@ -71,7 +73,7 @@ def _body_surface(body) -> shading.Surface:
 def _load_body(source, opts: RenderOptions):
     if opts.no_body or source.body_path is None:
         return None
-    from . import body as body_mod
+    from hcdata import body as body_mod
 
     return body_mod.load_body(source.body_path, model_dir=opts.body_models, kind_hint=source.body_kind_hint)
 
@@ -107,7 +109,7 @@ def render_views(renderer, scan: shading.Surface, body: shading.Surface | None,
 
 def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanResult:
     """Render one scan into ``out_root/<scan_id>`` atomically. Raises on bad input."""
-    from .scans import load_scan_mesh
+    from hcdata.scans import load_scan_mesh
 
     t0 = time.perf_counter()
     warnings: list[str] = []
@@ -120,7 +122,7 @@ def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanRe
     body_meta = None
     joints = None
     if body is not None:
-        from .body import scan_to_body_distance
+        from hcdata.body import scan_to_body_distance
 
         body = body.transformed(norm.matrix)
         joints = body.joints

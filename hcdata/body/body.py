@@ -1,10 +1,8 @@
-"""The body prior: one ``Body`` from a parametric fit, a pre-fitted body mesh, or nothing.
+"""The ``Body`` value: vertices, faces, per-vertex part labels and aiming joints, whatever it
+came from (hcdata.body.load builds it); the per-topology tables; the scan-to-body distance.
 
-    body = load_body(src.body_path, kind_hint=src.body_kind_hint, model_dir=args.body_models)
     body = body.transformed(norm.matrix)             # same normalization as the scan
     d = scan_to_body_distance(scan_vertices_normalized, body)   # median/p95/max + misaligned
-
-``--no-body`` means callers pass ``None`` wherever a Body is expected. docs/body.md has the rules.
 """
 from __future__ import annotations
 
@@ -14,12 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .classes import CLASS_ID
-from .scans import MESH_EXTS, ScanError
+from hcdata.classes import CLASS_ID
+from hcdata.scans import ScanError
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 TOPOLOGY = {6890: "smpl", 10475: "smplx"}  # vertex count -> topology
-# Vertex groups (hcdata/data/regions_<kind>.npy) whose centroids give the aiming joints.
+# Vertex groups (hcdata/body/data/regions_<kind>.npy) whose centroids give the aiming joints.
 REGION = {"other": 0, "head": 1, "neck": 2, "chest": 3, "pelvis": 4}
 AIM_JOINTS = ("pelvis", "chest", "neck", "head")
 BODY_CLASSES = tuple(CLASS_ID[n] for n in (
@@ -87,42 +85,7 @@ def aim_joints(vertices: np.ndarray, topology: str) -> dict[str, np.ndarray]:
     return {name: vertices[reg == REGION[name]].mean(0) for name in AIM_JOINTS}
 
 
-# ----------------------------------------------------------------------------- mesh bodies
-
-def read_obj_vertices_faces(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """OBJ ``v`` and ``f`` lines in file order (trimesh would split vertices on UV seams)."""
-    verts, faces = [], []
-    try:
-        with open(path, "r", encoding="utf-8", errors="replace") as fh:
-            for ln in fh:
-                if ln.startswith("v "):
-                    verts.append(ln.split()[1:4])
-                elif ln.startswith("f "):
-                    idx = [int(t.split("/")[0]) for t in ln.split()[1:]]
-                    for k in range(1, len(idx) - 1):  # fan-triangulate polygons
-                        faces.append((idx[0], idx[k], idx[k + 1]))
-    except (OSError, ValueError) as e:
-        raise BodyError(path, f"unreadable OBJ ({e})") from None
-    try:
-        v = np.array(verts, dtype=np.float64).reshape(-1, 3)
-    except ValueError as e:
-        raise BodyError(path, f"bad vertex line ({e})") from None
-    f = np.array(faces, dtype=np.int64).reshape(-1, 3)
-    f = np.where(f < 0, f + len(v), f - 1)  # OBJ: 1-based, negative = relative to the end
-    return v, f
-
-
-def _read_mesh_vertices(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    if path.suffix.lower() == ".obj":
-        return read_obj_vertices_faces(path)
-    import trimesh
-
-    try:
-        m = trimesh.load(path, process=False, force="mesh")
-    except Exception as e:
-        raise BodyError(path, f"unreadable body mesh ({type(e).__name__}: {e})") from None
-    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
-
+# ----------------------------------------------------------------------------- construction
 
 def body_from_vertices(vertices: np.ndarray, faces: np.ndarray, kind: str, path=None,
                        parts: np.ndarray | None = None) -> Body:
@@ -141,34 +104,6 @@ def body_from_vertices(vertices: np.ndarray, faces: np.ndarray, kind: str, path=
     p = part_table(topo).copy() if parts is None else np.asarray(parts, np.uint8)
     return Body(kind=kind, vertices=v, faces=f, parts=p, joints=aim_joints(v, topo), topology=topo,
                 source=Path(path) if path else None)
-
-
-def load_body_mesh(path: str | Path) -> Body:
-    """A pre-fitted SMPL / SMPL-X topology mesh in any pose and units; the count decides."""
-    path = Path(path)
-    if not path.is_file():
-        raise BodyError(path, "body file not found")
-    v, f = _read_mesh_vertices(path)
-    return body_from_vertices(v, f, "mesh", path)
-
-
-# ----------------------------------------------------------------------------- dispatch
-
-def load_body(path: str | Path, kind_hint: str | None = None, model_dir: str | Path | None = None,
-              gender: str | None = None, flat_hand_mean: bool = False) -> Body:
-    """Body from a body mesh or from fitted params (+ user model files in ``model_dir``)."""
-    path = Path(path)
-    if not path.is_file():
-        raise BodyError(path, "body file not found")
-    if kind_hint == "mesh" or path.suffix.lower() in MESH_EXTS:
-        return load_body_mesh(path)
-    if model_dir is None:
-        raise BodyError(path, "fitted body params need the SMPL/SMPL-X model files: pass --body-models "
-                              "DIR (or use a body mesh, or --no-body)")
-    from . import bodymodel
-
-    return bodymodel.body_from_params(path, Path(model_dir), kind_hint=kind_hint, gender=gender,
-                                      flat_hand_mean=flat_hand_mean)
 
 
 # ----------------------------------------------------------------------------- alignment

@@ -6,8 +6,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import classes, format as fmt
-from .renders import RenderedScan, load_scan
+from hcdata import classes, format as fmt
+from hcdata.renders import RenderedScan, load_scan
 
 
 def visualize(pass_name: str, img: np.ndarray) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 Each draw writes (triangle index + 1) into the colour buffer under pyrender's SEG flag, which
 turns MSAA off, so ids are exact and never blended. All other passes (depth, normals, albedo,
-part labels) are computed from those ids on the CPU by :mod:`hcdata.shading`, which keeps every
+part labels) are computed from those ids on the CPU by :mod:`hcdata.render.shading`, which keeps every
 pass pixel-consistent with every other.
 """
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import geometry
+from hcdata import geometry
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("PYGLET_HEADLESS", "1")

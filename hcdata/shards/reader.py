@@ -21,41 +21,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import format as fmt
-from .renders import Camera, Normalization
+from hcdata import format as fmt
+from hcdata.renders import Camera, Normalization
 
-try:  # optional codecs; a shard written with them needs the plugin to be read
-    import hdf5plugin  # noqa: F401
-except ImportError:  # pragma: no cover - depends on the environment
-    hdf5plugin = None
-
-SHARD_FORMAT = "humancrafter-shards"
-SHARD_VERSION = 1
-INDEX_FORMAT = "humancrafter-shards-index"
-INDEX_FILE = "index.json"
-SCANS_GROUP = "scans"
-LABELS = "labels"
-LABEL_VIEWS = "label_views"  # int32 [L]: view index of each label map
-META_JSON = "meta_json"  # uint8 bytes of the source meta.json, verbatim
-BODY_GROUP = "body"
-
-
-class ShardError(RuntimeError):
-    """A shards folder that is missing, inconsistent or fails validation."""
-
-
-def needs_plugin(compression: str) -> bool:
-    """Whether shards written with this codec need the hdf5plugin package to be read."""
-    return compression.removesuffix("+shuffle").startswith(("blosc", "zstd"))
-
-
-def read_index(shards_dir: str | Path) -> dict:
-    return fmt.read_checked_json(Path(shards_dir) / INDEX_FILE, INDEX_FORMAT, SHARD_VERSION, ShardError,
-                                 missing="missing (run hcdata pack first)")
-
-
-def _strs(values) -> list[str]:
-    return [v.decode() if isinstance(v, bytes) else str(v) for v in values]
+from .schema import (BODY_GROUP, LABELS, META_JSON, SCANS_GROUP, ShardError, decode_strs, hdf5plugin,
+                     needs_plugin, read_index)
 
 
 class ShardSet:
@@ -275,7 +245,7 @@ class ShardSet:
     def source_checksums(self, scan_id: str) -> dict[str, str]:
         """sha256 of every source file (path relative to the scan folder)."""
         g = self._group(scan_id)
-        return dict(zip(_strs(g.attrs["source_files"]), _strs(g.attrs["source_sha256"])))
+        return dict(zip(decode_strs(g.attrs["source_files"]), decode_strs(g.attrs["source_sha256"])))
 
     def body(self, scan_id: str) -> dict | None:
         """Normalized body mesh {vertices, faces, parts, kind} or None (rendered without body)."""

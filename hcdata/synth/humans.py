@@ -1,6 +1,6 @@
 """Licence-free synthetic clothed humans for the demo and the tests.
 
-Each sample is a body template (SMPL/SMPL-X topology, hcdata/templates, CC BY 4.0) posed from
+Each sample is a body template (SMPL/SMPL-X topology, hcdata/synth/templates, CC BY 4.0) posed from
 T-pose into an A-pose, with displacement "clothing" (shirt, trousers or shorts, shoes, hair),
 vertex colours with some texture, and ground-truth per-vertex Sapiens labels. The undisplaced
 posed body is written beside it as the pre-fitted body mesh, so a sample exercises the generic
@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .classes import CLASS_ID as C
-from .format import atomic_write_bytes
+from hcdata.classes import CLASS_ID as C
+from hcdata.format import atomic_write_bytes
 
 TEMPLATES = Path(__file__).with_name("templates")
 TEMPLATE_NAMES = ("smpl_male", "smpl_female", "smplx_neutral")
@@ -29,7 +29,7 @@ def load_template(name: str) -> dict:
 
 
 def template_parts(topology: str) -> np.ndarray:
-    from .body import part_table
+    from hcdata.body import part_table
 
     return part_table(topology)
 
@@ -49,7 +49,7 @@ def _smooth(values: np.ndarray, faces: np.ndarray, iters: int) -> np.ndarray:
 
 
 def _normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    from .shading import vertex_normals
+    from hcdata.render.shading import vertex_normals
 
     return vertex_normals(v, f)
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from . import safe_pickle
 from .body import Body, BodyError, aim_joints
-from .classes import CLASS_ID
+from hcdata.classes import CLASS_ID
 
 SMPL_JOINTS = (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",

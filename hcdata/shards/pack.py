@@ -1,0 +1,301 @@
+"""Pack a renders folder into HDF5 shards + a manifest (docs/format.md, "Shards").
+
+    report = pack("renders", "shards", target_shard_mb=1024, val_ratio=0.05, seed=0)
+    print("\\n".join(report.lines()))
+
+Crash safety: a shard is written as ``.tmp-<name>-<pid>`` and renamed when complete; the
+manifest (``index.json``, or ``index.<part>.json`` for ``--part``) is rewritten atomically after
+every finished shard and only ever lists finished shards. A rerun removes stale temp files,
+adopts finished shards the manifest missed (killed between rename and manifest write), skips
+scans already packed, and packs the rest into new shards; old shards are never rewritten.
+
+Cluster jobs: ``part=(i, n)`` packs the scans with ``part_of(id, n) == i`` into shards named
+``p<i>of<n>-<seq>.h5`` and its own manifest ``index.p<i>of<n>.json``, so jobs never touch the
+same file. :func:`merge` (``hcdata pack --merge``, also done by every run without ``--part``)
+folds the part manifests into ``index.json`` under a lock; it is idempotent.
+"""
+from __future__ import annotations
+
+import json
+import re
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+
+import h5py
+
+from hcdata import format as fmt
+from hcdata.format import sha256_file
+
+from .manifest import (DEFAULT_SEED, DEFAULT_VAL_RATIO, PackReport, flock, hash_split, load_manifest, new_manifest,
+                       part_of, read_val_list, rig_id, scan_entry, split_settings, supersede, write_manifest)
+from .merge import merge, merge_locked, part_manifests
+from .schema import INDEX_FILE, META_JSON, SCANS_GROUP, ShardError
+from .source import LoadedScan, ScanInvalid, load_scan_for_pack, scan_sources, source_digest
+from .writer import DEFAULT_COMPRESSION, ShardWriter, compression_kwargs
+
+DEFAULT_SHARD_MB = 1024.0
+# The pack API in one import (tests, benches and the CLI use it): pack, merge, split helpers.
+__all__ = ["DEFAULT_COMPRESSION", "DEFAULT_SEED", "DEFAULT_SHARD_MB", "DEFAULT_VAL_RATIO", "PackReport",
+           "ShardWriter", "compression_kwargs", "hash_split", "load_scan_for_pack", "merge", "pack",
+           "part_manifests", "part_of", "read_val_list"]
+
+# Test hook: called as TEST_HOOK(event, **info) at "scan_written" and "shard_renamed".
+TEST_HOOK: Callable[..., None] | None = None
+
+
+def _hook(event: str, **info) -> None:
+    if TEST_HOOK is not None:
+        TEST_HOOK(event, **info)
+
+
+def _parse_part(part) -> tuple[int, int] | None:
+    if part is None:
+        return None
+    if isinstance(part, str):
+        m = re.fullmatch(r"(\d+)/(\d+)", part.strip())
+        if not m:
+            raise ValueError(f"part must look like i/n, not {part!r}")
+        part = (int(m.group(1)), int(m.group(2)))
+    i, n = part
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"part {i}/{n}: need 0 <= i < n")
+    return int(i), int(n)
+
+
+def _adopt_orphans(out_dir: Path, prefix: str, m: dict, known: dict, report: PackReport) -> None:
+    """Finished shards of this prefix that the manifest does not list: list them (or drop bad ones)."""
+    for path in sorted(out_dir.glob(f"{prefix}-*.h5")):
+        if path.name in m["shards"] or path.name in known:
+            continue
+        try:
+            with h5py.File(path, "r") as f:
+                if not f.attrs.get("complete"):
+                    raise ShardError("not marked complete")
+                entries = {}
+                for sid in f[SCANS_GROUP]:
+                    g = f[SCANS_GROUP][sid]
+                    meta = json.loads(g[META_JSON][()].tobytes())
+                    a = g.attrs
+                    entries[sid] = {
+                        "shard": path.name, "split": None, "views": list(a["view_names"]),
+                        "tiers": list(a["tiers"]), "n_views": len(a["view_names"]),
+                        "height": int(a["height"]), "width": int(a["width"]), "passes": list(a["passes"]),
+                        "labelled_views": list(a["labelled_views"]), "rig": rig_id(meta.get("rig")),
+                        "source_digest": str(a["source_digest"]), "packed_at": str(f.attrs["created"])}
+                    m["rigs"][rig_id(meta.get("rig"))] = meta.get("rig")
+                comp = str(f.attrs["compression"])
+        except Exception as e:  # unreadable leftovers of our own prefix are dropped, and said so
+            report.notes.append(f"removed unusable shard {path.name} ({e})")
+            path.unlink()
+            continue
+        m["shards"][path.name] = {"size": path.stat().st_size, "sha256": sha256_file(path),
+                                  "scans": sorted(entries), "compression": comp, "created": fmt.utc_now()}
+        for sid, e in entries.items():
+            if sid not in m["scans"]:
+                m["scans"][sid] = e
+        report.adopted.append(path.name)
+
+
+def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = DEFAULT_SHARD_MB,
+         workers: int = 1, part: tuple[int, int] | str | None = None, val_ratio: float | None = None,
+         seed: int | None = None, val_list: str | Path | None = None,
+         passes: Iterable[str] | None = None, progress: bool = True,
+         compression: str | None = None, repack_changed: bool = False) -> PackReport:
+    """Pack every finished, valid scan of ``renders_dir`` not yet in ``out_dir`` into new shards.
+
+    - ``target_shard_mb``: a shard is closed once it reaches this size (scans are never split).
+    - ``workers``: threads reading + decoding PNGs (cv2 and hashlib release the GIL); one writer.
+    - ``part``: ``(i, n)`` or ``"i/n"``: only scans with ``part_of(id, n) == i``, own shard names
+      and manifest (merge with :func:`merge`). Without it, part manifests are merged first.
+    - ``val_ratio``/``seed``: hash split; ``val_list``: file of val ids (the rest is train).
+      None keeps the manifest's settings (first run: 0.05 / 0).
+    - ``passes``: subset to pack (default: every pass the scan has).
+    - ``compression``: codec name (:func:`compression_kwargs`); None = DEFAULT_COMPRESSION.
+    - ``repack_changed``: scans whose sources changed since packing get a new copy in a new
+      shard (the manifest points at it); by default they are only reported.
+    """
+    renders_dir, out_dir = Path(renders_dir), Path(out_dir)
+    t0 = time.perf_counter()
+    if not renders_dir.is_dir():
+        raise FileNotFoundError(f"{renders_dir}: no such renders folder")
+    if passes is not None:
+        passes = list(passes)
+        bad = [p for p in passes if p not in fmt.PASSES]
+        if bad:
+            raise ValueError(f"unknown passes {bad} (known: {list(fmt.PASSES)})")
+    compression = compression or DEFAULT_COMPRESSION
+    compression_kwargs(compression)  # fail early on a bad name
+    prt = _parse_part(part)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    prefix = "shard" if prt is None else f"p{prt[0]:03d}of{prt[1]:03d}"
+    mpath = out_dir / (INDEX_FILE if prt is None else f"index.{prefix}.json")
+    report = PackReport(out_dir=out_dir, manifest=mpath)
+    lock = out_dir / (".lock-index" if prt is None else f".lock-{prefix}")
+    with flock(lock):
+        m, known_other = _open_manifests(out_dir, mpath, prt, report)
+        new_split, note = split_settings(val_ratio, seed, val_list, m["split"] or known_other.get("split"))
+        if new_split is not None:
+            m["split"] = new_split
+        if note:
+            report.notes.append(note)
+        _recover(out_dir, prefix, m, known_other, report)
+        if report.adopted or report.removed or new_split is not None or not mpath.is_file():
+            write_manifest(mpath, m)
+        todo = _plan(renders_dir, prt, m, known_other, passes, repack_changed, report)
+        _ShardSequence(out_dir, prefix, mpath, m, compression, target_shard_mb * 1e6, report).run(
+            todo, passes, workers, progress)
+        if report.changed and not repack_changed:
+            report.notes.append(f"{len(report.changed)} changed scans not repacked (use --repack-changed)")
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+def _open_manifests(out_dir: Path, mpath: Path, prt, report: PackReport) -> tuple[dict, dict]:
+    """This run's manifest (part manifests merged in first when packing without --part) and the
+    other manifest whose scans count as packed (index.json for a part run)."""
+    m = load_manifest(mpath)
+    if prt is None:
+        merge_locked(out_dir, m, report)
+        return m, new_manifest()
+    index = out_dir / INDEX_FILE
+    return m, (load_manifest(index) if index.is_file() else new_manifest())
+
+
+def _recover(out_dir: Path, prefix: str, m: dict, known_other: dict, report: PackReport) -> None:
+    """Clean up after a killed run of this prefix: temp files go, finished shards are adopted."""
+    for tmp in out_dir.glob(f".tmp-{prefix}-*"):
+        tmp.unlink()  # we hold the lock of this prefix: any temp of it is a dead run's
+        report.removed.append(tmp.name)
+    _adopt_orphans(out_dir, prefix, m, known_other["shards"], report)
+
+
+def _plan(renders_dir: Path, prt, m: dict, known_other: dict, passes, repack_changed: bool,
+          report: PackReport) -> list[Path]:
+    """The scan folders to pack: finished, in this part, and new or changed (when repacking)."""
+    todo: list[Path] = []
+    for d in sorted(p for p in renders_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        sid = d.name
+        if prt is not None and part_of(sid, prt[1]) != prt[0]:
+            continue
+        if not (d / fmt.META_FILE).is_file():
+            report.invalid.append((sid, "incomplete: no meta.json (not rendered, or rendering did not finish)"))
+            continue
+        entry = m["scans"].get(sid) or known_other["scans"].get(sid)
+        if entry is not None:
+            try:
+                digest = source_digest(scan_sources(d, entry["passes"] if passes is None else passes))
+            except ScanInvalid as e:
+                report.invalid.append((sid, f"already packed, renders now invalid: {e}"))
+                continue
+            if digest == entry["source_digest"]:
+                report.skipped.append(sid)
+                continue
+            report.changed.append(sid)
+            if not repack_changed:
+                continue
+        todo.append(d)
+    return todo
+
+
+class _ShardSequence:
+    """Writes the planned scans into new shards ``<prefix>-<seq>.h5``, one shard at a time.
+
+    A finished shard is hashed in a thread while the next one is written (hashlib and h5py both
+    release the GIL); it enters the manifest once hashed, in order. A kill in between leaves a
+    renamed, unlisted shard: the next run adopts it.
+    """
+
+    def __init__(self, out_dir: Path, prefix: str, mpath: Path, m: dict, compression: str,
+                 target_bytes: float, report: PackReport):
+        self.out_dir, self.prefix, self.mpath, self.m = out_dir, prefix, mpath, m
+        self.compression, self.target, self.report = compression, target_bytes, report
+        seqs = [int(x.stem.rsplit("-", 1)[1]) for x in out_dir.glob(f"{prefix}-*.h5")]
+        self.seq = max(seqs, default=-1) + 1
+        self.writer: ShardWriter | None = None
+        self.pending: list[LoadedScan] = []
+        self.hashing: list[tuple[str, dict, list[dict], Future]] = []
+
+    def run(self, todo: list[Path], passes, workers: int, progress: bool) -> None:
+        def load(d: Path):
+            try:
+                return load_scan_for_pack(d, passes)
+            except ScanInvalid as e:
+                return e
+
+        report = self.report
+        try:
+            with ThreadPoolExecutor(max(1, workers)) as pool, ThreadPoolExecutor(1) as hasher, \
+                    _progress(progress, len(todo)) as bar:
+                task = bar.add_task("pack", total=len(todo)) if bar else None
+                window = max(1, workers) + 1  # bounded read-ahead: a 512² scan is ~200 MB in memory
+                futures = [pool.submit(load, d) for d in todo[:window]]
+                for k, d in enumerate(todo):
+                    res = futures[k].result()
+                    futures[k] = None  # free the loaded arrays once written
+                    if k + window < len(todo):
+                        futures.append(pool.submit(load, todo[k + window]))
+                    if isinstance(res, ScanInvalid):
+                        report.invalid.append((d.name, str(res)))
+                        if d.name in report.changed:
+                            report.changed.remove(d.name)
+                    else:
+                        self._add(res, hasher)
+                    self._register(block=False)
+                    if bar:
+                        bar.update(task, advance=1, description=f"pack {d.name}")
+                if self.writer is not None:
+                    self._close(hasher)
+                self._register(block=True)
+        except BaseException:
+            if self.writer is not None:
+                self.writer.abort()
+            raise
+
+    def _add(self, scan: LoadedScan, hasher: ThreadPoolExecutor) -> None:
+        if self.writer is None:
+            self.writer = ShardWriter(self.out_dir, f"{self.prefix}-{self.seq:05d}.h5", self.compression)
+        self.writer.add(scan)
+        self.pending.append(scan)
+        self.report.bytes_in += scan.nbytes
+        _hook("scan_written", scan_id=scan.scan_id, shard=self.writer.name, n=len(self.pending))
+        if self.writer.size() >= self.target:
+            self._close(hasher)
+
+    def _close(self, hasher: ThreadPoolExecutor) -> None:
+        w = self.writer
+        info = w.finish(hash=False)
+        _hook("shard_renamed", name=w.name, path=w.final)
+        entries = [{"id": s.scan_id, "entry": scan_entry(s, w.name), "rig": s.meta.get("rig")}
+                   for s in self.pending]
+        self.hashing.append((w.name, info, entries, hasher.submit(sha256_file, w.final)))
+        self.pending.clear()
+        self.writer, self.seq = None, self.seq + 1
+
+    def _register(self, block: bool) -> None:
+        m, report = self.m, self.report
+        while self.hashing and (block or self.hashing[0][3].done()):
+            name, info, entries, fut = self.hashing.pop(0)
+            info["sha256"] = fut.result()
+            m["shards"][name] = info
+            for e in entries:
+                supersede(m, e["id"])
+                m["rigs"][e["entry"]["rig"]] = e["rig"]
+                m["scans"][e["id"]] = e["entry"]
+                report.packed.append(e["id"])
+            write_manifest(self.mpath, m)
+            report.shards.append(name)
+            report.bytes_out += info["size"]
+
+
+def _progress(enabled: bool, total: int):
+    if not enabled or total == 0:
+        from contextlib import nullcontext
+
+        return nullcontext(None)
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                               TimeElapsedColumn, TimeRemainingColumn)
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), TimeRemainingColumn(), transient=False)
