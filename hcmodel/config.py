@@ -36,6 +36,7 @@ class ModelConfig:
     ffn_ratio: float = 4.0
     rel_pos_bias: bool = True           # learnable relative position bias B per block
     rel_bias_grid: int = 32             # token-grid side the bias table is stored at (256/P)
+    attention: str = "auto"             # auto (flex on CUDA, chunked on CPU) | flex | chunked | dense
     grad_checkpointing: bool = False    # per-block activation checkpointing (train at scale)
     # --- DINOv2 ViT-S/14 with 4 registers (frozen) --------------------------------------
     use_dino: bool = True               # False: ablation "w/o DINOv2" (learned patch features)
@@ -68,6 +69,8 @@ class ModelConfig:
         if self.pixel_align and self.dino_dim % self.n_heads:
             raise ValueError("model.dino_dim must be divisible by model.n_heads (pixel-align "
                              "splits the DINO features across the attention heads)")
+        if self.attention not in ("auto", "flex", "chunked", "dense"):
+            raise ValueError(f"model.attention must be auto|flex|chunked|dense, got {self.attention!r}")
         if not 0 <= self.sh_degree <= 3:
             raise ValueError("model.sh_degree must be in 0..3")
         if not 0 < self.scale_min < self.scale_max:

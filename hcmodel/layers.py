@@ -5,6 +5,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .attention import RelBias, attention
+
 
 class RMSNorm(nn.Module):
     def __init__(self, dim: int, eps: float = 1e-6):
@@ -20,16 +22,20 @@ class GroupedQueryAttention(nn.Module):
     """softmax(Q K^T / sqrt(d_head) + B) V with ``kv_heads`` key/value heads shared by groups of
     query heads. With ``aux`` given (pixel-align aggregation), the same attention weights are
     applied to ``aux`` split across the query heads (value = aux, no projection), in the same
-    scaled_dot_product_attention call: the weights are never materialised.
+    attention call: the weights are never materialised. ``backend`` picks how the relative
+    bias is applied (hcmodel.attention). ``project_out=False`` drops the output projection
+    (nothing reads the token output, e.g. the last block when only f is decoded).
     """
 
-    def __init__(self, dim: int, heads: int, kv_heads: int):
+    def __init__(self, dim: int, heads: int, kv_heads: int, backend: str = "auto",
+                 project_out: bool = True):
         super().__init__()
         assert dim % heads == 0 and heads % kv_heads == 0
         self.heads, self.kv_heads, self.head_dim = heads, kv_heads, dim // heads
+        self.backend = backend
         self.q = nn.Linear(dim, dim, bias=False)
         self.kv = nn.Linear(dim, 2 * kv_heads * self.head_dim, bias=False)
-        self.out = nn.Linear(dim, dim, bias=False)
+        self.out = nn.Linear(dim, dim, bias=False) if project_out else None
 
     def qk(self, x):
         """Queries [B,H,N,dh] and keys expanded to the H query heads [B,H,N,dh]."""
@@ -39,21 +45,24 @@ class GroupedQueryAttention(nn.Module):
         group = self.heads // self.kv_heads
         return q, k.repeat_interleave(group, dim=1), v.repeat_interleave(group, dim=1)
 
-    def forward(self, x, bias=None, aux=None):
-        """x [B,N,dim], bias broadcastable to [B,H,N,N], aux [B,N,A] -> (out [B,N,dim], aux_out)."""
+    def forward(self, x, bias: RelBias | torch.Tensor | None = None, aux=None):
+        """x [B,N,dim], bias a RelBias (or a reference mask broadcastable to [B,H,N,N]), aux
+        [B,N,A] -> (out [B,N,dim] or None without output projection, aux_out [B,N,A] or None)."""
         B, N, D = x.shape
         q, k, v = self.qk(x)
+        if self.out is None:
+            v = v[..., :0]          # only the aux stream is read
         if aux is not None:
             A = aux.shape[-1]
             aux_heads = aux.view(B, N, self.heads, A // self.heads).transpose(1, 2).to(v.dtype)
             v = torch.cat([v, aux_heads], dim=-1)
-        if bias is not None:
-            bias = bias.to(q.dtype)
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
-        out = self.out(o[..., :self.head_dim].transpose(1, 2).reshape(B, N, D))
+        o = attention(q, k, v, bias, self.backend)
+        out = None
+        if self.out is not None:
+            out = self.out(o[..., :self.head_dim].transpose(1, 2).reshape(B, N, D))
         aux_out = None
         if aux is not None:
-            aux_out = o[..., self.head_dim:].transpose(1, 2).reshape(B, N, A).to(aux.dtype)
+            aux_out = o[..., o.shape[-1] - A // self.heads:].transpose(1, 2).reshape(B, N, A).to(aux.dtype)
         return out, aux_out
 
 
@@ -83,40 +92,38 @@ class RelativePositionBias(nn.Module):
         self.table = nn.Parameter(torch.zeros(heads, 2 * ref_grid - 1, 2 * ref_grid - 1))
         self.view_bias = nn.Parameter(torch.zeros(heads, 2))
 
-    def forward(self, views: int, rows: int, cols: int) -> torch.Tensor:
+    def forward(self, views: int, rows: int, cols: int) -> RelBias:
+        """The compact bias for this grid (never the [H, N, N] tensor: RelBias.dense() is the
+        reference the tests use)."""
         table = self.table
         if (2 * rows - 1, 2 * cols - 1) != tuple(table.shape[-2:]):
             table = F.interpolate(table[None], size=(2 * rows - 1, 2 * cols - 1), mode="bilinear",
                                   align_corners=True)[0]
-        yy, xx = torch.meshgrid(torch.arange(rows, device=table.device),
-                                torch.arange(cols, device=table.device), indexing="ij")
-        yy, xx = yy.reshape(-1), xx.reshape(-1)
-        dy = yy[:, None] - yy[None, :] + rows - 1
-        dx = xx[:, None] - xx[None, :] + cols - 1
-        spatial = table[:, dy, dx]                                   # [H, hw, hw]
-        same = torch.eye(views, dtype=torch.bool, device=table.device)
-        view_term = torch.where(same, self.view_bias[:, 1, None, None], self.view_bias[:, 0, None, None])
-        hw = rows * cols
-        bias = spatial[:, None, :, None, :] + view_term[:, :, None, :, None]   # [H,V,hw,V,hw]
-        return bias.expand(-1, views, hw, views, hw).reshape(-1, views * hw, views * hw)
+        return RelBias(table, self.view_bias, views, rows, cols)
 
 
 class Block(nn.Module):
     """Pre-norm (RMS) GQA block + GELU FFN. ``feats`` (pixel-align stream) is updated as
     f <- (f + A f) / 2 with A this block's attention weights: a convex combination of DINO
-    features, so the stream stays in DINO's feature space."""
+    features, so the stream stays in DINO's feature space.
 
-    def __init__(self, dim: int, heads: int, kv_heads: int, ffn_ratio: float):
+    ``tokens_out=False`` (the last block when only f is decoded): the token update (attention
+    output projection, norm2, FFN) is not built, as nothing would read it; forward returns
+    x unchanged. No parameter without a gradient, so DDP needs no unused-parameter scan."""
+
+    def __init__(self, dim: int, heads: int, kv_heads: int, ffn_ratio: float,
+                 attention: str = "auto", tokens_out: bool = True):
         super().__init__()
         self.norm1 = RMSNorm(dim)
-        self.attn = GroupedQueryAttention(dim, heads, kv_heads)
-        self.norm2 = RMSNorm(dim)
-        self.ffn = FeedForward(dim, ffn_ratio)
+        self.attn = GroupedQueryAttention(dim, heads, kv_heads, attention, project_out=tokens_out)
+        self.norm2 = RMSNorm(dim) if tokens_out else None
+        self.ffn = FeedForward(dim, ffn_ratio) if tokens_out else None
 
     def forward(self, x, bias=None, feats=None):
         h, agg = self.attn(self.norm1(x), bias, feats)
-        x = x + h
-        x = x + self.ffn(self.norm2(x))
+        if self.ffn is not None:
+            x = x + h
+            x = x + self.ffn(self.norm2(x))
         if feats is not None:
             feats = 0.5 * (feats + agg)
         return x, feats

@@ -5,7 +5,8 @@ Data flow for B scenes with V input views of H x W pixels, patch P, grid h = H/P
   DINO f   frozen ViT-S/14-reg4 on the image resized to (14h, 14w): its 14 px token map is
            exactly the h x w reconstruction grid (P=8: 448 px for 256, 896 px for 512)
   blocks   GQA over all views' tokens jointly; with pixel-align on, every block also applies its
-           own attention weights softmax(QK^T/sqrt(d_head) + B) to the DINO stream f
+           own attention weights softmax(QK^T/sqrt(d_head) + B) to the DINO stream f; B is
+           applied inside the attention from a small per-head table (hcmodel.attention)
   decoder  1x1 conv on the token grid -> P*P*C channels -> pixel shuffle -> per-pixel Gaussians
 """
 from __future__ import annotations
@@ -59,11 +60,17 @@ class HumanCrafter(nn.Module):
         P = cfg.patch_size
         in_ch = 3 + cfg.prior_channels + (6 if cfg.camera_embedding else 0)
         self.patch_embed = nn.Conv2d(in_ch, cfg.d_model, P, P)   # == patchify + linear
-        self.blocks = nn.ModuleList([Block(cfg.d_model, cfg.n_heads, cfg.n_kv_heads, cfg.ffn_ratio)
-                                     for _ in range(cfg.n_blocks)])
+        # decode_tokens=false with pixel-align decodes f only: the last block's token update
+        # and the final norm would feed nothing, so they are not built (DDP then needs no
+        # unused-parameter scan)
+        self.tokens_decoded = cfg.decode_tokens or not cfg.pixel_align
+        self.blocks = nn.ModuleList([
+            Block(cfg.d_model, cfg.n_heads, cfg.n_kv_heads, cfg.ffn_ratio, cfg.attention,
+                  tokens_out=self.tokens_decoded or i < cfg.n_blocks - 1)
+            for i in range(cfg.n_blocks)])
         self.rel_bias = nn.ModuleList([RelativePositionBias(cfg.n_heads, cfg.rel_bias_grid)
                                        for _ in range(cfg.n_blocks)]) if cfg.rel_pos_bias else None
-        self.norm = RMSNorm(cfg.d_model)
+        self.norm = RMSNorm(cfg.d_model) if self.tokens_decoded else None
 
         self.dino: DinoV2 | None = None
         self.feature_source = None
@@ -166,12 +173,13 @@ class HumanCrafter(nn.Module):
                 feats = feats.reshape(B, V * h * w, cfg.dino_dim)
 
         for i, block in enumerate(self.blocks):
-            bias = self.rel_bias[i](V, h, w)[None] if self.rel_bias is not None else None
+            bias = self.rel_bias[i](V, h, w) if self.rel_bias is not None else None
             if cfg.grad_checkpointing and torch.is_grad_enabled():
                 x, feats = checkpoint(block, x, bias, feats, use_reentrant=False)
             else:
                 x, feats = block(x, bias, feats)
-        x = self.norm(x)
+        if self.norm is not None:
+            x = self.norm(x)
 
         if cfg.pixel_align:
             dec = torch.cat([x, feats], -1) if cfg.decode_tokens else feats

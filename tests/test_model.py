@@ -150,12 +150,9 @@ def test_forward_backward_shapes(name, views):
     assert head["dino"].shape == (B, 3, 384, H, W)
     loss = r["rgb"].mean() + r["alpha"].mean() + head["logits"].logsumexp(2).mean() + head["dino"].mean()
     loss.backward()
+    # every parameter is used (decode_tokens=false builds no last-block token update): DDP
+    # needs no unused-parameter scan
     no_grad = {n for n, p in model.named_parameters() if p.requires_grad and p.grad is None}
-    if cfg.model.pixel_align and not cfg.model.decode_tokens:
-        # the decoder reads only the DINO stream: the last block's token update is unused
-        last = f"blocks.{cfg.model.n_blocks - 1}."
-        no_grad = {n for n in no_grad if not (n.startswith((last + "ffn", last + "norm2", last + "attn.out"))
-                                               or n == "norm.weight")}
     assert not no_grad, f"parameters without gradient: {sorted(no_grad)}"
     grads = [p.grad for p in model.trainable_parameters() if p.grad is not None]
     assert model.dino is None or all(p.grad is None for p in model.dino.parameters())
@@ -244,10 +241,10 @@ def test_pixel_align_aggregation_equals_explicit_softmax():
         rel.view_bias.normal_()
     N = V * rows * cols
     x, f = torch.randn(2, N, dim), torch.randn(2, N, d2)
-    bias = rel(V, rows, cols)[None]
+    bias = rel(V, rows, cols)
     _, f_out = block(x, bias, f)
     q, k, _ = block.attn.qk(block.norm1(x))
-    weights = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(dim // heads) + bias, dim=-1)
+    weights = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(dim // heads) + bias.dense(), dim=-1)
     f_heads = f.view(2, N, heads, d2 // heads).transpose(1, 2)
     agg = (weights @ f_heads).transpose(1, 2).reshape(2, N, d2)
     torch.testing.assert_close(f_out, 0.5 * (f + agg), atol=1e-5, rtol=1e-5)
@@ -262,10 +259,10 @@ def test_relative_position_bias_layout():
     with torch.no_grad():
         rel.table.copy_(torch.arange(2 * 25, dtype=torch.float32).view(2, 5, 5))
         rel.view_bias.copy_(torch.tensor([[0.0, 100.0], [0.0, 100.0]]))
-    b = rel(2, 3, 3)                                   # [2, 18, 18]
+    b = rel(2, 3, 3).dense()                           # [2, 18, 18]
     # token 0 = (view 0, row 0, col 0); token 5 = (view 0, row 1, col 2): dy = -1, dx = -2
     assert b[0, 0, 5] == rel.table[0, -1 + 2, -2 + 2] + 100
     assert b[0, 0, 9 + 5] == rel.table[0, 1, 0]        # same offset, other view
     # other grid sizes reuse the table through resizing (same centre value = zero offset)
-    b2 = rel(1, 5, 5)
+    b2 = rel(1, 5, 5).dense()
     assert b2.shape == (2, 25, 25) and torch.allclose(b2[0, 0, 0], rel.table[0, 2, 2] + 100)
