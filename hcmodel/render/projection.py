@@ -13,9 +13,10 @@ import torch
 
 ALPHA_THRESHOLD = 1.0 / 255.0   # splats below this alpha are skipped (3DGS / gsplat)
 MAX_ALPHA = 0.99                # alpha cap (3DGS / gsplat)
-# Largest Mahalanobis radius at which alpha can still reach ALPHA_THRESHOLD:
-# 0.99 * exp(-0.5 k^2) = 1/255  ->  k = sqrt(2 ln(0.99 * 255)) ~= 3.33
-MAX_EXTENT_SIGMA = math.sqrt(2.0 * math.log(MAX_ALPHA / ALPHA_THRESHOLD))
+# Largest Mahalanobis radius at which alpha can still reach ALPHA_THRESHOLD: alpha is
+# min(0.99, o exp(-0.5 k^2)), and the cap only binds near the centre, so at the edge it is the
+# raw opacity that counts: 1 * exp(-0.5 k^2) = 1/255  ->  k = sqrt(2 ln 255) ~= 3.33
+MAX_EXTENT_SIGMA = math.sqrt(2.0 * math.log(1.0 / ALPHA_THRESHOLD))
 
 
 def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
@@ -97,7 +98,8 @@ def project_gaussians(means, quats, scales, opacities, K, w2c, width: int, heigh
     with torch.no_grad():
         mid = 0.5 * (a + c)
         lam_max = mid + (mid * mid - det).clamp_min(0.1).sqrt()
-        opac = opacities[:, None, :].expand_as(z).clamp(max=MAX_ALPHA)
+        # the raw opacity, not the 0.99-capped one: o > 0.99 reaches 1/255 slightly farther
+        opac = opacities[:, None, :].expand_as(z)
         extent = (2.0 * torch.log((opac / ALPHA_THRESHOLD).clamp_min(1.0))).sqrt()
         radii = extent * lam_max.sqrt()
         u, v = means2d[..., 0], means2d[..., 1]
