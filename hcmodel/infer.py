@@ -193,7 +193,7 @@ def infer(ckpt: str | os.PathLike, out_dir: str | os.PathLike, images: list[str]
     nW = torch.stack([c[2] for c in novel_cams])[None].to(dev)
     rgbs, segs = [], []
     for i in range(0, nK.shape[1], 4):
-        r = g.render(nK[:, i:i + 4], nW[:, i:i + 4], S, S)
+        r = g.render(nK[:, i:i + 4], nW[:, i:i + 4], S, S, min_opacity=cfg.model.min_opacity)
         rgbs.append(r["rgb"][0])
         segs.append(model.semantic_head(r["features"])["logits"][0].argmax(1))
     rgbs, segs = torch.cat(rgbs), torch.cat(segs)

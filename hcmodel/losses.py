@@ -6,8 +6,11 @@
 f = frozen DINOv2 features of the ground-truth target view on the model's token grid (h x w);
 f^ = the rendered semantic features, area-pooled to h x w, then projected to DINO space by the
 semantic head's bias-free linear map (pooling and a linear map commute, so this equals pooling
-the full-resolution projection at 1/P² of the memory). Class logits are computed at full
-resolution. A term whose weight is 0 or whose input is missing (no labels in the batch, no DINO)
+the full-resolution projection at 1/P² of the memory). The rendered features are
+alpha-premultiplied, so a token covered a fraction c of its area holds ~c x a feature and
+cosine's gradient grows as 1/c; L_dist is therefore a mean over tokens weighted by c = the
+ground truth alpha pooled to the token (empty tokens drop out, edge tokens count by area).
+Class logits are computed at full resolution. Renders drop Gaussians below model.min_opacity. A term whose weight is 0 or whose input is missing (no labels in the batch, no DINO)
 still adds 0 x its output so every parameter gets a gradient (DDP needs no unused-parameter scan).
 """
 from __future__ import annotations
@@ -44,7 +47,8 @@ class RenderForward(nn.Module):
         tK, tw2c = batch["target_K"], batch["target_w2c"]
         T = tK.shape[1]
         step = target_chunk or T
-        parts = [out.gaussians.render(tK[:, i:i + step], tw2c[:, i:i + step], W, H)
+        parts = [out.gaussians.render(tK[:, i:i + step], tw2c[:, i:i + step], W, H,
+                                      min_opacity=cfg.min_opacity)
                  for i in range(0, T, step)]
         render = {k: torch.cat([p[k] for p in parts], 1) for k in parts[0]}
         feats = render["features"]                                       # [B,T,F,H,W] fp32
@@ -63,6 +67,17 @@ class RenderForward(nn.Module):
 
 def cosine_distance(pred: torch.Tensor, target: torch.Tensor, dim: int = 2) -> torch.Tensor:
     return 1 - F.cosine_similarity(pred.float(), target.float(), dim=dim, eps=1e-6)
+
+
+def coverage_weighted_distance(pred: torch.Tensor, target: torch.Tensor,
+                               alpha: torch.Tensor) -> torch.Tensor:
+    """sum_t c_t (1 - cos(pred_t, target_t)) / sum_t c_t over tokens t of pred/target
+    [B,T,D,h,w], c_t = ``alpha`` [B,T,1,H,W] (ground-truth mask) averaged over the token's area.
+    0 (still connected to pred) when no token is covered."""
+    B, T, _, h, w = pred.shape
+    cov = F.adaptive_avg_pool2d(alpha.flatten(0, 1).float(), (h, w)).reshape(B, T, h, w)
+    dist = cosine_distance(pred, target)                                  # [B,T,h,w]
+    return (cov * dist).sum() / cov.sum().clamp_min(1e-6)
 
 
 class Objective:
@@ -84,7 +99,8 @@ class Objective:
             terms["lpips"] = self.lpips(ensure_min_size(rgb), ensure_min_size(gt)).mean()
         zero = 0.0 * (pred["dino_pred"].float().mean() + pred["logits"].float().mean())
         if pred["dino_target"] is not None:
-            terms["dist"] = cosine_distance(pred["dino_pred"], pred["dino_target"]).mean()
+            terms["dist"] = coverage_weighted_distance(pred["dino_pred"], pred["dino_target"],
+                                                       gt_alpha)
         labels = batch["target_labels"]
         n_lab = (labels != IGNORE).sum()
         if n_lab > 0:
