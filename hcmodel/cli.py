@@ -67,13 +67,14 @@ def eval_(shards: Path = typer.Argument(..., help="shards folder"),
           max_scans: Optional[int] = typer.Option(None, help="evaluate the first N scans only"),
           out: Optional[Path] = typer.Option(None, "--out", "-o", help="metrics JSON path"),
           set_: Optional[List[str]] = typer.Option(None, "--set", help="key.sub=value on the saved config")):
-    """Print the paper's table row (PSNR, SSIM, LPIPS, mIoU, Acc) and write metrics JSON."""
+    """Print the paper's table row (PSNR, SSIM, LPIPS, mIoU, mAcc; + pixel accuracies) and write metrics JSON."""
     from .evaluate import evaluate, format_table
     m = evaluate(ckpt, shards, split=split, overrides=normalize_overrides(set_),
                  resolution=resolution, max_scans=max_scans, out_json=out)
     typer.echo(format_table({f"{Path(m['checkpoint']).parent.parent.name}@{m['step']}": m}))
     if "majority_miou" in m:
-        typer.echo(f"(majority-class baseline: mIoU {m['majority_miou']:.3f}, Acc {m['majority_acc']:.3f}; "
+        typer.echo(f"(majority-class baseline: mIoU {m['majority_miou']:.3f}, mAcc {m['majority_macc']:.3f}, "
+                   f"pixel Acc {m['majority_acc']:.3f}, foreground {m['majority_acc_fg']:.3f}; "
                    f"{m['n_images']} views of {m['n_scans']} scans at {m['resolution']}²)")
     typer.echo(f"metrics: {m['metrics_json']}")
 

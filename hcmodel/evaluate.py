@@ -1,4 +1,5 @@
-"""Evaluation on a split of a shards folder: the paper's table row (PSNR, SSIM, LPIPS, mIoU, Acc).
+"""Evaluation on a split of a shards folder: the paper's table row (PSNR, SSIM, LPIPS, mIoU, mAcc)
+plus overall and foreground pixel accuracy.
 
     from hcmodel.evaluate import evaluate
     metrics = evaluate("runs/demo", "shards", split="val")     # checkpoint file or run folder
@@ -6,7 +7,7 @@
 Per val scan: the fixed input views (``data.eval_input_views``, first k_v), targets = every
 ``data.eval_view_stride``-th view of ``data.target_tiers`` plus every labelled view (inputs
 excluded); PSNR/SSIM/LPIPS over all target views (rendered on a black background, like the
-data), mIoU/accuracy over the labelled pixels of the labelled target views. The resolution is
+data), mIoU/accuracies over the labelled pixels of the labelled target views. The resolution is
 the last training stage's unless given.
 """
 from __future__ import annotations
@@ -23,7 +24,7 @@ from .data import ShardViews, collate, to_device
 from .losses import RenderForward
 from .metrics import IGNORE, MetricAccumulator, majority_baseline, segmentation_scores
 
-TABLE_KEYS = ("psnr", "ssim", "lpips", "miou", "acc")
+TABLE_KEYS = ("psnr", "ssim", "lpips", "miou", "macc", "acc", "acc_fg")
 
 
 def _autocast(device: torch.device, cfg: Config):
@@ -71,14 +72,16 @@ def evaluate_model(model, cfg: Config, shards, split: str = "val", device="cpu",
 
 
 def format_table(rows: dict[str, dict]) -> str:
-    """Markdown table rows in the paper's column order (PSNR↑ SSIM↑ LPIPS↓ mIoU↑ Acc↑)."""
-    lines = ["| run | PSNR ↑ | SSIM ↑ | LPIPS ↓ | mIoU ↑ | Acc. ↑ |", "|---|---|---|---|---|---|"]
+    """Markdown table rows in the paper's column order (PSNR↑ SSIM↑ LPIPS↓ mIoU↑ mAcc↑), then
+    the two pixel accuracies: over all labelled pixels (Background included) and over
+    foreground (non-Background) pixels only."""
+    lines = ["| run | PSNR ↑ | SSIM ↑ | LPIPS ↓ | mIoU ↑ | mAcc (class mean) ↑ | "
+             "pixel Acc (all) ↑ | pixel Acc (foreground) ↑ |", "|---|---|---|---|---|---|---|---|"]
     for name, m in rows.items():
         def f(k, d):
             v = m.get(k, math.nan)
             return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{d}f}"
-        lines.append(f"| {name} | {f('psnr', 3)} | {f('ssim', 3)} | {f('lpips', 3)} | "
-                     f"{f('miou', 3)} | {f('acc', 3)} |")
+        lines.append(f"| {name} | " + " | ".join(f(k, 3) for k in TABLE_KEYS) + " |")
     return "\n".join(lines)
 
 
@@ -112,6 +115,7 @@ def evaluate(ckpt: str | os.PathLike, shards_dir: str | os.PathLike, split: str 
         base = majority_baseline(conf, maj)
         m["majority_class"] = maj
         m["majority_miou"], m["majority_acc"] = base["miou"], base["acc"]
+        m["majority_macc"], m["majority_acc_fg"] = base["macc"], base["acc_fg"]
     m["iou_per_class"] = segmentation_scores(conf)["iou"]
     m["checkpoint"] = str(path)
     m["step"] = int(ck["step"])

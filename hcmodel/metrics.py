@@ -1,10 +1,13 @@
-"""Evaluation metrics of the paper's tables: PSNR, SSIM, LPIPS (novel views), mIoU, pixel accuracy.
+"""Evaluation metrics of the paper's tables: PSNR, SSIM, LPIPS (novel views), mIoU, accuracies.
 
 Images are RGB [..., 3, H, W] in [0, 1]; metrics are per image, averaged by the caller
 (:class:`MetricAccumulator`). Segmentation uses a confusion matrix accumulated over all pixels
 of all evaluated views (labels 255 ignored): IoU_c = TP / (TP + FP + FN) over classes present in
 the ground truth or the prediction, mIoU = their mean (Background included, as in Sapiens'
-28-class protocol); accuracy = correct / labelled pixels.
+28-class protocol). Three accuracies, because they differ a lot here (Background alone is ~70 %
+of the labelled pixels): ``acc`` = correct / labelled pixels (overall pixel accuracy),
+``macc`` = mean over classes present in the ground truth of correct_c / pixels_c (the
+"mAcc" of segmentation papers), ``acc_fg`` = pixel accuracy over non-Background pixels.
 """
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 IGNORE = 255
+BACKGROUND = 0   # Sapiens class 0 (hcdata/classes.py)
 
 
 def psnr(pred: torch.Tensor, target: torch.Tensor, max_val: float = 1.0) -> torch.Tensor:
@@ -64,15 +68,23 @@ def confusion_matrix(pred: torch.Tensor, target: torch.Tensor, num_classes: int,
 
 
 def segmentation_scores(conf: torch.Tensor) -> dict[str, float]:
-    """mIoU (over classes present in GT or prediction), pixel accuracy, per-class IoU (NaN absent)."""
+    """From a confusion matrix (rows GT): mIoU (over classes present in GT or prediction),
+    pixel accuracy ``acc``, mean class accuracy ``macc`` (classes present in GT), foreground
+    pixel accuracy ``acc_fg`` (GT not Background), per-class IoU (NaN where absent)."""
     conf = conf.double()
     tp = conf.diag()
-    union = conf.sum(0) + conf.sum(1) - tp
+    gt = conf.sum(1)
+    union = conf.sum(0) + gt - tp
     present = union > 0
     iou = torch.where(present, tp / union.clamp_min(1), torch.full_like(tp, math.nan))
     total = conf.sum()
+    in_gt = gt > 0
+    fg = torch.arange(len(gt)) != BACKGROUND
+    fg_total = gt[fg].sum()
     return {"miou": float(iou[present].mean()) if present.any() else math.nan,
             "acc": float(tp.sum() / total) if total > 0 else math.nan,
+            "macc": float((tp[in_gt] / gt[in_gt]).mean()) if in_gt.any() else math.nan,
+            "acc_fg": float(tp[fg].sum() / fg_total) if fg_total > 0 else math.nan,
             "iou": iou.tolist()}
 
 
@@ -120,5 +132,6 @@ class MetricAccumulator:
                "lpips": self.sums["lpips"] / n if self.lpips is not None else math.nan,
                "n_images": self.count}
         seg = segmentation_scores(self.conf)
-        out.update(miou=seg["miou"], acc=seg["acc"], n_label_pixels=int(self.conf.sum()))
+        out.update(miou=seg["miou"], acc=seg["acc"], macc=seg["macc"], acc_fg=seg["acc_fg"],
+                   n_label_pixels=int(self.conf.sum()))
         return out

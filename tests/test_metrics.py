@@ -72,6 +72,21 @@ def test_miou_and_accuracy_by_hand():
     # majority class 0 everywhere: IoU_0 = 3/7, classes 1 and 2 get 0 -> mIoU 1/7, Acc 3/7
     base = majority_baseline(conf, 0)
     assert base["miou"] == pytest.approx((3 / 7) / 3) and base["acc"] == pytest.approx(3 / 7)
+    # mean class accuracy over GT classes 0, 1, 2: 2/3, 2/2, 1/2; foreground (GT != 0): 3 of 4
+    assert s["macc"] == pytest.approx((2 / 3 + 1 + 0.5) / 3)
+    assert s["acc_fg"] == pytest.approx(3 / 4)
+    assert base["macc"] == pytest.approx(1 / 3) and base["acc_fg"] == 0.0
+
+
+def test_eval_table_names_each_accuracy():
+    from hcmodel.evaluate import format_table
+    t = format_table({"r": {"psnr": 20.0, "ssim": 0.9, "lpips": math.nan, "miou": 0.5,
+                            "macc": 0.61, "acc": 0.82, "acc_fg": 0.43}}).splitlines()
+    head = [c.strip() for c in t[0].split("|")[1:-1]]
+    row = [c.strip() for c in t[2].split("|")[1:-1]]
+    cols = dict(zip(head, row))
+    assert cols["mAcc (class mean) ↑"] == "0.610" and cols["pixel Acc (all) ↑"] == "0.820"
+    assert cols["pixel Acc (foreground) ↑"] == "0.430" and cols["LPIPS ↓"] == "n/a"
 
 
 def test_accumulator_averages_per_image():
