@@ -106,3 +106,37 @@ def test_position_embedding_resizing(random_dino):
         random_dino(torch.rand(1, 3, 30, 28))
     # resizing to a grid gives exactly that token map
     assert random_dino(torch.rand(1, 3, 64, 48), grid=(4, 3)).shape == (1, 384, 4, 3)
+
+
+def test_matches_hugging_face_dinov2_with_registers(tmp_path):
+    """Our ViT against transformers' Dinov2WithRegistersModel holding the same random weights
+    (every parameter randomised, layer scales and norms included), saved by HF as safetensors
+    and loaded through our key mapping. HF takes ImageNet-normalised pixels (its image processor
+    is not used); ours takes [0, 1] RGB and normalises itself. The pretraining grid (518 px,
+    37 x 37 tokens) needs no position-embedding resizing, where the two libraries' rules differ
+    (Meta's scale factor (n + 0.1) / 37 here, HF: exact size with antialiasing)."""
+    transformers = pytest.importorskip("transformers")
+    cfg = transformers.Dinov2WithRegistersConfig(
+        hidden_size=384, num_hidden_layers=12, num_attention_heads=6, mlp_ratio=4,
+        num_register_tokens=4, image_size=518, patch_size=14, layer_norm_eps=1e-6)
+    torch.manual_seed(0)
+    hf = transformers.Dinov2WithRegistersModel(cfg).eval()
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for name, p in hf.named_parameters():
+            if "lambda1" in name:
+                p.copy_(0.2 + 0.8 * torch.rand(p.shape, generator=g))
+            elif "norm" in name and name.endswith("weight"):
+                p.copy_(1 + 0.2 * torch.randn(p.shape, generator=g))
+            else:
+                p.copy_(0.05 * torch.randn(p.shape, generator=g))
+    hf.save_pretrained(tmp_path)
+    ours = load_dinov2(tmp_path / "model.safetensors")
+    img = torch.rand(1, 3, 518, 518, generator=g)
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    with torch.no_grad():
+        want = hf(pixel_values=(img - mean) / std).last_hidden_state[:, 1 + 4:]   # patch tokens
+        got = ours(img)
+    assert got.shape == (1, 384, 37, 37)
+    torch.testing.assert_close(got.flatten(2).transpose(1, 2), want, atol=2e-4, rtol=1e-4)
