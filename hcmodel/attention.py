@@ -40,25 +40,39 @@ class RelBias:
         return self.views * self.rows * self.cols
 
     def rows_of(self, start: int, stop: int) -> torch.Tensor:
-        """B[:, start:stop, :] as a dense [H, stop - start, N] tensor (one query block)."""
+        """B[:, start:stop, :] as a dense [H, stop - start, N] tensor (one query block).
+
+        The spatial term depends only on positions within a view, so it is gathered once for
+        the block's rows against one view's keys ([H, rows, hw]) and reused for every key
+        view, each plus that view's same/other term."""
         dev = self.table.device
         hw = self.rows * self.cols
-        q = torch.arange(start, stop, device=dev)
-        k = torch.arange(self.tokens, device=dev)
-        qv, qr, qc = q // hw, (q % hw) // self.cols, q % self.cols
-        kv, kr, kc = k // hw, (k % hw) // self.cols, k % self.cols
         width = 2 * self.cols - 1
-        offset = (qr[:, None] - kr[None, :] + self.rows - 1) * width + (qc[:, None] - kc[None, :] + self.cols - 1)
-        same = qv[:, None] == kv[None, :]
-        # one gather from [H, 2 * table]: the first half adds the other-view term, the second
-        # the same-view term
-        both = (self.table.flatten(1)[:, None, :] + self.view_bias[:, :, None]).flatten(1)
-        index = offset + same.long() * (width * (2 * self.rows - 1))
-        return both[:, index]
+        q = torch.arange(start, stop, device=dev)
+        k = torch.arange(hw, device=dev)
+        # flat index of (dy + rows - 1, dx + cols - 1) = a(query) - b(key)
+        a = ((q % hw) // self.cols + self.rows - 1) * width + q % self.cols + self.cols - 1
+        b = (k // self.cols) * width + k % self.cols
+        spatial = self.table.flatten(1)[:, a[:, None] - b[None, :]]           # [H, n, hw]
+        q_view = q // hw
+        parts = [spatial + torch.where(q_view == v, self.view_bias[:, 1, None],
+                                       self.view_bias[:, 0, None])[:, :, None]
+                 for v in range(self.views)]
+        return torch.cat(parts, dim=2) if self.views > 1 else parts[0]
 
     def dense(self) -> torch.Tensor:
-        """All of B, [H, N, N] (the reference; memory heads x N²)."""
-        return self.rows_of(0, self.tokens)
+        """All of B, [H, N, N] (the reference; memory heads x N²). Built like the dense SDPA
+        mask before issue 14: a [H, hw, hw] spatial gather broadcast over view pairs."""
+        dev = self.table.device
+        yy, xx = torch.meshgrid(torch.arange(self.rows, device=dev),
+                                torch.arange(self.cols, device=dev), indexing="ij")
+        yy, xx = yy.reshape(-1), xx.reshape(-1)
+        spatial = self.table[:, yy[:, None] - yy[None, :] + self.rows - 1,
+                             xx[:, None] - xx[None, :] + self.cols - 1]          # [H, hw, hw]
+        same = torch.eye(self.views, dtype=torch.bool, device=dev)
+        view = torch.where(same, self.view_bias[:, 1, None, None], self.view_bias[:, 0, None, None])
+        hw, V = self.rows * self.cols, self.views
+        return (spatial[:, None, :, None, :] + view[:, :, None, :, None]).reshape(-1, V * hw, V * hw)
 
 
 def flex_available() -> bool:

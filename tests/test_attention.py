@@ -42,14 +42,14 @@ def test_bias_layout_by_loop():
     H, V, rows, cols = 2, 2, 3, 4
     rb = random_bias(H, V, rows, cols)
     hw = rows * cols
-    dense = rb.dense()
+    dense = torch.cat([rb.rows_of(0, 5), rb.rows_of(5, 17), rb.rows_of(17, V * hw)], dim=1)
     for i in range(V * hw):
         for j in range(V * hw):
             vi, ri, ci = i // hw, (i % hw) // cols, i % cols
             vj, rj, cj = j // hw, (j % hw) // cols, j % cols
             want = rb.table[:, ri - rj + rows - 1, ci - cj + cols - 1] + rb.view_bias[:, int(vi == vj)]
             torch.testing.assert_close(dense[:, i, j], want, rtol=0, atol=0)
-    torch.testing.assert_close(dense, old_dense_bias(rb.table, rb.view_bias, V, rows, cols))
+    torch.testing.assert_close(rb.dense(), dense, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("chunk", [1, 5, 7, 100])
