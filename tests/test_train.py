@@ -186,3 +186,14 @@ def test_preset_camera_matches_rig(shards):
         cam = scan.camera(name)
         np.testing.assert_allclose(w2c[:3, :3].numpy(), cam.w2c[:3, :3], atol=0.05)  # same direction
         np.testing.assert_allclose(K.numpy(), cam.K, rtol=1e-4)
+        # camera centres -R^T t: the preset's is on the nominal ring (paper's global scale 1.4
+        # x 2 = 2.8 at azimuth 30° per index); the rig starts there and moves the tier back in
+        # 4 % steps until the scan fits (hcdata/rig.py), so it is as far or farther, same side
+        az = math.radians(30 * int(name[-3:]))
+        centre = -(w2c[:3, :3].T @ w2c[:3, 3]).numpy()
+        np.testing.assert_allclose(centre, [2.8 * math.sin(az), 0.0, 2.8 * math.cos(az)], atol=1e-5)
+        rig_centre = -(cam.w2c[:3, :3].T @ cam.w2c[:3, 3])
+        ratio = np.linalg.norm(rig_centre) / np.linalg.norm(centre)
+        assert 1.0 - 1e-3 <= ratio <= 1.04 ** 8, (name, centre, rig_centre)
+        np.testing.assert_allclose(centre / np.linalg.norm(centre),
+                                   rig_centre / np.linalg.norm(rig_centre), atol=0.02)
