@@ -133,22 +133,8 @@ def _chunked(q, k, v, bias: RelBias, chunk: int | None):
     return torch.cat(outs, dim=2)
 
 
-_COMPILED_FLEX = None
-
-
-def _flex_fn():
-    global _COMPILED_FLEX
-    if _COMPILED_FLEX is None:
-        from torch.nn.attention.flex_attention import flex_attention
-        _COMPILED_FLEX = torch.compile(flex_attention, dynamic=False)
-    return _COMPILED_FLEX
-
-
-def relative_score_mod(bias: RelBias):
-    """FlexAttention score_mod adding B[h, q_idx, kv_idx] from the compact table (fp32)."""
-    table = bias.table.float()
-    view_bias = bias.view_bias.float()
-    rows, cols = bias.rows, bias.cols
+def relative_score_mod(table: torch.Tensor, view_bias: torch.Tensor, rows: int, cols: int):
+    """FlexAttention score_mod adding B[h, q_idx, kv_idx] from the compact table."""
     hw = rows * cols
 
     def score_mod(score, b, h, q_idx, kv_idx):
@@ -161,15 +147,30 @@ def relative_score_mod(bias: RelBias):
     return score_mod
 
 
+def _flex_attention_rel(q, k, v, table, view_bias, rows: int, cols: int):
+    from torch.nn.attention.flex_attention import flex_attention
+    return flex_attention(q, k, v, score_mod=relative_score_mod(table, view_bias, rows, cols))
+
+
+_COMPILED = None
+
+
+def _compiled_flex():
+    # compile the function that builds the score_mod (not flex_attention alone): the closure is
+    # then traced, not guarded on, so a new table every step does not recompile
+    global _COMPILED
+    if _COMPILED is None:
+        _COMPILED = torch.compile(_flex_attention_rel, dynamic=False)
+    return _COMPILED
+
+
 def _flex(q, k, v, bias: RelBias, compiled: bool = True):
     dv = v.shape[-1]
-    # the Triton template wants power-of-two head dims; zero columns of v change nothing
+    # the Triton template wants head dims >= 16 (powers of two are its fast case); zero
+    # columns of v change nothing and are sliced off
     padded = max(16, 1 << (dv - 1).bit_length())
     if padded != dv:
         v = F.pad(v, (0, padded - dv))
-    if compiled:
-        fn = _flex_fn()
-    else:
-        from torch.nn.attention.flex_attention import flex_attention as fn
-    out = fn(q, k, v, score_mod=relative_score_mod(bias))
+    fn = _compiled_flex() if compiled else _flex_attention_rel
+    out = fn(q, k, v, bias.table.float(), bias.view_bias.float(), bias.rows, bias.cols)
     return out[..., :dv]
