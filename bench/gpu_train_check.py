@@ -51,6 +51,7 @@ def main() -> None:
     a = ap.parse_args()
     if not torch.cuda.is_available():
         raise SystemExit("needs a CUDA device")
+    from hcmodel.attention import resolve_backend
     from hcmodel.config import load_config
     from hcmodel.losses import Objective, RenderForward
     from hcmodel.network import HumanCrafter, count_parameters
@@ -71,7 +72,8 @@ def main() -> None:
                             betas=tuple(cfg.train.betas), fused=True)
     print(f"{torch.cuda.get_device_name()}, gsplat {'yes' if gsplat_available() else 'NO (torch rasterizer)'}, "
           f"params {count_parameters(model)}, res {a.res}², batch {a.batch}, precision {cfg.train.precision}, "
-          f"grad_checkpointing {cfg.model.grad_checkpointing}")
+          f"grad_checkpointing {cfg.model.grad_checkpointing}, attention "
+          f"{resolve_backend(cfg.model.attention, dev)}")
 
     if a.shards:
         from hcmodel.data import ResumableSampler, ShardViews, make_loader, to_device
