@@ -41,7 +41,7 @@ def annotate_command(
     annotation/prompts.json and annotation/record.json.
     """
     from . import consistency
-    from .engine import EngineError, make_engine
+    from .engines import EngineError, make_engine
     from .session import Annotation, AnnotationError, resolve_scan_dir
 
     try:

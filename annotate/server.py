@@ -32,7 +32,7 @@ from pathlib import Path
 from hcdata import format as fmt
 from hcdata.classes import CLASS_NAMES, PALETTE
 
-from .engine import EngineError
+from .engines import EngineError
 from .session import Annotation, AnnotationError
 
 STATIC_DIR = Path(__file__).parent / "static"
@@ -76,7 +76,7 @@ class Handler(BaseHTTPRequestHandler):
     ann: Annotation  # set on the subclass made by make_server
     quiet = True
 
-    def log_message(self, fmt_, *args):  # noqa: N802 - stdlib name
+    def log_message(self, fmt_, *args):
         if not self.quiet:
             super().log_message(fmt_, *args)
 
@@ -162,13 +162,13 @@ class Handler(BaseHTTPRequestHandler):
         except Exception as e:  # report, keep serving
             self._json({"error": f"{type(e).__name__}: {e}"}, 500)
 
-    def do_GET(self):  # noqa: N802
+    def do_GET(self):
         self._handle("GET")
 
-    def do_HEAD(self):  # noqa: N802
+    def do_HEAD(self):
         self._handle("GET")
 
-    def do_POST(self):  # noqa: N802
+    def do_POST(self):
         self._handle("POST")
 
     # ------------------------------------------------------------ routes

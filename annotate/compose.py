@@ -1,0 +1,169 @@
+"""Prompts -> masks -> label maps: the layer order of docs/annotate.md ("Overlap priority").
+
+Layers of a view's label map, lowest first:
+  1. outside the scan mask (alpha == 0): 0 (Background), never changed;
+  2. body prior: the ``parts`` pass inside the scan mask (255 where no body part);
+  3. propagated prior: labels warped from the views in ``prior_from`` (their own layers 4-5
+     plus body prior, never their propagated prior, so there is no recursion);
+  4. one mask per (class, object), in order of the object's first point: later objects win;
+  5. brush strokes in order; the eraser puts back layers 1-3 under it.
+Masks and strokes are clipped to the scan mask. Holes and disconnected parts are kept as is.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import cv2
+import numpy as np
+
+from hcdata.classes import IGNORE, body_prior_labels
+
+from .engines import Prediction
+
+
+class _LRU(OrderedDict):
+    def __init__(self, capacity: int):
+        super().__init__()
+        self.capacity = capacity
+
+    def get(self, key, default=None):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        return default
+
+    def put(self, key, value):
+        self[key] = value
+        self.move_to_end(key)
+        while len(self) > self.capacity:
+            self.popitem(last=False)
+
+
+
+class Composer:
+    """Mixin of Annotation: masks per object and the composed label maps (cached)."""
+
+    @staticmethod
+    def object_key(cls: int, obj: int = 0) -> str:
+        return f"{cls}:{obj}"
+
+    def objects(self, view: str) -> list[tuple[str, list[dict]]]:
+        """(key, points) per (class, object) in order of first point: the overlap order."""
+        groups: dict[str, list[dict]] = {}
+        for p in self.state["views"][view]["points"]:
+            groups.setdefault(self.object_key(p["class"], p.get("object", 0)), []).append(p)
+        return list(groups.items())
+
+    def predict_object(self, view: str, pts: list[dict]) -> Prediction | None:
+        """The object's prediction: SAM is run along the click chain, feeding each step's
+        low-res mask into the next (one decoder call per new click; prefixes are cached)."""
+        if not any(p["positive"] for p in pts):
+            return None
+        chain = tuple((round(p["x"], 3), round(p["y"], 3), p["positive"]) for p in pts)
+        key = (view, chain)
+        hit = self._pred.get(key)
+        if hit is not None:
+            return hit
+        emb = self.embedding(view)
+        region = self.pixels(view)["alpha"]
+        coords = np.array([c[:2] for c in chain], np.float64)
+        labels = np.array([1.0 if c[2] else 0.0 for c in chain], np.float32)
+        if self.engine.family == "classical":
+            pred = self.engine.predict(emb, coords, labels, None, region)
+        else:
+            start, low = 0, None
+            for i in range(len(chain) - 1, 0, -1):
+                low = self._low.get((view, chain[:i]))
+                if low is not None:
+                    start = i
+                    break
+            for i in range(start, len(chain)):
+                pred = self.engine.predict(emb, coords[: i + 1], labels[: i + 1], low, region)
+                low = pred.low_res[pred.best]
+                self._low.put((view, chain[: i + 1]), low)
+        self._pred.put(key, pred)
+        return pred
+
+    def masks(self, view: str) -> list[tuple[str, int, np.ndarray, int, int]]:
+        """(key, class, mask, chosen index, n candidates) per object, in overlap order."""
+        out = []
+        choices = self.state["views"][view]["choices"]
+        for key, pts in self.objects(view):
+            pred = self.predict_object(view, pts)
+            if pred is None:
+                continue
+            idx = choices.get(key, pred.best) % pred.n
+            out.append((key, pts[0]["class"], pred.mask(idx), idx, pred.n))
+        return out
+
+    # ------------------------------------------------------------ composing labels
+    def base_labels(self, view: str) -> np.ndarray:
+        """Layers 1-2: 0 outside the scan mask, the body part map inside (255 off the body)."""
+        px = self.pixels(view)
+        if "base" not in px:
+            if self.use_prior and px["parts"] is not None:
+                px["base"] = body_prior_labels(px["alpha"], px["parts"])
+            else:
+                px["base"] = np.where(px["alpha"], IGNORE, 0).astype(np.uint8)
+        return px["base"].copy()
+
+    def _compose(self, view: str, propagated: bool) -> np.ndarray:
+        px = self.pixels(view)
+        vs = self.state["views"][view]
+        lab = self.base_labels(view)
+        if propagated and vs["prior_from"]:
+            warped = self.propagated_prior(view)
+            m = px["alpha"] & (warped != IGNORE)
+            lab[m] = warped[m]
+        base = lab.copy()
+        for _key, cls, mask, _i, _n in self.masks(view):
+            np.copyto(lab, np.uint8(cls), where=mask)  # masks are already clipped to alpha
+        for s in vs["strokes"]:
+            m = stroke_mask(s, lab.shape) & px["alpha"]
+            lab[m] = base[m] if s["class"] is None else s["class"]
+        return lab
+
+    def own_labels(self, view: str) -> np.ndarray:
+        with self.lock:
+            if view not in self._own:
+                self._own[view] = self._compose(view, propagated=False)
+            return self._own[view]
+
+    def labels(self, view: str) -> np.ndarray:
+        """The view's label map (uint8 class ids, 255 = unlabelled)."""
+        with self.lock:
+            self.check_view(view)
+            if view not in self._labels:
+                if self.state["views"][view]["prior_from"]:
+                    self._labels[view] = self._compose(view, propagated=True)
+                else:
+                    self._labels[view] = self.own_labels(view)
+            return self._labels[view]
+
+
+    def _invalidate(self, views) -> None:
+        views = set(views)
+        # A view's propagated prior depends on its sources' own labels.
+        dependants = {v for v in self.views
+                      if set(self.state["views"].get(v, {}).get("prior_from", [])) & views}
+        for v in views:
+            self._own.pop(v, None)
+        for v in views | dependants:
+            self._labels.pop(v, None)
+            self._dirty.add(v)
+
+
+def stroke_mask(stroke: dict, shape) -> np.ndarray:
+    """Pixels whose centres lie within ``radius`` of the stroke's polyline."""
+    m = np.zeros(shape, np.uint8)
+    pts = np.asarray(stroke["points"], np.float64) - 0.5  # to pixel-index frame for cv2
+    r = float(stroke["radius"])
+    sh = 4  # cv2 sub-pixel shift bits
+    P = np.round(pts * (1 << sh)).astype(np.int32)
+    if len(P) == 1:
+        cv2.circle(m, tuple(P[0]), int(round(r * (1 << sh))), 1, -1, cv2.LINE_8, sh)
+    else:
+        cv2.polylines(m, [P.reshape(-1, 1, 2)], False, 1, max(1, int(round(2 * r))), cv2.LINE_8, sh)
+        for p in (P[0], P[-1]):
+            cv2.circle(m, tuple(p), int(round(r * (1 << sh))), 1, -1, cv2.LINE_8, sh)
+    return m.astype(bool)
