@@ -1,7 +1,6 @@
 """``hcdata annotate``: the command (registered by hcdata/cli.py; also ``python -m annotate``)."""
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -40,8 +39,11 @@ def annotate_command(
     or runs headless with --no-ui / --auto. Writes renders/<ID>/labels/<view>.png,
     annotation/prompts.json and annotation/record.json.
     """
+    from hcdata.format import FormatError
+
     from . import consistency
     from .engines import EngineError, make_engine
+    from .prompts import loads_strict
     from .session import Annotation, AnnotationError, resolve_scan_dir
 
     try:
@@ -51,8 +53,12 @@ def annotate_command(
                          depth_tol=consistency.DEPTH_TOL if depth_tol is None else depth_tol,
                          autosave=not (no_ui or auto), resume=not (fresh or auto))
         if prompts is not None:
-            ann.load_prompts(json.loads(Path(prompts).read_text()))
-    except (AnnotationError, EngineError, json.JSONDecodeError) as e:
+            try:
+                ann.load_prompts(loads_strict(Path(prompts).read_bytes(), str(prompts)))
+            except AnnotationError as e:
+                msg = str(e)
+                raise AnnotationError(msg if msg.startswith(str(prompts)) else f"{prompts}: {msg}") from None
+    except (AnnotationError, EngineError, FormatError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
     typer.echo(f"engine: {engine.name}" + ("" if engine.family != "classical" else

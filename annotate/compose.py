@@ -40,8 +40,64 @@ class _LRU(OrderedDict):
 
 
 
+def _packed(mask: np.ndarray) -> tuple:
+    return mask.shape, np.packbits(mask, axis=None)
+
+
+def _unpacked(p: tuple) -> np.ndarray:
+    shape, bits = p
+    return np.unpackbits(bits, count=shape[0] * shape[1]).reshape(shape).astype(bool)
+
+
+def prompt_chain(pts: list[dict]) -> tuple:
+    """An object's prompts as a hashable chain: (x, y, positive) per point, ("box", x0, y0, x1, y1)
+    per box. Rounded to 1/1000 px so equal prompts from a file and from the UI are one key."""
+    out = []
+    for p in pts:
+        if "box" in p:
+            out.append(("box", *(round(float(v), 3) for v in p["box"])))
+        else:
+            out.append((round(p["x"], 3), round(p["y"], 3), bool(p["positive"])))
+    return tuple(out)
+
+
+def chain_inputs(chain: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """coords N×2, labels N (1/0) and the latest box (or None) of a chain."""
+    pts = [c for c in chain if c[0] != "box"]
+    boxes = [c for c in chain if c[0] == "box"]
+    coords = np.array([c[:2] for c in pts], np.float64).reshape(-1, 2)
+    labels = np.array([1.0 if c[2] else 0.0 for c in pts], np.float32)
+    return coords, labels, (np.array(boxes[-1][1:], np.float64) if boxes else None)
+
+
+class ObjectMasks:
+    """One object's result for its current chain: candidate count, SAM's pick, and the candidate
+    masks made so far, bit-packed (an object costs H·W/8 bytes, not a K×H×W prediction)."""
+
+    __slots__ = ("best", "chain", "n", "packed")
+
+    def __init__(self, chain: tuple, pred: Prediction, idx: int):
+        self.chain, self.n, self.best = chain, pred.n, pred.best
+        self.packed = {idx % pred.n: _packed(pred.mask(idx % pred.n))}
+
+
 class Composer:
-    """Mixin of Annotation: masks per object and the composed label maps (cached)."""
+    """Mixin of Annotation: masks per object and the composed label maps (cached).
+
+    Caches hold results, never inputs: every cached value equals what a cold start computes
+    from prompts.json (the engines are deterministic), so evicting one only costs time.
+    """
+
+    OBJECT_PREFIXES = 256  # low-res logits of click-chain prefixes kept for undo / extension
+    STROKE_MASKS = 4096
+
+    def _init_caches(self) -> None:
+        self._objects: dict[tuple[str, str], ObjectMasks] = {}
+        self._low = _LRU(self.OBJECT_PREFIXES)
+        self._recent = _LRU(self.OBJECT_PREFIXES)  # (view, key, chain) -> ObjectMasks: free undo
+        self._stroke_masks = _LRU(self.STROKE_MASKS)
+        self._labels: dict[str, np.ndarray] = {}
+        self._own: dict[str, np.ndarray] = {}  # labels without the propagated prior
 
     @staticmethod
     def object_key(cls: int, obj: int = 0) -> str:
@@ -57,44 +113,76 @@ class Composer:
     def predict_object(self, view: str, pts: list[dict]) -> Prediction | None:
         """The object's prediction: SAM is run along the click chain, feeding each step's
         low-res mask into the next (one decoder call per new click; prefixes are cached)."""
-        if not any(p["positive"] for p in pts):
+        chain = prompt_chain(pts)
+        if not any(c[0] == "box" or c[2] for c in chain):
             return None
-        chain = tuple((round(p["x"], 3), round(p["y"], 3), p["positive"]) for p in pts)
-        key = (view, chain)
-        hit = self._pred.get(key)
-        if hit is not None:
-            return hit
         emb = self.embedding(view)
         region = self.pixels(view)["alpha"]
-        coords = np.array([c[:2] for c in chain], np.float64)
-        labels = np.array([1.0 if c[2] else 0.0 for c in chain], np.float32)
         if self.engine.family == "classical":
-            pred = self.engine.predict(emb, coords, labels, None, region)
-        else:
-            start, low = 0, None
-            for i in range(len(chain) - 1, 0, -1):
-                low = self._low.get((view, chain[:i]))
-                if low is not None:
-                    start = i
-                    break
-            for i in range(start, len(chain)):
-                pred = self.engine.predict(emb, coords[: i + 1], labels[: i + 1], low, region)
-                low = pred.low_res[pred.best]
-                self._low.put((view, chain[: i + 1]), low)
-        self._pred.put(key, pred)
+            coords, labels, box = chain_inputs(chain)
+            return self.engine.predict(emb, coords, labels, None, region, box=box)
+        start, low = 0, None
+        for i in range(len(chain) - 1, 0, -1):
+            low = self._low.get((view, chain[:i]))
+            if low is not None:
+                start = i
+                break
+        for i in range(start, len(chain)):
+            coords, labels, box = chain_inputs(chain[: i + 1])
+            pred = self.engine.predict(emb, coords, labels, low, region, box=box)
+            low = pred.low_res[pred.best]
+            self._low.put((view, chain[: i + 1]), low)
         return pred
+
+    def object_masks(self, view: str, key: str, pts: list[dict], idx: int | None) -> ObjectMasks | None:
+        """The object's cached result, recomputed only when its chain changed (or a candidate
+        not made yet is asked for: one decoder call through the prefix cache)."""
+        chain = prompt_chain(pts)
+        ent = self._objects.get((view, key))
+        if ent is None or ent.chain != chain:
+            ent = self._recent.get((view, key, chain))
+            if ent is not None:
+                self._objects[(view, key)] = ent
+        if ent is not None and ent.chain == chain and (idx is None or idx % ent.n in ent.packed):
+            return ent
+        pred = self.predict_object(view, pts)
+        if pred is None:
+            self._objects.pop((view, key), None)
+            return None
+        want = pred.best if idx is None else idx
+        if ent is not None and ent.chain == chain:
+            ent.packed[want % ent.n] = _packed(pred.mask(want % pred.n))
+            return ent
+        ent = ObjectMasks(chain, pred, want)
+        self._objects[(view, key)] = ent
+        self._recent.put((view, key, chain), ent)
+        return ent
 
     def masks(self, view: str) -> list[tuple[str, int, np.ndarray, int, int]]:
         """(key, class, mask, chosen index, n candidates) per object, in overlap order."""
         out = []
         choices = self.state["views"][view]["choices"]
+        live = set()
         for key, pts in self.objects(view):
-            pred = self.predict_object(view, pts)
-            if pred is None:
+            live.add(key)
+            ent = self.object_masks(view, key, pts, choices.get(key))
+            if ent is None:
                 continue
-            idx = choices.get(key, pred.best) % pred.n
-            out.append((key, pts[0]["class"], pred.mask(idx), idx, pred.n))
+            idx = choices.get(key, ent.best) % ent.n
+            if idx not in ent.packed:
+                ent = self.object_masks(view, key, pts, idx)
+            out.append((key, pts[0]["class"], _unpacked(ent.packed[idx]), idx, ent.n))
+        for k in [k for k in self._objects if k[0] == view and k[1] not in live]:
+            del self._objects[k]  # objects whose points are all gone
         return out
+
+    def stroke_mask_cached(self, view: str, stroke: dict, shape) -> np.ndarray:
+        key = (view, stroke["id"], stroke["radius"], len(stroke["points"]), tuple(stroke["points"][-1]))
+        hit = self._stroke_masks.get(key)
+        if hit is None:
+            hit = _packed(stroke_mask(stroke, shape))
+            self._stroke_masks.put(key, hit)
+        return _unpacked(hit)
 
     # ------------------------------------------------------------ composing labels
     def base_labels(self, view: str) -> np.ndarray:
@@ -119,7 +207,7 @@ class Composer:
         for _key, cls, mask, _i, _n in self.masks(view):
             np.copyto(lab, np.uint8(cls), where=mask)  # masks are already clipped to alpha
         for s in vs["strokes"]:
-            m = stroke_mask(s, lab.shape) & px["alpha"]
+            m = self.stroke_mask_cached(view, s, lab.shape) & px["alpha"]
             lab[m] = base[m] if s["class"] is None else s["class"]
         return lab
 

@@ -8,9 +8,32 @@ from pathlib import Path
 
 from hcdata import format as fmt
 
+from .prompts import dumps_strict
+
 
 class Persistence:
     """Mixin of Annotation: everything that reaches the disk."""
+
+    def _init_persistence(self) -> None:
+        self._prompts_dirty = False
+        self._view_json: dict[str, str] = {}  # each view's part of prompts.json, serialized
+
+    def _prompts_changed(self, views) -> None:
+        for v in views:
+            self._view_json.pop(v, None)
+        self._prompts_dirty = True
+
+    def prompts_json(self) -> str:
+        """prompts.json's text. Incremental: only views changed since the last save are
+        serialized again, so a save costs the edit's size plus one concatenation."""
+        with self.lock:
+            parts = []
+            for v in self.views:
+                if v not in self._view_json:
+                    self._view_json[v] = dumps_strict(self.state["views"][v])
+                parts.append(f"{dumps_strict(v)}:{self._view_json[v]}")
+            head = {k: val for k, val in self.state.items() if k != "views"}
+            return dumps_strict(head)[:-1] + ',"views":{\n' + ",\n".join(parts) + "}}\n"
 
     def save_prompts(self) -> None:
         # Serialize under the state lock, write under the I/O lock only: a slow disk never
@@ -18,7 +41,7 @@ class Persistence:
         with self._io_lock:
             with self.lock:
                 self._prompts_dirty = False
-                data = json.dumps(self.state, indent=1) + "\n"
+                data = self.prompts_json()
             fmt.atomic_write_bytes(self.prompts_path, data.encode())
 
     def save_pending(self) -> None:

@@ -43,6 +43,10 @@ _TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=
           ".css": "text/css; charset=utf-8", ".png": "image/png", ".svg": "image/svg+xml"}
 
 
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number")
+
+
 class HttpError(Exception):
     def __init__(self, status: int, message: str):
         super().__init__(message)
@@ -63,7 +67,7 @@ def view_state(ann: Annotation, view: str) -> dict:
             "points": vs["points"], "strokes": len(vs["strokes"]), "done": vs["done"],
             "prior_from": vs["prior_from"], "objects": objects,
             "labels": base64.b64encode(zlib.compress(lab.tobytes(), 1)).decode("ascii"),
-            "undo": len(ann.history), "redo": len(ann.future),
+            "undo": ann.history.count(view)[0], "redo": ann.history.count(view)[1],
             "views": {v: {"done": ann.state["views"][v]["done"],
                           "points": len(ann.state["views"][v]["points"])} for v in ann.views},
         }
@@ -135,8 +139,8 @@ class Handler(BaseHTTPRequestHandler):
         if (self.headers.get("Content-Type") or "").split(";")[0].strip() != "application/json":
             raise HttpError(415, "POST bodies are application/json")
         try:
-            data = json.loads(raw or b"{}")
-        except json.JSONDecodeError as e:
+            data = json.loads(raw or b"{}", parse_constant=_no_constant)
+        except ValueError as e:  # JSONDecodeError, and NaN / Infinity, which JSON does not have
             raise HttpError(400, f"bad JSON: {e}") from None
         if not isinstance(data, dict):
             raise HttpError(400, "expected a JSON object")

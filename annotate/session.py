@@ -1,32 +1,22 @@
-"""One scan's annotation: prompts -> masks -> label maps, with undo, propagation and autosave.
+"""One scan's annotation: the state (prompts), the edits on it, and the objects that serve it.
 
 The prompts file is the source of truth; every label map is a pure function of it (plus the
-renders and the engine), so a crash loses nothing and ``--prompts --no-ui`` replays it.
-
-Layers of a view's label map, lowest first (docs/annotate.md, "Overlap priority"):
-  1. outside the scan mask (alpha == 0): 0 (Background), never changed;
-  2. body prior: the ``parts`` pass inside the scan mask (255 where no body part);
-  3. propagated prior: labels warped from the views in ``prior_from`` (their own layers 4-5
-     plus body prior, never their propagated prior, so there is no recursion);
-  4. one mask per (class, object), in order of the object's first point: later objects win;
-  5. brush strokes in order; the eraser puts back layers 1-3 under it.
-Masks and strokes are clipped to the scan mask. Holes and disconnected parts are kept as is.
+renders and the engine), so a crash loses nothing and ``--prompts --no-ui`` replays it. The work
+is split by responsibility: ``prompts`` validates and parses, ``compose`` turns prompts into
+masks and label maps, ``propagation`` moves prompts and labels between views, ``undo`` keeps
+edits as deltas, ``persistence`` writes files. This module holds the state and the edits.
 """
 from __future__ import annotations
 
-import copy
-import json
 import threading
 import time
 from pathlib import Path
-
-import numpy as np
 
 from hcdata.classes import CLASS_NAMES
 from hcdata.renders import load_scan
 
 from . import consistency
-from .compose import _LRU, Composer, stroke_mask
+from .compose import Composer, stroke_mask
 from .engines import Embedding, EmbeddingCache, Engine, image_sha256
 from .persistence import Persistence
 from .prompts import (
@@ -35,13 +25,18 @@ from .prompts import (
     PROMPTS_FORMAT,
     PROMPTS_VERSION,
     AnnotationError,
-    _num,
+    box_corners,
     empty_view,
+    finite,
+    loads_strict,
+    parse_views,
     resolve_scan_dir,
     select_views,
+    stroke_points,
 )
 from .prompts import class_id as _class_id
 from .propagation import Propagation
+from .undo import Entry, History
 
 IDLE_CAP_S = 120.0  # gaps longer than this between edits do not count as annotation time
 
@@ -79,27 +74,24 @@ class Annotation(Composer, Propagation, Persistence):
                                     else self.ann_dir / "cache")
         self.lock = threading.RLock()
         self._io_lock = threading.Lock()
-        self._pred = _LRU(48)  # full predictions of the latest prompt sets
-        self._low = _LRU(1024)  # low-res logits along each object's click chain
-        self._labels: dict[str, np.ndarray] = {}
-        self._own: dict[str, np.ndarray] = {}  # labels without the propagated prior
+        self._init_caches()
         self._pixels: dict[str, dict] = {}
-        self.history: list[dict] = []
-        self.future: list[dict] = []
+        self.history = History()
+        self._tx: Entry | None = None
         self._dirty: set[str] = set()
         self._writer: threading.Thread | None = None
         self._wake = threading.Event()
         self._stop = False
         self._last_edit = time.monotonic()
         self.progress = {"encoded": 0, "total": 0, "error": None}
-        self._prompts_dirty = False
+        self._init_persistence()
         self.defer_prompt_save = False  # the server sets it and calls save_pending per reply
 
         saved = None
         if resume and self.prompts_path.is_file():
-            saved = json.loads(self.prompts_path.read_text())
+            saved = loads_strict(self.prompts_path.read_bytes(), str(self.prompts_path))
         if isinstance(views, str) or views is None:
-            if views is None and saved and saved.get("selected_views"):
+            if views is None and isinstance(saved, dict) and saved.get("selected_views"):
                 views = [v for v in saved["selected_views"] if v in self.scan.view_names]
             else:
                 views = select_views(self.scan, views)
@@ -111,7 +103,10 @@ class Annotation(Composer, Propagation, Persistence):
                       "scan_id": self.scan.scan_id, "selected_views": self.views,
                       "next_id": 1, "views": {v: empty_view() for v in self.views}}
         if saved:
-            self.load_prompts(saved, replace=True)
+            try:
+                self.load_prompts(saved, replace=True)
+            except AnnotationError as e:
+                raise AnnotationError(f"{self.prompts_path}: {e} (--fresh starts over)") from None
         self.record = self._load_record()
 
     # ------------------------------------------------------------ inputs per view
@@ -129,7 +124,11 @@ class Annotation(Composer, Propagation, Persistence):
 
     def check_view(self, view: str) -> None:
         if view not in self.views:
-            raise AnnotationError(f"view {view!r} is not among the views being labelled")
+            raise AnnotationError(f"view {str(view)[:80]!r} is not among the views being labelled")
+
+    def size(self, view: str) -> tuple[int, int]:
+        cam = self.scan.camera(view)
+        return cam.width, cam.height
 
     def embedding(self, view: str) -> Embedding:
         px = self.pixels(view)
@@ -152,52 +151,20 @@ class Annotation(Composer, Propagation, Persistence):
     # ------------------------------------------------------------ prompts file
     def load_prompts(self, data: dict, replace: bool = True) -> None:
         """Accepts the saved file, ``{"views": {v: [points]}}`` or a bare ``{v: [points]}``."""
-        if not isinstance(data, dict):
-            raise AnnotationError("prompts: expected a JSON object")
-        views = data.get("views", data if "format" not in data else {})
-        if not isinstance(views, dict):
-            raise AnnotationError("prompts: 'views' must map view names to prompts")
-        next_id = int(data.get("next_id", 1)) if isinstance(data.get("next_id", 1), int) else 1
-        new = {v: empty_view() for v in self.views} if replace else copy.deepcopy(self.state["views"])
-        for view, vs in views.items():
-            if view not in self.views:
-                raise AnnotationError(f"prompts: view {view!r} is not among the views being "
-                                      f"labelled ({self.views}); pass --views")
-            if isinstance(vs, list):
-                vs = {"points": vs}
-            if not isinstance(vs, dict):
-                raise AnnotationError(f"prompts: view {view!r}: expected a list of points")
-            h, w = self.scan.camera(view).height, self.scan.camera(view).width
-            out = new[view]
-            for p in vs.get("points", []):
-                try:
-                    x, y = float(p["x"]), float(p["y"])
-                    pt = {"id": str(p.get("id") or f"p{next_id}"), "x": x, "y": y,
-                          "positive": bool(p.get("positive", True)),
-                          "class": _class_id(p["class"]), "object": int(p.get("object", 0))}
-                except (KeyError, TypeError, ValueError) as e:
-                    raise AnnotationError(f"prompts: view {view!r}: bad point {p!r} ({e})") from None
-                if not (0 <= x <= w and 0 <= y <= h):
-                    raise AnnotationError(f"prompts: view {view!r}: point ({x}, {y}) outside {w}×{h}")
-                if isinstance(p.get("from"), dict):
-                    pt["from"] = {"view": str(p["from"].get("view")), "id": str(p["from"].get("id"))}
-                next_id = max(next_id, _num(pt["id"]) + 1)
-                out["points"].append(pt)
-            for s in vs.get("strokes", []):
-                cls = None if s.get("class") is None else _class_id(s["class"])
-                pts = [[float(a), float(b)] for a, b in s.get("points", [])]
-                out["strokes"].append({"id": str(s.get("id") or f"s{next_id}"), "class": cls,
-                                       "radius": float(s.get("radius", 5)), "points": pts})
-                next_id = max(next_id, _num(out["strokes"][-1]["id"]) + 1)
-            out["choices"] = {str(k): int(c) for k, c in (vs.get("choices") or {}).items()}
-            out["prior_from"] = [v for v in vs.get("prior_from", []) if v in self.views and v != view]
-            out["done"] = bool(vs.get("done", False))
+        import copy
+
+        base = None if replace else copy.deepcopy(self.state["views"])
+        new, next_id = parse_views(data, self.views, {v: self.size(v) for v in self.views}, base)
         with self.lock:
             self.state["views"] = new
-            self.state["next_id"] = next_id
+            self.state["next_id"] = max(next_id, self.state["next_id"] if not replace else 1)
+            self.history.clear()
             self._invalidate(self.views)
+            self._prompts_changed(self.views)
 
     def prompts(self) -> dict:
+        import copy
+
         with self.lock:
             return copy.deepcopy(self.state)
 
@@ -206,71 +173,113 @@ class Annotation(Composer, Propagation, Persistence):
         self.state["next_id"] = i + 1
         return f"{prefix}{i}"
 
+    def is_done(self, view: str) -> bool:
+        return bool(self.state["views"][view]["done"])
+
     # ------------------------------------------------------------ edits (each one undoable)
+    def _begin(self, view: str | None, what: str) -> None:
+        self._tx = Entry(view, what)
+
+    def _op(self, op) -> None:
+        """Record an operation already applied to the state."""
+        self._tx.ops.append(op)
+
+    def _add(self, view: str, lst: str, item: dict) -> None:
+        self.state["views"][view][lst].append(item)
+        self._op(("add", view, lst, item))
+
+    def _remove(self, view: str, lst: str, index: int) -> None:
+        item = self.state["views"][view][lst].pop(index)
+        self._op(("remove", view, lst, index, item))
+
+    def _set(self, view: str, field: str, key, value) -> None:
+        from .undo import MISSING
+
+        vs = self.state["views"][view]
+        old = vs[field] if key is None else vs[field].get(key, MISSING)
+        if old == value:
+            return
+        if key is None:
+            vs[field] = value
+        elif value is MISSING:
+            vs[field].pop(key, None)
+        else:
+            vs[field][key] = value
+        self._op(("set", view, field, key, old, value))
+
+    def _commit(self) -> list[str]:
+        """End an edit: history, invalidation, time count, autosave. Returns the views touched."""
+        entry, self._tx = self._tx, None
+        self.history.push(entry)
+        touched = entry.views
+        self._edit(touched)
+        return touched
+
     def _edit(self, views_touched) -> None:
-        """Call after changing self.state: invalidates, counts time, autosaves."""
         now = time.monotonic()
         self.record["active_s"] = round(self.record.get("active_s", 0.0)
                                         + min(now - self._last_edit, IDLE_CAP_S), 3)
         self._last_edit = now
         self._invalidate(views_touched)
-        self._prompts_dirty = True
+        self._prompts_changed(views_touched)
         if self.autosave:
             if not self.defer_prompt_save:
                 self.save_prompts()
             self._wake.set()
 
-    def _snapshot(self) -> None:
-        self.history.append(copy.deepcopy(self.state["views"]))
-        del self.history[:-500]
-        self.future.clear()
-
     def click(self, view: str, x: float, y: float, positive: bool, cls, obj: int = 0,
-              propagate: bool = True) -> dict:
-        """Add a point; with ``propagate`` also to every other view that sees its 3D point."""
+              propagate: bool = True, box=None) -> dict:
+        """Add a point (or a box, corners [x0, y0, x1, y1]); with ``propagate`` also to every
+        other view that sees its 3D point, except views marked done (locked until reopened)."""
+        from .undo import MISSING
+
         cls = _class_id(cls)
+        x, y = finite(x, "click x"), finite(y, "click y")
+        obj = int(finite(obj, "object"))
+        if not 0 <= obj < 1000:
+            raise AnnotationError(f"object {obj} outside 0..999")
         with self.lock:
             self.check_view(view)
-            cam = self.scan.camera(view)
-            if not (0 <= x < cam.width and 0 <= y < cam.height):
-                raise AnnotationError(f"point ({x}, {y}) outside the {cam.width}×{cam.height} view")
-            self._snapshot()
+            w, h = self.size(view)
+            if box is not None:
+                box = box_corners(box, w, h, "box")
+                x, y, positive = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, True
+            if not (0 <= x < w and 0 <= y < h):
+                raise AnnotationError(f"point ({x}, {y}) outside the {w}×{h} view")
+            self._begin(view, "box" if box else "click")
             pid = self._new_id("p")
             pt = {"id": pid, "x": float(x), "y": float(y), "positive": bool(positive),
-                  "class": cls, "object": int(obj)}
-            vs = self.state["views"][view]
-            vs["points"].append(pt)
-            vs["choices"].pop(self.object_key(cls, obj), None)
-            touched, added = [view], []
-            if propagate:
+                  "class": cls, "object": obj}
+            if box is not None:
+                pt["box"] = box
+            self._add(view, "points", pt)
+            self._set(view, "choices", self.object_key(cls, obj), MISSING)
+            added = []
+            if propagate and box is None:
                 for other, (ox, oy) in self.propagate_point(view, x, y).items():
                     q = dict(pt, id=self._new_id("p"), x=ox, y=oy, **{"from": {"view": view, "id": pid}})
-                    self.state["views"][other]["points"].append(q)
-                    self.state["views"][other]["choices"].pop(self.object_key(cls, obj), None)
-                    touched.append(other)
+                    self._add(other, "points", q)
+                    self._set(other, "choices", self.object_key(cls, obj), MISSING)
                     added.append({"view": other, "id": q["id"], "x": ox, "y": oy})
             self.record["n_clicks"] = self.record.get("n_clicks", 0) + 1
-            self._edit(touched)
-            return {"id": pid, "propagated": added}
+            touched = self._commit()
+            return {"id": pid, "propagated": added, "touched": touched}
 
     def delete_point(self, view: str, pid: str, with_propagated: bool = True) -> list[str]:
         """Remove one point; deleting a clicked point also removes the points it propagated."""
         with self.lock:
             self.check_view(view)
             if not any(p["id"] == pid for p in self.state["views"][view]["points"]):
-                raise AnnotationError(f"view {view!r} has no point {pid!r}")
-            self._snapshot()
-            touched = []
+                raise AnnotationError(f"view {view!r} has no point {str(pid)[:80]!r}")
+            self._begin(view, "delete")
             for v, vs in self.state["views"].items():
-                keep = [p for p in vs["points"]
-                        if not ((v == view and p["id"] == pid) or
-                                (with_propagated and p.get("from", {}).get("id") == pid
-                                 and p["from"].get("view") == view))]
-                if len(keep) != len(vs["points"]):
-                    vs["points"] = keep
-                    touched.append(v)
-            self._edit(touched)
-            return touched
+                for i in range(len(vs["points"]) - 1, -1, -1):
+                    p = vs["points"][i]
+                    if (v == view and p["id"] == pid) or (
+                            with_propagated and p.get("from", {}).get("id") == pid
+                            and p["from"].get("view") == view):
+                        self._remove(v, "points", i)
+            return self._commit()
 
     def cycle_mask(self, view: str, cls, obj: int = 0, step: int = 1) -> int:
         """Show the next multi-mask candidate of an object; returns the chosen index."""
@@ -279,37 +288,37 @@ class Annotation(Composer, Propagation, Persistence):
             self.check_view(view)
             key = self.object_key(cls, obj)
             pts = dict(self.objects(view)).get(key)
-            pred = self.predict_object(view, pts) if pts else None
-            if pred is None:
+            ent = self.object_masks(view, key, pts, None) if pts else None
+            if ent is None:
                 raise AnnotationError(f"view {view!r}: no mask for class {CLASS_NAMES[cls]} yet")
-            self._snapshot()
+            self._begin(view, "mask choice")
             ch = self.state["views"][view]["choices"]
-            ch[key] = (ch.get(key, pred.best) + step) % pred.n
-            self._edit([view])
+            self._set(view, "choices", key, (ch.get(key, ent.best) + int(step)) % ent.n)
+            self._commit()
             return ch[key]
 
     def stroke(self, view: str, cls, radius: float, points: list) -> str:
         """Brush (class) or eraser (cls None) along a polyline of image points."""
         cls = None if cls is None else _class_id(cls)
-        pts = [[float(a), float(b)] for a, b in points]
-        if not pts or not 0 < float(radius) <= 256:
-            raise AnnotationError("stroke: needs points and 0 < radius <= 256")
+        radius = finite(radius, "stroke radius")
+        if not 0 < radius <= 256:
+            raise AnnotationError("stroke: needs 0 < radius <= 256")
         with self.lock:
             self.check_view(view)
-            self._snapshot()
+            pts = stroke_points(points, *self.size(view))
+            self._begin(view, "stroke")
             sid = self._new_id("s")
-            self.state["views"][view]["strokes"].append(
-                {"id": sid, "class": cls, "radius": float(radius), "points": pts})
+            self._add(view, "strokes", {"id": sid, "class": cls, "radius": radius, "points": pts})
             self.record["n_strokes"] = self.record.get("n_strokes", 0) + 1
-            self._edit([view])
+            self._commit()
             return sid
 
     def set_done(self, view: str, done: bool) -> None:
         with self.lock:
             self.check_view(view)
-            self._snapshot()
-            self.state["views"][view]["done"] = bool(done)
-            self._edit([])
+            self._begin(view, "done" if done else "reopen")
+            self._set(view, "done", None, bool(done))
+            self._commit()
 
     def set_prior_from(self, view: str, sources: list[str] | None = None) -> list[str]:
         """Fill the view's non-annotated pixels from other views (default: the done ones)."""
@@ -317,25 +326,27 @@ class Annotation(Composer, Propagation, Persistence):
             self.check_view(view)
             if sources is None:
                 sources = [v for v in self.views if v != view and self.state["views"][v]["done"]]
+            if not isinstance(sources, list):
+                raise AnnotationError("sources: a list of view names")
             for s in sources:
                 self.check_view(s)
-            self._snapshot()
-            self.state["views"][view]["prior_from"] = [s for s in dict.fromkeys(sources) if s != view]
-            self._edit([view])
+            self._begin(view, "fill from views")
+            self._set(view, "prior_from", None, [s for s in dict.fromkeys(sources) if s != view])
+            self._commit()
             return self.state["views"][view]["prior_from"]
 
-    def undo(self) -> list[str]:
-        return self._restore(self.history, self.future)
+    def undo(self, view: str | None = None) -> list[str]:
+        """Undo the latest edit made in ``view`` (any view for None); returns the views it changed."""
+        return self._step(self.history.undo, view)
 
-    def redo(self) -> list[str]:
-        return self._restore(self.future, self.history)
+    def redo(self, view: str | None = None) -> list[str]:
+        return self._step(self.history.redo, view)
 
-    def _restore(self, src: list, dst: list) -> list[str]:
+    def _step(self, fn, view) -> list[str]:
         with self.lock:
-            if not src:
+            entry = fn(self.state["views"], view)
+            if entry is None:
                 return []
-            dst.append(copy.deepcopy(self.state["views"]))
-            old, self.state["views"] = self.state["views"], src.pop()
-            touched = [v for v in self.views if old[v] != self.state["views"][v]]
-            self._edit(touched)
-            return touched
+            self.last_step = {"what": entry.what, "view": entry.view, "views": entry.views}
+            self._edit(entry.views)
+            return entry.views

@@ -119,6 +119,9 @@ class Engine:
         raise NotImplementedError
 
     def predict(self, emb: Embedding, coords: np.ndarray, labels: np.ndarray,
-                mask_input: np.ndarray | None = None, region: np.ndarray | None = None) -> Prediction:
-        """coords N×2 (x, y) image coordinates, labels N (1 positive, 0 negative)."""
+                mask_input: np.ndarray | None = None, region: np.ndarray | None = None,
+                box: np.ndarray | None = None) -> Prediction:
+        """coords N×2 (x, y) image coordinates, labels N (1 positive, 0 negative); ``box``
+        (x0, y0, x1, y1) in image coordinates bounds the object; ``mask_input`` 256×256 logits
+        of a previous mask (SAM's low-res frame); ``region`` clips the masks."""
         raise NotImplementedError

@@ -22,6 +22,7 @@ class ClassicalEngine(Engine):
     SEED_RADIUS = 3
     ITERATIONS = 3
     COLOR_TOL = 18.0
+    RNG_SEED = 12345
 
     @property
     def model_hash(self) -> str:
@@ -33,7 +34,7 @@ class ClassicalEngine(Engine):
         return Embedding({"image": np.ascontiguousarray(image), "lab": lab},
                          tuple(image.shape[:2]), tuple(image.shape[:2]))
 
-    def predict(self, emb, coords, labels, mask_input=None, region=None) -> Prediction:
+    def predict(self, emb, coords, labels, mask_input=None, region=None, box=None) -> Prediction:
         h, w = emb.size
         region = np.ones((h, w), bool) if region is None else region.astype(bool)
         coords = np.asarray(coords, np.float64).reshape(-1, 2)
@@ -47,6 +48,10 @@ class ClassicalEngine(Engine):
         # Work inside the scan's bounding box: GrabCut's cost is per pixel.
         y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
         reg = region[y0:y1, x0:x1]
+        inside = reg
+        if box is not None:  # like SAM's box prompt: the object lies inside, GrabCut's rect mode
+            yy, xx = np.mgrid[y0:y1, x0:x1] + 0.5
+            inside = reg & (xx >= box[0]) & (xx <= box[2]) & (yy >= box[1]) & (yy <= box[3])
         img = emb.arrays["image"][y0:y1, x0:x1]
         lab = emb.arrays["lab"][y0:y1, x0:x1]
         pos_seed = np.zeros(reg.shape, np.uint8)
@@ -58,23 +63,29 @@ class ClassicalEngine(Engine):
             if lb > 0 and 0 <= c[0] < reg.shape[1] and 0 <= c[1] < reg.shape[0]:
                 colours.append(lab[max(c[1] - 2, 0):c[1] + 3, max(c[0] - 2, 0):c[0] + 3]
                                .reshape(-1, 3).mean(0))
-        pos = pos_seed.astype(bool) & reg
+        pos = pos_seed.astype(bool) & inside
         neg = neg_seed.astype(bool)
-        if not pos.any():
+        if not pos.any() and (box is None or not inside.any()):
             return empty
-        dist = np.min([np.linalg.norm(lab - c, axis=-1) for c in colours], axis=0)
-        near = (dist < self.COLOR_TOL) & reg & ~neg
-        colour = self._touching(near | pos, pos)
+        if colours and pos.any():
+            dist = np.min([np.linalg.norm(lab - c, axis=-1) for c in colours], axis=0)
+            near = (dist < self.COLOR_TOL) & inside & ~neg
+            colour = self._touching(near | pos, pos)
+        else:  # a box alone: everything inside it may be the object
+            colour = inside & ~neg
         gc = np.where(reg, cv2.GC_PR_BGD, cv2.GC_BGD).astype(np.uint8)
         gc[colour] = cv2.GC_PR_FGD
         gc[pos] = cv2.GC_FGD
-        gc[neg | ~reg] = cv2.GC_BGD
+        gc[neg | ~inside] = cv2.GC_BGD
         fg = colour
         if (gc == cv2.GC_PR_BGD).any() or (gc == cv2.GC_BGD).any():
             bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+            # GrabCut seeds its colour models with k-means on OpenCV's per-thread RNG, which
+            # every call advances: without a fixed seed equal calls give different masks.
+            cv2.setRNGSeed(self.RNG_SEED)
             cv2.grabCut(np.ascontiguousarray(img[..., ::-1]), gc, None, bgd, fgd,
                         self.ITERATIONS, cv2.GC_INIT_WITH_MASK)
-            fg = ((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)) & reg
+            fg = ((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)) & inside
         for k, m in enumerate((self._touching(fg, pos), colour, fg)):
             out[k, y0:y1, x0:x1] = m
         return Prediction(out, np.zeros(3), np.zeros((3, LOW_RES, LOW_RES), np.float32), 0)

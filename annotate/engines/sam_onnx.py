@@ -45,6 +45,7 @@ def _session(path: Path, threads: int | None):
     if threads:
         so.intra_op_num_threads = threads
     so.log_severity_level = 3
+    so.use_deterministic_compute = True  # same prompts, same masks (label maps are replayed)
     try:
         return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types
@@ -172,10 +173,16 @@ class OnnxSamEngine(Engine):
                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_REPLICATE)
 
-    def predict(self, emb, coords, labels, mask_input=None, region=None) -> Prediction:
+    def predict(self, emb, coords, labels, mask_input=None, region=None, box=None) -> Prediction:
         coords = self.to_model_coords(emb, coords).astype(np.float32)
         labels = np.asarray(labels, np.float32).reshape(-1)
-        if self.family == "sam":
+        n_real = int((labels >= 0).sum()) + (box is not None)
+        if box is not None:
+            # SAM (and SAM2) take a box as two corner points labelled 2 and 3, after the points.
+            corners = self.to_model_coords(emb, np.asarray(box, np.float64).reshape(2, 2))
+            coords = np.concatenate([coords, corners.astype(np.float32)])
+            labels = np.concatenate([labels, np.array([2, 3], np.float32)])
+        elif self.family == "sam":
             # No box: SAM's export expects a padding point (0, 0) with label -1.
             coords = np.concatenate([coords, np.zeros((1, 2), np.float32)])
             labels = np.concatenate([labels, np.array([-1], np.float32)])
@@ -219,7 +226,6 @@ class OnnxSamEngine(Engine):
             m = logits(i) > MASK_THRESHOLD
             return m & region if region is not None else m
 
-        n_real = int((labels >= 0).sum())
         k = low.shape[0]
         if self.family == "sam" and k == 4:
             # SAM's own rule (SamOnnxModel.select_masks): one point -> best multimask output,
