@@ -8,7 +8,8 @@ import typer
 
 
 def annotate_command(
-    scan: str = typer.Option(..., "--scan", help="Scan id: the folder name under --renders."),
+    scan: str = typer.Option(None, "--scan", help="Scan id: the folder name under --renders. Without it "
+                             "the UI opens the whole renders folder (and --auto labels every scan)."),
     renders: Path = typer.Option(Path("renders"), "--renders", "-r", exists=True, file_okay=False,
                                  help="Renders folder written by `hcdata render`."),
     encoder: Path = typer.Option(None, "--encoder", exists=True, dir_okay=False,
@@ -40,55 +41,76 @@ def annotate_command(
     annotation/prompts.json and annotation/record.json.
     """
     from hcdata.format import FormatError
+    from hcdata.renders import list_scans
 
     from . import consistency
     from .engines import EngineError, make_engine
     from .prompts import loads_strict
     from .session import Annotation, AnnotationError, resolve_scan_dir
 
-    try:
-        scan_dir = resolve_scan_dir(renders, scan)
-        engine = make_engine(encoder, decoder, models, threads)
-        ann = Annotation(scan_dir, engine, views=views, cache_dir=cache, prior=not no_prior,
-                         depth_tol=consistency.DEPTH_TOL if depth_tol is None else depth_tol,
-                         autosave=not (no_ui or auto), resume=not (fresh or auto))
-        if prompts is not None:
-            try:
-                ann.load_prompts(loads_strict(Path(prompts).read_bytes(), str(prompts)))
-            except AnnotationError as e:
-                msg = str(e)
-                raise AnnotationError(msg if msg.startswith(str(prompts)) else f"{prompts}: {msg}") from None
-    except (AnnotationError, EngineError, FormatError) as e:
+    def fail(e) -> None:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
+
+    headless = auto or no_ui
+    try:
+        if scan is None and (no_ui or prompts is not None):
+            raise AnnotationError("--no-ui and --prompts need --scan ID")
+        ids = [scan] if scan is not None else [p.name for p in list_scans(renders)]
+        if not ids:
+            raise AnnotationError(f"{renders}: no finished scans (folders with meta.json)")
+        dirs = [resolve_scan_dir(renders, i) for i in ids] if headless else []
+        engine = make_engine(encoder, decoder, models, threads)
+    except (AnnotationError, EngineError, FormatError) as e:
+        fail(e)
+
+    def open_session(scan_dir: Path) -> Annotation:
+        return Annotation(scan_dir, engine, views=views, cache_dir=cache, prior=not no_prior,
+                          depth_tol=consistency.DEPTH_TOL if depth_tol is None else depth_tol,
+                          autosave=not headless, resume=not (fresh or auto))
+
     typer.echo(f"engine: {engine.name}" + ("" if engine.family != "classical" else
                "  (no --encoder/--decoder given: classical fallback)"), err=True)
-
-    if auto or no_ui:
-        t0 = time.perf_counter()
-        if auto:  # body prior only; a saved prompts.json is left untouched
-            ann.load_prompts({}, replace=True)
-            ann.record["mode"] = "auto (body prior only)"
-        try:
-            paths = ann.flush(all_views=True, prompts=not auto)
-        except (AnnotationError, EngineError) as e:
-            typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(2) from None
-        typer.echo(f"wrote {len(paths)} label maps to {scan_dir / 'labels'} "
-                   f"in {time.perf_counter() - t0:.1f} s", err=True)
-        for p in paths:
-            typer.echo(str(p))
+    if headless:
+        for scan_dir in dirs:
+            t0 = time.perf_counter()
+            try:
+                ann = open_session(scan_dir)
+                if prompts is not None:
+                    try:
+                        ann.load_prompts(loads_strict(Path(prompts).read_bytes(), str(prompts)))
+                    except AnnotationError as e:
+                        msg = str(e)
+                        raise AnnotationError(msg if msg.startswith(str(prompts))
+                                              else f"{prompts}: {msg}") from None
+                if auto:  # body prior only; a saved prompts.json is left untouched
+                    ann.load_prompts({}, replace=True)
+                    ann.record["mode"] = "auto (body prior only)"
+                paths = ann.flush(all_views=True, prompts=not auto)
+            except (AnnotationError, EngineError, FormatError) as e:
+                fail(e)
+            typer.echo(f"wrote {len(paths)} label maps to {scan_dir / 'labels'} "
+                       f"in {time.perf_counter() - t0:.1f} s", err=True)
+            for p in paths:
+                typer.echo(str(p))
         return
 
     from .server import serve_background
+    from .workspace import Workspace
 
     try:
-        srv, thread = serve_background(ann, port)
+        first = open_session(resolve_scan_dir(renders, scan)) if scan is not None else None
+    except (AnnotationError, FormatError) as e:
+        fail(e)
+    ws = Workspace(renders, open_session, first=first if first is not None else ids[0])
+    try:
+        srv, thread = serve_background(ws, port)
     except OSError as e:
         typer.echo(f"error: cannot listen on 127.0.0.1:{port} ({e}); try --port 0", err=True)
         raise typer.Exit(2) from None
     url = f"http://127.0.0.1:{srv.server_address[1]}/"
-    typer.echo(f"annotating {scan} ({len(ann.views)} views) at {url}  (Ctrl+C to stop)", err=True)
+    what = f"{scan} ({len(first.views)} views)" if first is not None else f"{len(ids)} scans in {renders}"
+    typer.echo(f"annotating {what} at {url}  (Ctrl+C to stop)", err=True)
     typer.echo(url)
     try:
         while thread.is_alive():
@@ -97,8 +119,8 @@ def annotate_command(
         pass
     finally:
         srv.shutdown()
-        ann.close()
-        typer.echo(f"saved {ann.prompts_path}", err=True)
+        ws.close()
+        typer.echo(f"saved the open sessions' prompts under {renders}", err=True)
 
 
 def main() -> None:

@@ -9,16 +9,20 @@ from . import consistency
 class Propagation:
     """Mixin of Annotation: where a view's prompts and labels show up in the other views."""
 
-    def propagate_point(self, view: str, x: float, y: float) -> dict[str, tuple[float, float]]:
-        """Where the surface point under (x, y) of ``view`` is visible in the other views."""
+    def targets(self, view: str, include_done: bool = False) -> list[str]:
+        """The views a prompt made in ``view`` may reach: done views are locked until reopened."""
+        return [v for v in self.views if v != view and (include_done or not self.is_done(v))]
+
+    def propagate_point(self, view: str, x: float, y: float,
+                        include_done: bool = False) -> dict[str, tuple[float, float]]:
+        """Where the surface point under (x, y) of ``view`` is visible in the other (not done)
+        views."""
         px = self.pixels(view)
         X = consistency.lift(px["cam"].K, px["cam"].w2c, px["depth"], x, y)
         if X is None:
             return {}
         out = {}
-        for other in self.views:
-            if other == view:
-                continue
+        for other in self.targets(view, include_done):
             o = self.pixels(other)
             hit = consistency.visible_at(o["cam"].K, o["cam"].w2c, o["depth"], X, self.depth_tol)
             if hit is not None:

@@ -1,44 +1,53 @@
 """Local web server for the annotator: static UI files + a small JSON API (stdlib only).
 
-Binds 127.0.0.1 only. Serves exactly one scan; every path is matched segment by segment against
-that scan's id and view names, so nothing outside the scan folder (and annotate/static) is read,
-and writes go only to labels/ and annotation/ through the Annotation object.
+Binds 127.0.0.1 only. Serves the scans of one renders folder (or one scan); every path is
+matched segment by segment against those scan ids and their view names, so nothing outside the
+scan folders (and annotate/static) is read, and writes go only to labels/ and annotation/
+through the Annotation objects. Every reply forbids framing (CSP frame-ancestors 'none',
+X-Frame-Options DENY) and the page may run only its own script (CSP script-src 'self').
 
 API (all JSON; ``S`` = scan id, ``V`` = view name):
-  GET  /api/scans                          {"scans": [S]} (the one scan being annotated)
+  GET  /api/scans                          {"scans": [S, ...]} (scan ids this server may open)
+  GET  /api/workspace                      {"scans": [...], "first": S}
   GET  /api/scan/S/session                 engine, views, classes, encoding progress
+  GET  /api/scan/S/overview                per view: done, points, labelled share
   GET  /api/scan/S/view/V/image.png        the view's rgb
-  GET  /api/scan/S/view/V/state            points, objects, done, label map (base64 uint8)
-  POST /api/scan/S/view/V/click            {x, y, positive, class, object?, propagate?}
+  GET  /api/scan/S/view/V/state            points, objects, done, label map (base64 uint8),
+                                           unlabelled regions, per-view summary
+  GET  /api/scan/S/view/V/review           disagreement with labels_fused (or the other views)
+  POST /api/scan/S/view/V/click            {x, y, positive, class, object?, propagate?, box?}
+  POST /api/scan/S/view/V/preview          {x, y, positive?, class, object?, box?} -> mask only
   POST /api/scan/S/view/V/delete           {id}
   POST /api/scan/S/view/V/cycle            {class, object?, step?}
   POST /api/scan/S/view/V/stroke           {class|null, radius, points}
   POST /api/scan/S/view/V/done             {done}
   POST /api/scan/S/view/V/prior            {sources?: [V...]}  (default: the done views)
-  POST /api/scan/S/undo | redo             {view}
+  POST /api/scan/S/undo | redo             {view}: the latest edit made in that view
   POST /api/scan/S/save                    write everything now
 """
 from __future__ import annotations
 
-import base64
 import json
 import re
 import threading
 import time
-import zlib
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 from hcdata import format as fmt
-from hcdata.classes import CLASS_NAMES, PALETTE
 
+from .api import pack, review_state, session_info, view_state, view_summary
 from .engines import EngineError
 from .session import Annotation, AnnotationError
+from .workspace import Workspace
 
 STATIC_DIR = Path(__file__).parent / "static"
 HOST = "127.0.0.1"
 MAX_BODY = 1 << 20
 _SEGMENT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+# The page loads only its own files; data never becomes script, and nothing may frame it.
+CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; "
+       "connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 _TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
           ".css": "text/css; charset=utf-8", ".png": "image/png", ".svg": "image/svg+xml"}
 
@@ -53,31 +62,11 @@ class HttpError(Exception):
         self.status = status
 
 
-def view_state(ann: Annotation, view: str) -> dict:
-    """What the UI needs to draw one view. The label map travels as base64 of zlib-compressed
-    raw uint8 (exact; ~4 KB instead of 350 KB of base64 for 512², and 3× cheaper to make)."""
-    with ann.lock:
-        lab = ann.labels(view)
-        vs = ann.state["views"][view]
-        objects = [{"key": k, "class": c, "choice": i, "n": n}
-                   for k, c, _m, i, n in ann.masks(view)]
-        cam = ann.scan.camera(view)
-        return {
-            "view": view, "width": cam.width, "height": cam.height,
-            "points": vs["points"], "strokes": len(vs["strokes"]), "done": vs["done"],
-            "prior_from": vs["prior_from"], "objects": objects,
-            "labels": base64.b64encode(zlib.compress(lab.tobytes(), 1)).decode("ascii"),
-            "undo": ann.history.count(view)[0], "redo": ann.history.count(view)[1],
-            "views": {v: {"done": ann.state["views"][v]["done"],
-                          "points": len(ann.state["views"][v]["points"])} for v in ann.views},
-        }
-
-
 class Handler(BaseHTTPRequestHandler):
     server_version = "hcdata-annotate/1"
     protocol_version = "HTTP/1.1"  # keep-alive: one TCP connection for all clicks
     disable_nagle_algorithm = True  # headers and body go out as separate writes
-    ann: Annotation  # set on the subclass made by make_server
+    ws: Workspace  # set on the subclass made by make_server
     quiet = True
 
     def log_message(self, fmt_, *args):
@@ -91,15 +80,21 @@ class Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
         self.send_header("X-Content-Type-Options", "nosniff")
+        self.send_header("Content-Security-Policy", CSP)
+        self.send_header("X-Frame-Options", "DENY")
+        self.send_header("Referrer-Policy", "no-referrer")
         if getattr(self, "_closing", False):
             self.send_header("Connection", "close")
         if hasattr(self, "_t0"):  # handler time and the decoder's share of it, in ms
             total = 1e3 * (time.perf_counter() - self._t0)
-            dec = 1e3 * (self.ann.engine.decode_s - self._d0)
+            dec = 1e3 * (self._engine_s() - self._d0)
             self.send_header("Server-Timing", f"app;dur={total:.2f}, decode;dur={dec:.2f}")
         self.end_headers()
         if self.command != "HEAD":
             self.wfile.write(body)
+
+    def _engine_s(self) -> float:
+        return self.ws.engine.decode_s if self.ws.engine is not None else 0.0
 
     def _json(self, obj, status: int = 200) -> None:
         self._send(status, json.dumps(obj, separators=(",", ":")).encode(), "application/json")
@@ -148,16 +143,20 @@ class Handler(BaseHTTPRequestHandler):
 
     def _handle(self, method: str) -> None:
         self._closing = False
-        self._t0, self._d0 = time.perf_counter(), self.ann.engine.decode_s
+        self._t0, self._d0 = time.perf_counter(), self._engine_s()
+        self._ann = None
         try:
             raw = self._body() if method == "POST" else b""  # first: keeps keep-alive in sync
             self._check_host()
             segs = self._segments()
             self._route(method, segs, self._json_body(raw) if method == "POST" else {})
-            self.ann.save_pending()  # after the reply is out: durable without adding latency
+            if self._ann is not None:
+                self._ann.save_pending()  # after the reply is out: durable without adding latency
         except HttpError as e:
             self._json({"error": str(e)}, e.status)
         except AnnotationError as e:
+            self._json({"error": str(e)}, 400)
+        except fmt.FormatError as e:
             self._json({"error": str(e)}, 400)
         except EngineError as e:
             self._json({"error": str(e)}, 500)
@@ -177,7 +176,6 @@ class Handler(BaseHTTPRequestHandler):
 
     # ------------------------------------------------------------ routes
     def _route(self, method: str, segs: list[str], body: dict) -> None:
-        ann = self.ann
         if method == "GET" and segs == ["favicon.ico"]:
             return self._send(204, b"", "image/x-icon")
         if method == "GET" and segs in ([], ["index.html"]):
@@ -185,19 +183,29 @@ class Handler(BaseHTTPRequestHandler):
         if method == "GET" and len(segs) == 2 and segs[0] == "static":
             return self._static(segs[1])
         if method == "GET" and segs == ["api", "scans"]:
-            return self._json({"scans": [ann.scan.scan_id]})
+            return self._json({"scans": self.ws.scans()})
+        if method == "GET" and segs == ["api", "workspace"]:
+            return self._json({"scans": self.ws.scans(), "first": self.ws.first})
         if len(segs) < 4 or segs[:2] != ["api", "scan"]:
             raise HttpError(404, "not found")
-        if segs[2] != ann.scan.scan_id:
-            raise HttpError(404, f"this server annotates scan {ann.scan.scan_id!r} only")
+        try:
+            ann = self._ann = self.ws.get(segs[2])
+        except KeyError:
+            raise HttpError(404, f"no scan {segs[2]!r} on this server") from None
         rest = segs[3:]
         if method == "GET" and rest == ["session"]:
-            return self._json(self._session())
+            return self._json(session_info(ann))
+        if method == "GET" and rest == ["overview"]:
+            with ann.lock:
+                return self._json({"views": {v: view_summary(ann, v) for v in ann.views}})
         if method == "POST" and rest in (["undo"], ["redo"]):
-            touched = ann.undo() if rest[0] == "undo" else ann.redo()
             view = body.get("view")
+            if view is not None and view not in ann.views:
+                raise HttpError(404, "no such view in this session")
+            touched = ann.undo(view) if rest[0] == "undo" else ann.redo(view)
             out = view_state(ann, view) if view in ann.views else {}
-            return self._json(dict(out, touched=touched))
+            step = getattr(ann, "last_step", None) if touched else None
+            return self._json(dict(out, touched=touched, step=step))
         if method == "POST" and rest == ["save"]:
             paths = ann.flush(all_views=bool(body.get("all", True)))
             return self._json({"written": [str(p.relative_to(ann.scan_dir)) for p in paths]})
@@ -205,32 +213,38 @@ class Handler(BaseHTTPRequestHandler):
             view, action = rest[1], rest[2]
             if view not in ann.views:
                 raise HttpError(404, f"no view {view!r} in this session")
-            return self._view(method, view, action, body)
+            return self._view(ann, method, view, action, body)
         raise HttpError(404, "not found")
 
-    def _view(self, method: str, view: str, action: str, body: dict) -> None:
-        ann = self.ann
+    def _view(self, ann: Annotation, method: str, view: str, action: str, body: dict) -> None:
         if method == "GET" and action == "image.png":
             data = fmt.pass_path(ann.scan_dir, "rgb", view).read_bytes()
             return self._send(200, data, "image/png")
         if method == "GET" and action == "state":
             return self._json(view_state(ann, view))
+        if method == "GET" and action == "review":
+            return self._json(review_state(ann, view))
         if method != "POST":
-            raise HttpError(405 if action in {"click", "delete", "cycle", "stroke", "done", "prior"}
-                            else 404, "not found")
+            raise HttpError(405 if action in {"click", "delete", "cycle", "stroke", "done", "prior",
+                                              "preview"} else 404, "not found")
         try:
             extra = {}
             if action == "click":
-                extra = ann.click(view, float(body["x"]), float(body["y"]), bool(body.get("positive", True)),
-                                  body["class"], int(body.get("object", 0)),
-                                  propagate=bool(body.get("propagate", True)))
+                extra = ann.click(view, body.get("x", 0), body.get("y", 0), bool(body.get("positive", True)),
+                                  body["class"], body.get("object", 0),
+                                  propagate=bool(body.get("propagate", True)), box=body.get("box"))
+            elif action == "preview":
+                mask = ann.preview(view, body.get("x", 0), body.get("y", 0),
+                                   bool(body.get("positive", True)), body["class"],
+                                   body.get("object", 0), box=body.get("box"))
+                return self._json({"view": view, "mask": None if mask is None else pack(mask)})
             elif action == "delete":
                 extra = {"touched": ann.delete_point(view, str(body["id"]))}
             elif action == "cycle":
                 extra = {"choice": ann.cycle_mask(view, body["class"], int(body.get("object", 0)),
                                                   int(body.get("step", 1)))}
             elif action == "stroke":
-                extra = {"id": ann.stroke(view, body.get("class"), float(body.get("radius", 5)),
+                extra = {"id": ann.stroke(view, body.get("class"), body.get("radius", 5),
                                           body["points"])}
             elif action == "done":
                 ann.set_done(view, bool(body.get("done", True)))
@@ -239,21 +253,10 @@ class Handler(BaseHTTPRequestHandler):
             else:
                 raise HttpError(404, "not found")
         except (KeyError, TypeError, ValueError) as e:
-            raise HttpError(400, f"bad request body: {e!r}") from None
+            if isinstance(e, AnnotationError):
+                raise
+            raise HttpError(400, f"bad request body: {e!r}"[:300]) from None
         self._json(dict(view_state(ann, view), **extra))
-
-    def _session(self) -> dict:
-        ann = self.ann
-        return {
-            "scan_id": ann.scan.scan_id, "engine": ann.engine.describe(),
-            "views": [{"name": v, "width": ann.scan.camera(v).width,
-                       "height": ann.scan.camera(v).height, "tier": ann.scan.camera(v).tier,
-                       "azimuth_deg": ann.scan.camera(v).azimuth_deg,
-                       "done": ann.state["views"][v]["done"]} for v in ann.views],
-            "classes": [{"id": i, "name": n, "color": PALETTE[i].tolist()}
-                        for i, n in enumerate(CLASS_NAMES)],
-            "progress": ann.progress, "prior": ann.use_prior, "depth_tol": ann.depth_tol,
-        }
 
     def _static(self, name: str) -> None:
         p = STATIC_DIR / name
@@ -267,21 +270,29 @@ class AnnotateServer(ThreadingHTTPServer):
     allow_reuse_address = False
 
 
-def make_server(ann: Annotation, port: int = 0, quiet: bool = True) -> AnnotateServer:
-    """A server bound to 127.0.0.1:port (0 picks a free port) for one Annotation."""
-    handler = type("BoundHandler", (Handler,), {"ann": ann, "quiet": quiet})
+def as_workspace(target) -> Workspace:
+    return target if isinstance(target, Workspace) else Workspace(None, None, first=target,
+                                                                   background=False)
+
+
+def make_server(target, port: int = 0, quiet: bool = True) -> AnnotateServer:
+    """A server bound to 127.0.0.1:port (0 picks a free port) for a Workspace or one Annotation."""
+    handler = type("BoundHandler", (Handler,), {"ws": as_workspace(target), "quiet": quiet})
     return AnnotateServer((HOST, int(port)), handler)
 
 
-def serve_background(ann: Annotation, port: int = 0, encode: bool = True,
+def serve_background(target, port: int = 0, encode: bool = True,
                      writer: bool = True) -> tuple[AnnotateServer, threading.Thread]:
     """Start the server (and the encoder and autosave threads) without blocking."""
-    srv = make_server(ann, port)
-    ann.defer_prompt_save = True
-    if encode:
-        threading.Thread(target=ann.encode_all, name="annotate-encoder", daemon=True).start()
-    if writer:
-        ann.start_writer()
+    srv = make_server(target, port)
+    ws = srv.RequestHandlerClass.ws
+    for ann in ws.sessions():
+        ann.defer_prompt_save = True
+        if encode:
+            threading.Thread(target=ann.encode_all, name="annotate-encoder", daemon=True).start()
+        if writer:
+            ann.start_writer()
+    ws.background = encode or writer
     t = threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.1},
                          name="annotate-http", daemon=True)
     t.start()

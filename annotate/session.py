@@ -265,6 +265,26 @@ class Annotation(Composer, Propagation, Persistence):
             touched = self._commit()
             return {"id": pid, "propagated": added, "touched": touched}
 
+    def preview(self, view: str, x: float, y: float, positive: bool, cls, obj: int = 0, box=None):
+        """The mask the object would get with one more point (or box), without changing anything:
+        the UI's hover preview. H×W bool, or None when the object would have no mask."""
+        cls = _class_id(cls)
+        x, y = finite(x, "preview x"), finite(y, "preview y")
+        with self.lock:
+            self.check_view(view)
+            w, h = self.size(view)
+            if box is not None:
+                box = box_corners(box, w, h, "box")
+                x, y, positive = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, True
+            if not (0 <= x < w and 0 <= y < h):
+                raise AnnotationError(f"point ({x}, {y}) outside the {w}×{h} view")
+            pts = list(dict(self.objects(view)).get(self.object_key(cls, int(obj)), []))
+            pt = {"x": x, "y": y, "positive": bool(positive)}
+            if box is not None:
+                pt["box"] = box
+            pred = self.predict_object(view, pts + [pt])
+            return None if pred is None else pred.mask(pred.best)
+
     def delete_point(self, view: str, pid: str, with_propagated: bool = True) -> list[str]:
         """Remove one point; deleting a clicked point also removes the points it propagated."""
         with self.lock:

@@ -7,6 +7,7 @@
 """
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from functools import cached_property
@@ -146,9 +147,30 @@ class RenderedScan:
         return f"RenderedScan({self.scan_id!r}, {len(self.cameras)} views, passes={self.passes})"
 
 
+# Names read from meta.json become folder and file names (labels/<view>.png) and URL segments:
+# letters, digits, '.', '_', '-', no leading dot, no '..', so no name can be a path.
+SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def check_names(meta: dict, where: Path) -> None:
+    """Refuse a scan whose id or camera names are not plain safe names (one line, naming the file)."""
+    cams = meta.get("cameras") if isinstance(meta.get("cameras"), list) else []
+    names = [("scan_id", meta.get("scan_id"))] + [("camera name", c.get("name") if isinstance(c, dict)
+                                                    else c) for c in cams]
+    for what, name in names:
+        if not isinstance(name, str) or not SAFE_NAME.fullmatch(name) or ".." in name:
+            raise fmt.FormatError(f"{where}: unsafe {what} {str(name)[:80]!r} (only letters, digits, "
+                                  "'.', '_', '-'; no leading dot, no '..')")
+    seen = [n for _w, n in names[1:]]
+    if len(set(seen)) != len(seen):
+        raise fmt.FormatError(f"{where}: camera names repeat ({sorted({n for n in seen if seen.count(n) > 1})})")
+
+
 def load_scan(path: str | Path) -> RenderedScan:
     path = Path(path)
-    return RenderedScan(path, fmt.read_meta(path))
+    meta = fmt.read_meta(path)
+    check_names(meta, path / fmt.META_FILE)
+    return RenderedScan(path, meta)
 
 
 def list_scans(renders_dir: str | Path) -> list[Path]:

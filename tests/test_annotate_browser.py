@@ -46,17 +46,15 @@ def test_click_undo_switch_class_save(tmp_path):
             page.goto(url)
             page.wait_for_function("() => typeof ui !== 'undefined' && ui.state !== null")
             assert "SAM (ONNX)" in page.text_content("#engine")
-            box = page.locator("#canvas").bounding_box()
 
-            def at(ix, iy):
-                return box["x"] + ix / 128 * box["width"], box["y"] + iy / 128 * box["height"]
+            def at(ix, iy):  # the canvas zooms and pans: ask the page where an image point is
+                return page.evaluate(f"() => ui.toClient({ix}, {iy})")
 
             def label(ix, iy):
                 return page.evaluate(f"() => ui.labels[{int(iy)} * 128 + {int(ix)}]")
 
-            def pixel(ix, iy):
-                return page.evaluate(f"""() => Array.from($('canvas').getContext('2d')
-                                      .getImageData({int(ix)}, {int(iy)}, 1, 1).data.slice(0, 3))""")
+            def pixel(ix, iy):  # what the canvas shows at image pixel (ix, iy)
+                return page.evaluate(f"() => ui.drawnAt({int(ix) + 0.5}, {int(iy) + 0.5})")
 
             assert label(x, y) == CLASS_ID["Torso"]  # the body prior
             page.fill("#opacity", "100")

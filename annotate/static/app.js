@@ -1,16 +1,32 @@
 // hcdata annotate: browser side. Plain JS, no build step. The server owns all state
 // (prompts, undo history, label maps); every action is one POST that returns the view's state.
+// Everything shown comes from data (scan ids, view names, error messages): it is inserted as
+// text (textContent, DOM nodes), never as HTML.
 "use strict";
 
 const KEYS = "1234567890qwertyuiopasdfghjk"; // class shortcuts, in class-id order (28)
 const $ = (id) => document.getElementById(id);
+const HATCH = [255, 0, 200]; // unlabelled pixels: magenta stripes (Background stays clear)
+const PREVIEW_MS = 180; // hover preview debounce
 
 const ui = {
-  session: null, api: "", view: null, state: null,
+  scans: [], scan: null, session: null, api: "", view: null, state: null,
   cls: Number(localStorage.getItem("hc.class") ?? 21), // sticky current class
-  object: 0, tool: "point", images: {}, labels: null, overlay: null,
-  stroke: null, busy: false,
+  object: 0, tool: "point", images: {}, labels: null,
+  layers: { overlay: null, lines: null, review: null, preview: null },
+  stroke: null, box: null, pan: null, spaceDown: false,
+  zoom: { s: 1, tx: 0, ty: 0 }, // screen = image * s + t (canvas pixels)
+  queue: Promise.resolve(), pending: [], // clicks are queued, never dropped
+  review: false, reviewData: null, showFused: false, regionIndex: -1,
+  hover: null, hoverTimer: 0, hoverSeq: 0,
 };
+
+function text(tag, content, cls) {
+  const n = document.createElement(tag);
+  n.textContent = content;
+  if (cls) n.className = cls;
+  return n;
+}
 
 async function call(method, path, body) {
   const opt = { method, headers: {} };
@@ -30,66 +46,91 @@ function status(msg, err) {
   s.className = err ? "err" : "";
 }
 
-async function act(method, path, body) {
-  // One server action; shows errors instead of throwing them away.
-  try {
-    ui.busy = true;
-    const t0 = performance.now();
-    const st = await call(method, path, body);
-    if (st.labels !== undefined) await setState(st);
-    status(`saved · ${Math.round(performance.now() - t0)} ms`);
-    return st;
-  } catch (e) {
-    status(e.message, true);
-    return null;
-  } finally {
-    ui.busy = false;
-  }
+function act(method, path, body, after) {
+  // Server actions run one after another in the order they were made: a click made while an
+  // earlier one is in flight waits its turn instead of being dropped.
+  const view = ui.view;
+  const run = async () => {
+    try {
+      const t0 = performance.now();
+      const st = await call(method, path, body);
+      if (st.labels !== undefined && st.view === ui.view) await setState(st);
+      if (after) after(st, view);
+      else status(`saved · ${Math.round(performance.now() - t0)} ms`);
+      return st;
+    } catch (e) {
+      status(e.message, true);
+      return null;
+    }
+  };
+  const p = ui.queue.then(run);
+  ui.queue = p.then(() => null);
+  return p;
 }
 
 // ------------------------------------------------------------------ setup
 async function init() {
   try {
-    const { scans } = await call("GET", "/api/scans"); // this server annotates one scan
-    ui.api = `/api/scan/${scans[0]}`;
-    start(await call("GET", "/session"));
+    const ws = await (await fetch("/api/workspace")).json();
+    ui.scans = ws.scans;
+    const sel = $("scans");
+    for (const id of ws.scans) sel.appendChild(text("option", id)).value = id;
+    sel.onchange = () => openScan(sel.value);
+    bindEvents();
+    await openScan(ws.first || ws.scans[0]);
   } catch (e) {
     status(`cannot load the session: ${e.message}`, true);
   }
 }
 
-function start(info) {
+async function openScan(id) {
+  await ui.queue;
+  ui.scan = id;
+  ui.api = `/api/scan/${encodeURIComponent(id)}`;
+  ui.images = {};
+  ui.state = null;
+  $("scans").value = id;
+  const info = await call("GET", "/session");
   ui.session = info;
   $("scan").textContent = `scan ${info.scan_id}`;
   const eng = $("engine");
   eng.textContent = `engine: ${info.engine.name}`;
-  if (info.engine.family === "classical") eng.classList.add("classical");
+  eng.classList.toggle("classical", info.engine.family === "classical");
   buildPalette();
   buildStrip();
-  bindEvents();
   setClass(ui.cls);
   pollProgress();
-  showView(info.views[0].name);
+  await showView(info.views[0].name);
 }
 
 function buildPalette() {
   const ol = $("palette");
+  ol.replaceChildren();
   for (const c of ui.session.classes) {
     const li = document.createElement("li");
     li.dataset.cls = c.id;
-    li.innerHTML = `<i style="background:rgb(${c.color})"></i><span>${c.name}</span><kbd>${KEYS[c.id]}</kbd>`;
+    const sw = document.createElement("i");
+    sw.style.background = `rgb(${c.color.join(",")})`;
+    li.append(sw, text("span", c.name), text("kbd", KEYS[c.id]));
     li.onclick = () => setClass(c.id);
     ol.appendChild(li);
   }
+  filterPalette();
 }
 
 function buildStrip() {
   const strip = $("strip");
+  strip.replaceChildren();
   for (const v of ui.session.views) {
     const d = document.createElement("div");
     d.className = "thumb" + (v.done ? " done" : "");
     d.dataset.view = v.name;
-    d.innerHTML = `<img alt="${v.name}" src="${ui.api}/view/${v.name}/image.png"><span>${v.name}</span>`;
+    const img = document.createElement("img");
+    img.alt = v.name;
+    img.src = `${ui.api}/view/${encodeURIComponent(v.name)}/image.png`;
+    const bar = document.createElement("b");
+    bar.className = "bar";
+    d.append(img, text("span", v.name, "name"), text("span", "", "pct"), bar);
     d.onclick = () => showView(v.name);
     strip.appendChild(d);
   }
@@ -110,15 +151,21 @@ async function pollProgress() {
 // ------------------------------------------------------------------ views and drawing
 async function showView(name) {
   ui.view = name;
+  ui.regionIndex = -1;
+  ui.reviewData = null;
+  ui.layers.preview = null;
   for (const t of document.querySelectorAll("#strip .thumb")) t.classList.toggle("on", t.dataset.view === name);
   if (!ui.images[name]) {
     const img = new Image();
-    img.src = `${ui.api}/view/${name}/image.png`;
+    img.src = `${ui.api}/view/${encodeURIComponent(name)}/image.png`;
     await img.decode();
     ui.images[name] = img;
   }
-  const st = await act("GET", `/view/${name}/state`);
-  if (st) status(`${name}`);
+  const first = !ui.state || ui.state.width !== ui.images[name].width;
+  const st = await act("GET", `/view/${encodeURIComponent(name)}/state`, undefined, () => status(name));
+  if (st && first) fit();
+  if (ui.review) await loadReview();
+  draw();
 }
 
 async function inflate(b64) {
@@ -131,85 +178,187 @@ async function inflate(b64) {
 }
 
 async function setState(st) {
-  if (st.view !== ui.view) return;
   const lab = await inflate(st.labels);
   if (st.view !== ui.view) return;
   ui.state = st;
-  const c = $("canvas");
-  if (c.width !== st.width || c.height !== st.height) { c.width = st.width; c.height = st.height; }
   ui.labels = lab;
-  buildOverlay();
+  buildLayers();
+  let done = 0;
   for (const t of document.querySelectorAll("#strip .thumb")) {
     const v = st.views[t.dataset.view];
-    if (v) t.classList.toggle("done", v.done);
+    if (!v) continue;
+    t.classList.toggle("done", v.done);
+    if (v.done) done++;
+    t.querySelector(".pct").textContent = `${Math.round(100 * v.labelled)}%`;
+    t.querySelector(".bar").style.width = `${Math.round(100 * v.labelled)}%`;
   }
-  $("done").textContent = st.done ? "Mark not done" : "Mark done";
+  $("overview").textContent = `${done}/${Object.keys(st.views).length} done`;
+  $("done").textContent = st.done ? "Reopen view" : "Mark done";
   $("done").classList.toggle("on", st.done);
+  $("undo").textContent = `Undo (${st.undo})`;
+  $("redo").textContent = `Redo (${st.redo})`;
+  const left = st.unlabelled.reduce((a, r) => a + r.n, 0);
+  $("todo").textContent = st.unlabelled.length ?
+    `${st.unlabelled.length} unlabelled regions, ${left} px (Tab: next)` : "no unlabelled pixels";
   listPoints();
   draw();
 }
 
-function buildOverlay() {
-  const { width: w, height: h } = ui.state;
+function layerCanvas(w, h, fill) {
   const img = new ImageData(w, h);
-  const pal = ui.session.classes.map((c) => c.color);
-  const lab = ui.labels, d = img.data;
-  for (let i = 0; i < w * h; i++) {
-    const k = lab[i];
-    if (k === 255 || k === 0) continue; // unlabelled and background stay clear
-    const col = pal[k];
-    d[4 * i] = col[0]; d[4 * i + 1] = col[1]; d[4 * i + 2] = col[2]; d[4 * i + 3] = 255;
-  }
+  fill(img.data);
   const oc = document.createElement("canvas");
   oc.width = w; oc.height = h;
   oc.getContext("2d").putImageData(img, 0, 0);
-  ui.overlay = oc;
+  return oc;
+}
+
+function buildLayers() {
+  const { width: w, height: h } = ui.state;
+  const pal = ui.session.classes.map((c) => c.color);
+  const src = ui.showFused && ui.reviewData ? ui.reviewData.fused : ui.labels;
+  ui.layers.overlay = layerCanvas(w, h, (d) => {
+    for (let i = 0; i < w * h; i++) {
+      const k = src[i];
+      if (k === 255 || k === 0) continue; // drawn by the lines layer / left clear
+      const col = pal[k];
+      d[4 * i] = col[0]; d[4 * i + 1] = col[1]; d[4 * i + 2] = col[2]; d[4 * i + 3] = 255;
+    }
+  });
+  // Outlines (class boundaries) and unlabelled hatching, at full strength whatever the opacity.
+  ui.layers.lines = layerCanvas(w, h, (d) => {
+    for (let y = 0; y < h; y++) {
+      for (let x = 0; x < w; x++) {
+        const i = y * w + x, k = src[i];
+        if (k === 255) {
+          if ((x + y) % 4 < 2) { d[4 * i] = HATCH[0]; d[4 * i + 1] = HATCH[1]; d[4 * i + 2] = HATCH[2]; d[4 * i + 3] = 255; }
+          continue;
+        }
+        const edge = (x + 1 < w && src[i + 1] !== k) || (y + 1 < h && src[i + w] !== k) ||
+                     (x > 0 && src[i - 1] !== k) || (y > 0 && src[i - w] !== k);
+        if (edge && k !== 0) { d[4 * i] = 10; d[4 * i + 1] = 10; d[4 * i + 2] = 10; d[4 * i + 3] = 230; }
+      }
+    }
+  });
+}
+
+function fit() {
+  const c = $("canvas");
+  const r = c.getBoundingClientRect();
+  const dpr = window.devicePixelRatio || 1;
+  c.width = Math.max(64, Math.round(r.width * dpr));
+  c.height = Math.max(64, Math.round(r.height * dpr));
+  if (!ui.state) return;
+  const s = Math.min(c.width / ui.state.width, c.height / ui.state.height);
+  ui.zoom = { s, tx: (c.width - ui.state.width * s) / 2, ty: (c.height - ui.state.height * s) / 2 };
+  draw();
+}
+
+function zoomAt(cx, cy, factor) {
+  // Zoom around a canvas point: the image pixel under it stays put.
+  const z = ui.zoom, s = Math.min(Math.max(z.s * factor, 0.1), 64);
+  const ix = (cx - z.tx) / z.s, iy = (cy - z.ty) / z.s;
+  ui.zoom = { s, tx: cx - ix * s, ty: cy - iy * s };
+  draw();
+}
+
+function focusBox(x, y, w, h) {
+  const c = $("canvas");
+  const s = Math.min(Math.min(c.width / (w + 16), c.height / (h + 16)), 16);
+  ui.zoom = { s, tx: c.width / 2 - (x + w / 2) * s, ty: c.height / 2 - (y + h / 2) * s };
+  draw();
 }
 
 function draw() {
   const c = $("canvas"), g = c.getContext("2d");
-  g.imageSmoothingEnabled = false;
+  g.setTransform(1, 0, 0, 1, 0, 0);
   g.clearRect(0, 0, c.width, c.height);
+  if (!ui.state) return;
+  const z = ui.zoom;
+  g.imageSmoothingEnabled = false; // crisp pixels when zoomed
+  g.setTransform(z.s, 0, 0, z.s, z.tx, z.ty);
   const img = ui.images[ui.view];
-  if (img) g.drawImage(img, 0, 0, c.width, c.height);
-  if (ui.overlay) {
+  if (img) g.drawImage(img, 0, 0);
+  const L = ui.layers;
+  if (L.overlay) {
     g.globalAlpha = $("opacity").value / 100;
-    g.drawImage(ui.overlay, 0, 0);
+    g.drawImage(L.overlay, 0, 0);
+    g.globalAlpha = 0.75;
+    g.drawImage(L.lines, 0, 0);
     g.globalAlpha = 1;
   }
-  const r = Math.max(2, c.width / 150);
-  for (const p of ui.state ? ui.state.points : []) {
+  if (ui.review && L.review) g.drawImage(L.review, 0, 0);
+  if (L.preview) { g.globalAlpha = 0.5; g.drawImage(L.preview, 0, 0); g.globalAlpha = 1; }
+  g.setTransform(1, 0, 0, 1, 0, 0);
+  // Prompts at a fixed screen size: zooming in uncovers the fingers under them.
+  const r = 4 * (window.devicePixelRatio || 1);
+  const pts = ui.state.points.concat(ui.pending.filter((p) => p.view === ui.view));
+  for (const p of pts) {
+    if (p.box) {
+      const [x0, y0] = toCanvas(p.box[0], p.box[1]), [x1, y1] = toCanvas(p.box[2], p.box[3]);
+      g.strokeStyle = p.pending ? "#aaa" : "#2f2";
+      g.lineWidth = 2;
+      g.strokeRect(x0, y0, x1 - x0, y1 - y0);
+      continue;
+    }
+    const [x, y] = toCanvas(p.x, p.y);
     g.beginPath();
-    g.arc(p.x, p.y, r, 0, 2 * Math.PI);
+    g.arc(x, y, r, 0, 2 * Math.PI);
+    g.lineWidth = 1.5;
+    if (p.pending) { g.fillStyle = "#bbb"; g.fill(); continue; }
     g.fillStyle = p.positive ? "#2f2" : "#f33";
-    g.strokeStyle = "#000";
-    g.lineWidth = r / 2;
-    if (p.from) { g.strokeStyle = p.positive ? "#2f2" : "#f33"; g.stroke(); } // hollow: propagated
+    g.strokeStyle = p.from ? (p.positive ? "#2f2" : "#f33") : "#000";
+    if (p.from) g.stroke(); // hollow: propagated
     else { g.fill(); g.stroke(); }
   }
   if (ui.stroke) {
     g.strokeStyle = ui.tool === "eraser" ? "rgba(255,255,255,.6)" : `rgba(${ui.session.classes[ui.cls].color},.8)`;
-    g.lineWidth = 2 * ui.stroke.radius;
+    g.lineWidth = 2 * ui.stroke.radius * z.s;
     g.lineCap = g.lineJoin = "round";
     g.beginPath();
-    ui.stroke.points.forEach(([x, y], i) => (i ? g.lineTo(x, y) : g.moveTo(x, y)));
-    if (ui.stroke.points.length === 1) g.lineTo(ui.stroke.points[0][0] + 0.01, ui.stroke.points[0][1]);
+    ui.stroke.points.forEach(([x, y], i) => {
+      const [cx, cy] = toCanvas(x, y);
+      if (i) g.lineTo(cx, cy); else g.moveTo(cx, cy);
+    });
+    if (ui.stroke.points.length === 1) { const [cx, cy] = toCanvas(...ui.stroke.points[0]); g.lineTo(cx + 0.01, cy); }
     g.stroke();
+  }
+  if (ui.box) {
+    const [x0, y0] = toCanvas(ui.box.x0, ui.box.y0), [x1, y1] = toCanvas(ui.box.x1, ui.box.y1);
+    g.setLineDash([5, 4]); g.strokeStyle = "#ff0"; g.lineWidth = 1.5;
+    g.strokeRect(x0, y0, x1 - x0, y1 - y0);
+    g.setLineDash([]);
   }
 }
 
+function toCanvas(x, y) {
+  const z = ui.zoom;
+  return [x * z.s + z.tx, y * z.s + z.ty];
+}
+
+// For tests and tools: where image point (x, y) is on the page, and what is drawn there.
+ui.toClient = (x, y) => {
+  const c = $("canvas"), r = c.getBoundingClientRect(), [cx, cy] = toCanvas(x, y);
+  return [r.left + cx * r.width / c.width, r.top + cy * r.height / c.height];
+};
+ui.drawnAt = (x, y) => {
+  const [cx, cy] = toCanvas(x, y);
+  return Array.from($("canvas").getContext("2d").getImageData(Math.floor(cx), Math.floor(cy), 1, 1).data.slice(0, 3));
+};
+
 function listPoints() {
   const ul = $("points");
-  ul.innerHTML = "";
+  ul.replaceChildren();
   const names = ui.session.classes.map((c) => c.name);
   for (const p of ui.state.points) {
     const li = document.createElement("li");
     li.className = p.from ? "prop" : "";
     li.dataset.id = p.id;
-    li.innerHTML = `<span>${p.positive ? "+" : "−"} ${names[p.class]}${p.object ? " #" + p.object : ""}` +
-      ` (${p.x.toFixed(0)}, ${p.y.toFixed(0)})${p.from ? " from " + p.from.view : ""}</span>`;
-    const b = document.createElement("button");
-    b.textContent = "×";
+    const what = p.box ? `box ${p.box.map((v) => v.toFixed(0)).join(",")}` :
+      `${p.positive ? "+" : "−"} (${p.x.toFixed(0)}, ${p.y.toFixed(0)})`;
+    li.appendChild(text("span", `${names[p.class]}${p.object ? " #" + p.object : ""} ${what}` +
+      (p.from ? ` from ${p.from.view}` : "")));
+    const b = text("button", "×");
     b.title = p.from ? "drop this propagated point" : "delete this point (and its propagated copies)";
     b.onclick = () => act("POST", `/view/${ui.view}/delete`, { id: p.id });
     li.appendChild(b);
@@ -218,6 +367,35 @@ function listPoints() {
   const objs = ui.state.objects.map((o) => `${names[o.class]}: mask ${o.choice + 1}/${o.n}`);
   $("current").textContent = `class: ${names[ui.cls]}${ui.object ? " (object " + ui.object + ")" : ""}` +
     (objs.length ? ` · ${objs.join(" · ")}` : "");
+}
+
+// ------------------------------------------------------------------ review (fused labels)
+async function loadReview() {
+  const view = ui.view;
+  try {
+    const r = await call("GET", `/view/${encodeURIComponent(view)}/review`);
+    if (view !== ui.view) return;
+    const mask = await inflate(r.mask);
+    r.fused = await inflate(r.fused);
+    ui.reviewData = r;
+    const { width: w, height: h } = ui.state;
+    ui.layers.review = layerCanvas(w, h, (d) => {
+      for (let i = 0; i < w * h; i++) if (mask[i]) { d[4 * i] = 255; d[4 * i + 1] = 30; d[4 * i + 2] = 30; d[4 * i + 3] = 255; }
+    });
+    $("review-info").textContent = `${view}: ${(100 * r.share).toFixed(1)}% of ${r.compared} px disagree with ${r.source}`;
+    if (ui.showFused) buildLayers();
+  } catch (e) {
+    status(e.message, true);
+  }
+  draw();
+}
+
+function toggleReview() {
+  ui.review = !ui.review;
+  $("review").classList.toggle("on", ui.review);
+  $("review-info").textContent = ui.review ? "loading…" : "";
+  if (!ui.review) { ui.showFused = false; ui.layers.review = null; buildLayers(); draw(); return; }
+  loadReview();
 }
 
 // ------------------------------------------------------------------ interaction
@@ -229,20 +407,38 @@ function setClass(k) {
   if (ui.state) listPoints();
 }
 
+function filterPalette() {
+  const q = $("search").value.trim().toLowerCase();
+  for (const li of document.querySelectorAll("#palette li")) {
+    const name = ui.session.classes[Number(li.dataset.cls)].name.toLowerCase();
+    li.hidden = q !== "" && !name.replaceAll("_", " ").includes(q) && !name.includes(q);
+  }
+}
+
 function setTool(t) {
   ui.tool = t;
-  for (const n of ["point", "brush", "eraser"]) $("tool-" + n).classList.toggle("on", n === t);
+  for (const n of ["point", "box", "brush", "eraser"]) $("tool-" + n).classList.toggle("on", n === t);
+}
+
+function canvasPoint(e) {
+  const c = $("canvas"), r = c.getBoundingClientRect();
+  return [((e.clientX - r.left) / r.width) * c.width, ((e.clientY - r.top) / r.height) * c.height];
 }
 
 function imagePoint(e) {
-  const c = $("canvas"), r = c.getBoundingClientRect();
-  const x = ((e.clientX - r.left) / r.width) * c.width;
-  const y = ((e.clientY - r.top) / r.height) * c.height;
-  return [Math.min(Math.max(x, 0), c.width - 0.001), Math.min(Math.max(y, 0), c.height - 0.001)];
+  const [cx, cy] = canvasPoint(e), z = ui.zoom;
+  const x = (cx - z.tx) / z.s, y = (cy - z.ty) / z.s;
+  return [Math.min(Math.max(x, 0), ui.state.width - 0.001), Math.min(Math.max(y, 0), ui.state.height - 0.001)];
+}
+
+function inside(e) {
+  const [cx, cy] = canvasPoint(e), z = ui.zoom;
+  const x = (cx - z.tx) / z.s, y = (cy - z.ty) / z.s;
+  return x >= 0 && y >= 0 && x < ui.state.width && y < ui.state.height;
 }
 
 function nearestPoint(x, y) {
-  let best = null, bd = (Math.max(4, $("canvas").width / 60)) ** 2;
+  let best = null, bd = (8 / ui.zoom.s) ** 2;
   for (const p of ui.state.points) {
     const d = (p.x - x) ** 2 + (p.y - y) ** 2;
     if (d < bd) { bd = d; best = p; }
@@ -251,9 +447,15 @@ function nearestPoint(x, y) {
 }
 
 function onDown(e) {
-  if (!ui.state || ui.busy) return;
+  if (!ui.state) return;
   e.preventDefault();
+  if (e.button === 1 || (e.button === 0 && ui.spaceDown)) { // pan: middle drag or Space + drag
+    ui.pan = { x: e.clientX, y: e.clientY, tx: ui.zoom.tx, ty: ui.zoom.ty };
+    return;
+  }
+  if (!inside(e)) return;
   const [x, y] = imagePoint(e);
+  clearPreview();
   if (ui.tool === "point") {
     if (e.shiftKey) {
       const p = nearestPoint(x, y);
@@ -261,10 +463,20 @@ function onDown(e) {
       return;
     }
     // Send the clicked pixel's centre: the project's pixel convention, reproducible in replays.
-    act("POST", `/view/${ui.view}/click`, {
+    const body = {
       x: Math.floor(x) + 0.5, y: Math.floor(y) + 0.5, positive: e.button === 0,
       class: ui.cls, object: ui.object, propagate: $("propagate").checked,
+    };
+    const pend = { ...body, pending: true, view: ui.view };
+    ui.pending.push(pend);
+    draw();
+    act("POST", `/view/${ui.view}/click`, body, (st) => {
+      ui.pending = ui.pending.filter((p) => p !== pend);
+      if (st && st.propagated) status(`saved · propagated to ${st.propagated.length} views`);
+      draw();
     });
+  } else if (ui.tool === "box") {
+    ui.box = { x0: x, y0: y, x1: x, y1: y };
   } else {
     ui.stroke = { radius: Number($("brush").value), points: [[x, y]] };
     draw();
@@ -272,12 +484,35 @@ function onDown(e) {
 }
 
 function onMove(e) {
-  if (!ui.stroke) return;
-  ui.stroke.points.push(imagePoint(e));
-  draw();
+  if (ui.pan) {
+    const c = $("canvas"), r = c.getBoundingClientRect(), k = c.width / r.width;
+    ui.zoom.tx = ui.pan.tx + (e.clientX - ui.pan.x) * k;
+    ui.zoom.ty = ui.pan.ty + (e.clientY - ui.pan.y) * k;
+    draw();
+    return;
+  }
+  if (!ui.state) return;
+  if (ui.box) { [ui.box.x1, ui.box.y1] = imagePoint(e); draw(); return; }
+  if (ui.stroke) { ui.stroke.points.push(imagePoint(e)); draw(); return; }
+  if (ui.tool === "point" && e.target === $("canvas") && $("hover").checked && inside(e)) schedulePreview(e);
 }
 
 function onUp() {
+  if (ui.pan) { ui.pan = null; return; }
+  if (ui.box) {
+    const b = ui.box;
+    ui.box = null;
+    const box = [Math.min(b.x0, b.x1), Math.min(b.y0, b.y1), Math.max(b.x0, b.x1), Math.max(b.y0, b.y1)];
+    if (box[2] - box[0] < 1 || box[3] - box[1] < 1) { draw(); return; }
+    const pend = { box, pending: true, view: ui.view };
+    ui.pending.push(pend);
+    act("POST", `/view/${ui.view}/click`, { box, class: ui.cls, object: ui.object }, () => {
+      ui.pending = ui.pending.filter((p) => p !== pend);
+      draw();
+    });
+    draw();
+    return;
+  }
   if (!ui.stroke) return;
   const s = ui.stroke;
   ui.stroke = null;
@@ -286,12 +521,51 @@ function onUp() {
   });
 }
 
+function clearPreview() {
+  clearTimeout(ui.hoverTimer);
+  ui.hoverSeq++;
+  if (ui.layers.preview) { ui.layers.preview = null; draw(); }
+}
+
+function schedulePreview(e) {
+  // Debounced: one request after the pointer rests, stale answers are dropped.
+  clearPreview();
+  const [x, y] = imagePoint(e);
+  const seq = ui.hoverSeq, view = ui.view;
+  ui.hoverTimer = setTimeout(async () => {
+    if (ui.pending.length) return;
+    try {
+      const r = await call("POST", `/view/${view}/preview`, {
+        x: Math.floor(x) + 0.5, y: Math.floor(y) + 0.5, positive: true, class: ui.cls, object: ui.object,
+      });
+      if (seq !== ui.hoverSeq || view !== ui.view || !r.mask) return;
+      const m = await inflate(r.mask), col = ui.session.classes[ui.cls].color;
+      const { width: w, height: h } = ui.state;
+      ui.layers.preview = layerCanvas(w, h, (d) => {
+        for (let i = 0; i < w * h; i++) if (m[i]) { d[4 * i] = col[0]; d[4 * i + 1] = col[1]; d[4 * i + 2] = col[2]; d[4 * i + 3] = 255; }
+      });
+      draw();
+    } catch (err) { /* a preview is optional */ }
+  }, PREVIEW_MS);
+}
+
 function cycle() {
   act("POST", `/view/${ui.view}/cycle`, { class: ui.cls, object: ui.object });
 }
 
 function history(kind) {
-  act("POST", `/${kind}`, { view: ui.view });
+  act("POST", `/${kind}`, { view: ui.view }, (st) => {
+    if (!st || !st.step) { status(`nothing to ${kind} in ${ui.view}`); return; }
+    const others = st.touched.filter((v) => v !== ui.view);
+    status(`${kind === "undo" ? "undid" : "redid"} ${st.step.what} in ${st.step.view}` +
+      (others.length ? ` · also changed ${others.join(", ")}` : ""));
+    for (const t of document.querySelectorAll("#strip .thumb")) {
+      if (!st.touched.includes(t.dataset.view)) continue;
+      t.classList.remove("flash");
+      void t.offsetWidth; // restart the animation
+      t.classList.add("flash");
+    }
+  });
 }
 
 function step(d) {
@@ -299,8 +573,17 @@ function step(d) {
   showView(names[(names.indexOf(ui.view) + d + names.length) % names.length]);
 }
 
+function nextUnlabelled(d = 1) {
+  const regs = ui.state ? ui.state.unlabelled : [];
+  if (!regs.length) { status("no unlabelled pixels in this view"); return; }
+  ui.regionIndex = (ui.regionIndex + d + regs.length) % regs.length;
+  const r = regs[ui.regionIndex];
+  focusBox(r.x, r.y, r.w, r.h);
+  status(`unlabelled region ${ui.regionIndex + 1}/${regs.length}: ${r.n} px`);
+}
+
 async function save() {
-  const r = await act("POST", "/save", { all: true });
+  const r = await act("POST", "/save", { all: true }, () => {});
   if (r) status(`saved ${r.written.length} label maps`);
 }
 
@@ -308,10 +591,18 @@ function bindEvents() {
   const c = $("canvas");
   c.addEventListener("mousedown", onDown);
   c.addEventListener("contextmenu", (e) => e.preventDefault());
+  c.addEventListener("mouseleave", clearPreview);
+  c.addEventListener("wheel", (e) => {
+    e.preventDefault();
+    const [cx, cy] = canvasPoint(e);
+    zoomAt(cx, cy, Math.exp(-e.deltaY * 0.0015));
+  }, { passive: false });
   window.addEventListener("mousemove", onMove);
   window.addEventListener("mouseup", onUp);
+  window.addEventListener("resize", fit);
   $("opacity").oninput = draw;
   $("tool-point").onclick = () => setTool("point");
+  $("tool-box").onclick = () => setTool("box");
   $("tool-brush").onclick = () => setTool("brush");
   $("tool-eraser").onclick = () => setTool("eraser");
   $("undo").onclick = () => history("undo");
@@ -321,8 +612,29 @@ function bindEvents() {
   $("done").onclick = () => act("POST", `/view/${ui.view}/done`, { done: !ui.state.done });
   $("prior").onclick = () => act("POST", `/view/${ui.view}/prior`, {});
   $("save").onclick = save;
+  $("fit").onclick = fit;
+  $("review").onclick = toggleReview;
+  $("next-todo").onclick = nextUnlabelled;
+  // Inputs give the keyboard back as soon as they are used: shortcuts stay live.
+  $("brush").addEventListener("change", (e) => e.target.blur());
+  for (const id of ["opacity", "propagate", "hover", "scans"]) $(id).addEventListener("change", (e) => e.target.blur());
+  const search = $("search");
+  search.addEventListener("input", filterPalette);
+  search.addEventListener("keydown", (e) => {
+    if (e.key === "Enter") {
+      const li = [...document.querySelectorAll("#palette li")].find((n) => !n.hidden);
+      if (li) setClass(Number(li.dataset.cls));
+    }
+    if (e.key === "Enter" || e.key === "Escape") {
+      search.value = ""; filterPalette(); search.blur(); e.preventDefault();
+    }
+    e.stopPropagation();
+  });
+  window.addEventListener("keyup", (e) => { if (e.key === " ") ui.spaceDown = false; });
   window.addEventListener("keydown", (e) => {
-    if (e.target.tagName === "INPUT" && e.target.type === "number") return;
+    if (e.target === search) return;
+    if (e.target.tagName === "INPUT" && e.target.type === "number" && /^[0-9]$|^Backspace$|^Delete$/.test(e.key)) return;
+    if (e.target.tagName === "INPUT" || e.target.tagName === "SELECT") e.target.blur();
     const k = e.key.toLowerCase();
     if (e.ctrlKey || e.metaKey) {
       if (k === "z" && !e.shiftKey) history("undo");
@@ -332,12 +644,19 @@ function bindEvents() {
       e.preventDefault();
       return;
     }
+    if (k === " ") { ui.spaceDown = true; e.preventDefault(); return; }
+    if (k === "/") { search.focus(); e.preventDefault(); return; }
+    if (k === "tab") { nextUnlabelled(e.shiftKey ? -1 : 1); e.preventDefault(); return; }
+    if (e.shiftKey && k === "f") { if (ui.review) { ui.showFused = !ui.showFused; buildLayers(); draw(); } e.preventDefault(); return; }
     if (KEYS.includes(k) && k.length === 1) setClass(KEYS.indexOf(k));
     else if (k === "m") cycle();
     else if (k === "n") { ui.object += 1; listPoints(); }
     else if (k === "b") setTool("brush");
     else if (k === "x") setTool("eraser");
     else if (k === "v") setTool("point");
+    else if (k === "c") setTool("box");
+    else if (k === "l") toggleReview();
+    else if (k === "z") fit();
     else if (k === "[") $("brush").value = Math.max(1, Number($("brush").value) - 1);
     else if (k === "]") $("brush").value = Number($("brush").value) + 1;
     else if (k === "enter") $("done").click();
