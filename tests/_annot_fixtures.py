@@ -70,8 +70,20 @@ def raycast(K, w2c, size: int):
     return depth, parts.reshape(size, size), rgb.reshape(size, size, 3)
 
 
+def texture(rgb: np.ndarray, seed: int = 3) -> np.ndarray:
+    """A smooth seeded colour field times the albedo, plus grain: ambiguous colours, so GrabCut's
+    k-means start (OpenCV's RNG) matters, as on real scans."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    h, w = rgb.shape[:2]
+    field = cv2.resize(rng.random((12, 12, 3)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+    out = rgb.astype(np.float32) * (0.55 + 0.7 * np.clip(field, 0, 1)) + rng.normal(0, 14, rgb.shape)
+    return np.where(rgb.any(-1, keepdims=True), np.clip(out, 0, 255), 0).astype(np.uint8)
+
+
 def make_toy_scan(renders: Path, scan_id: str = "toy", size: int = 96,
-                  azimuths=(0, 90, 180, 270)) -> Path:
+                  azimuths=(0, 90, 180, 270), textured: bool = False) -> Path:
     """Write a complete renders/<scan_id>/ (meta.json + rgb, alpha, depth, parts)."""
     d = Path(renders) / scan_id
     cams = []
@@ -79,6 +91,8 @@ def make_toy_scan(renders: Path, scan_id: str = "toy", size: int = 96,
         name = f"full_{int(az):03d}"
         K, w2c = toy_camera(az, size)
         depth, parts, rgb = raycast(K, w2c, size)
+        if textured:
+            rgb = texture(rgb, seed=int(az) + 3)
         alpha = np.where(depth > 0, 255, 0).astype(np.uint8)
         for p, v in (("rgb", rgb), ("alpha", alpha), ("depth", depth), ("parts", parts)):
             fmt.write_png(fmt.pass_path(d, p, name), fmt.encode(p, v))
@@ -117,7 +131,8 @@ def _torch():
 
 
 def _disc_logits(torch, coords, labels, radii, shift):
-    """Low-res (256²) logits: max over positive discs, cut by negative discs (1024 frame)."""
+    """Low-res (256²) logits: max over positive discs and the box (corners labelled 2 and 3, as
+    in SAM), cut by negative discs (1024 frame)."""
     g = torch.arange(256, dtype=torch.float32) * 4.0 + 2.0  # low-res cell centres, 1024 frame
     pc = coords[0] + shift
     lab = labels[0]
@@ -126,9 +141,16 @@ def _disc_logits(torch, coords, labels, radii, shift):
     d = torch.sqrt(dx * dx + dy * dy)
     pos = (lab == 1).float()[:, None, None]
     neg = (lab == 0).float()[:, None, None]
+    is0, is1 = (lab == 2).float(), (lab == 3).float()
+    has_box = is0.max()
+    c0 = (pc * is0[:, None]).sum(0)  # box corners (zero when there is no box)
+    c1 = (pc * is1[:, None]).sum(0)
+    gx, gy = g[None, :], g[:, None]
+    inside = torch.minimum(torch.minimum(gx - c0[0], c1[0] - gx), torch.minimum(gy - c0[1], c1[1] - gy))
+    box = inside * has_box - 1e4 * (1 - has_box)
     outs = []
     for r in radii:
-        pf = ((r - d) * pos - 1e4 * (1 - pos)).max(0).values
+        pf = torch.maximum(((r - d) * pos - 1e4 * (1 - pos)).max(0).values, box)
         nf = ((d - NEG_RADIUS) * neg + 1e4 * (1 - neg)).min(0).values
         outs.append(torch.minimum(pf, nf) / 4.0)
     return torch.stack(outs)[None]
@@ -224,6 +246,18 @@ def expected_disc(h: int, w: int, x: float, y: float, r1024: float, family: str 
     cx, cy = ((x - 0.5) * sx + 0.5) / sx, ((y - 0.5) * sy + 0.5) / sy
     yy, xx = np.mgrid[0:h, 0:w] + 0.5
     return ((xx - cx) * sx) ** 2 + ((yy - cy) * sy) ** 2 < r1024 ** 2
+
+
+def expected_box(h: int, w: int, box, family: str = "sam") -> np.ndarray:
+    """The tiny decoder's mask for a box prompt (x0, y0, x1, y1) in image coordinates: low-res
+    cells whose 1024-frame centre lies inside the scaled box, sampled back like the engine."""
+    s = 1024.0 / max(h, w)
+    sx, sy = (s, s) if family == "sam" else (1024.0 / w, 1024.0 / h)
+    x0, y0, x1, y1 = ((box[0] - 0.5) * sx + 0.5, (box[1] - 0.5) * sy + 0.5,
+                      (box[2] - 0.5) * sx + 0.5, (box[3] - 0.5) * sy + 0.5)
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5
+    X, Y = xx * sx, yy * sy  # output pixel centres in the 1024 frame
+    return (X > x0) & (X < x1) & (Y > y0) & (Y < y1)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
