@@ -250,3 +250,70 @@ def test_headless_cli_replay_and_auto(tmp_path, models):
                                  "--encoder", str(enc), "--decoder", str(enc), "--no-ui"])
     assert r.exit_code == 2 and "unknown decoder" in r.output
     assert os.path.exists(scan / "annotation" / "record.json")
+
+
+def test_security_headers_forbid_framing_and_foreign_script(served):
+    srv, _ann, _scan = served
+    c = Client(srv)
+    for path in ("/", "/static/app.js", "/api/scan/toy/session", "/api/scan/nope/session", "/%2e%2e/x"):
+        c.conn.request("GET", path, headers={"Host": f"127.0.0.1:{c.port}"})
+        r = c.conn.getresponse()
+        r.read()
+        csp = r.getheader("Content-Security-Policy") or ""
+        assert "frame-ancestors 'none'" in csp and "script-src 'self'" in csp, (path, csp)
+        assert "unsafe-inline" not in csp and "unsafe-eval" not in csp
+        assert r.getheader("X-Frame-Options") == "DENY", path
+
+
+def test_non_finite_json_refused(served):
+    srv, ann, _scan = served
+    c = Client(srv)
+    for body in ('{"x": NaN, "y": 3, "class": 1}', '{"x": 3, "y": Infinity, "class": 1}'):
+        status, data = _post_raw(c, "/api/scan/toy/view/full_000/click", body)
+        assert status == 400, data
+    status, _ = _post_raw(c, "/api/scan/toy/view/full_000/stroke",
+                          '{"class": 1, "radius": 3, "points": [[1, 2], [NaN, 3]]}')
+    assert status == 400
+    assert ann.state["views"]["full_000"]["points"] == [] and ann.state["views"]["full_000"]["strokes"] == []
+
+
+def _post_raw(c, path, text):
+    c.conn.request("POST", path, body=text.encode(),
+                   headers={"Host": f"127.0.0.1:{c.port}", "Content-Type": "application/json"})
+    r = c.conn.getresponse()
+    return r.status, r.read()
+
+
+def test_renders_folder_workspace(tmp_path, models):
+    """One server for a renders folder: every finished scan with a safe name, opened on demand;
+    a scan whose meta.json has an unsafe camera name is refused with one line."""
+    from annotate.workspace import Workspace
+
+    renders = tmp_path / "renders"
+    F.make_toy_scan(renders, "a")
+    F.make_toy_scan(renders, "b")
+    evil = F.make_toy_scan(renders, "evil")
+    meta = json.loads((evil / "meta.json").read_text())
+    meta["cameras"][0]["name"] = "<img src=x onerror=alert(1)>"
+    (evil / "meta.json").write_text(json.dumps(meta))
+    (renders / "bad name").mkdir()
+    (renders / "bad name" / "meta.json").write_text("{}")
+    engine = OnnxSamEngine(*models)
+    ws = Workspace(renders, lambda d: Annotation(d, engine), first="a")
+    srv, _t = serve_background(ws, 0)
+    try:
+        c = Client(srv)
+        assert c.json("GET", "/api/workspace") == {"scans": ["a", "b", "evil"], "first": "a"}
+        st = c.json("POST", "/api/scan/b/view/full_000/click", {"x": 40.5, "y": 50.5, "class": 3})
+        assert st["points"][0]["class"] == 3
+        assert c.json("GET", "/api/scan/a/session")["scan_id"] == "a"
+        status, data = c.raw("GET", "/api/scan/evil/session")
+        assert status == 400 and b"unsafe camera name" in data and b"meta.json" in data
+        status, _ = c.raw("GET", "/api/scan/nope/session")
+        assert status == 404
+    finally:
+        srv.shutdown()
+        srv.server_close()
+        ws.close()
+    saved = json.loads((renders / "b" / "annotation" / "prompts.json").read_text())
+    assert saved["views"]["full_000"]["points"][0]["class"] == 3
