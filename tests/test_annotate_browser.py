@@ -94,3 +94,96 @@ def test_click_undo_switch_class_save(tmp_path):
     fresh.load_prompts(json.loads((scan / "annotation" / "prompts.json").read_text()))
     for v in fresh.views:
         np.testing.assert_array_equal(fmt.read_png(fmt.label_path(scan, v)), fresh.labels(v))
+
+
+def test_zoom_box_unlabelled_review_and_text_only(tmp_path):
+    """Wheel zoom keeps the pixel under the cursor and clicks land where drawn; a dragged box
+    becomes a box prompt; unlabelled pixels are hatched, Background is not; review mode shows
+    where the view disagrees with labels_fused; an error message with HTML stays text."""
+    from playwright.sync_api import sync_playwright
+
+    from annotate.engine import OnnxSamEngine
+    from annotate.server import serve_background
+    from annotate.session import Annotation
+    from hcdata import format as fmt
+    from hcdata.classes import CLASS_ID, IGNORE
+
+    enc, dec = F.export_tiny_sam(tmp_path / "m")
+    scan = F.make_toy_scan(tmp_path / "renders", size=128)
+    ann = Annotation(scan, OnnxSamEngine(enc, dec))
+    lab0 = ann.labels("full_000").copy()
+    fused = lab0.copy()
+    fused[55:62, 45:55] = CLASS_ID["Hair"]  # on the torso: a region the fusion labels otherwise
+    fmt.write_png(scan / "labels_fused" / "full_000.png", fused)
+    srv, _t = serve_background(ann, 0)
+    url = f"http://127.0.0.1:{srv.server_address[1]}/"
+    errors = []
+    try:
+        with sync_playwright() as p:
+            browser = launch(p)
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url)
+            page.wait_for_function("() => typeof ui !== 'undefined' && ui.state !== null")
+            page.fill("#opacity", "0")
+            page.dispatch_event("#opacity", "input")
+
+            def at(ix, iy):
+                return page.evaluate(f"() => ui.toClient({ix}, {iy})")
+
+            def drawn(ix, iy):
+                return page.evaluate(f"() => ui.drawnAt({ix}, {iy})")
+
+            rgb = fmt.read_png(fmt.pass_path(scan, "rgb", "full_000"))
+            # Unlabelled (the hat, 255) is hatched; Background (0) shows the image untouched.
+            hat = np.argwhere((lab0 == IGNORE))
+            hatched = [drawn(x + 0.5, y + 0.5) for y, x in hat[:40]]
+            assert any(px == [255, 0, 200] for px in hatched)
+            assert drawn(3.5, 3.5) == rgb[3, 3].tolist()
+            # Zoom 4 steps in on the hand; the image point under the cursor stays put.
+            cx, cy = at(64.0, 70.0)
+            page.mouse.move(cx, cy)
+            s0 = page.evaluate("() => ui.zoom.s")
+            for _ in range(4):
+                page.mouse.wheel(0, -240)
+            page.wait_for_function(f"() => ui.zoom.s > {s0} * 3")
+            ax, ay = at(64.0, 70.0)
+            assert abs(ax - cx) < 1.5 and abs(ay - cy) < 1.5
+            # A click while zoomed lands on the image pixel under the cursor.
+            page.keyboard.press("d")  # Upper_Clothing
+            page.mouse.click(*at(66.3, 71.8))
+            page.wait_for_function("() => ui.state.points.length === 1")
+            pt = page.evaluate("() => ui.state.points[0]")
+            assert (pt["x"], pt["y"]) == (66.5, 71.5)
+            page.keyboard.press("z")  # fit again
+            # Box prompt: C, then drag.
+            page.keyboard.press("2")  # Apparel
+            page.keyboard.press("c")
+            page.mouse.move(*at(30.2, 80.2))
+            page.mouse.down()
+            page.mouse.move(*at(50.0, 95.0))
+            page.mouse.move(*at(60.8, 100.8))
+            page.mouse.up()
+            page.wait_for_function("() => ui.state.points.length >= 2")
+            box = page.evaluate("() => ui.state.points.find(p => p.box).box")
+            assert np.allclose(box, [30.2, 80.2, 60.8, 100.8], atol=0.3)
+            assert page.evaluate("() => ui.labels[90 * 128 + 45]") == CLASS_ID["Apparel"]
+            # Review: the planted disagreement is drawn red; the panel says how much.
+            page.keyboard.press("l")
+            page.wait_for_function("() => ui.reviewData !== null")
+            assert "labels_fused" in page.text_content("#review-info")
+            assert drawn(50.5, 58.5) == [255, 30, 30]
+            assert drawn(100.5, 20.5) != [255, 30, 30]
+            # Data never becomes markup: an error message carrying HTML is shown as text.
+            page.evaluate("""() => act('POST', `/view/${ui.view}/click`,
+                              {x: 1, y: 1, class: '<img src=x onerror="window.pwned=1">'})""")
+            page.wait_for_function("() => $('status').classList.contains('err')")
+            assert page.evaluate("() => document.querySelectorAll('#status *').length") == 0
+            assert page.evaluate("() => window.pwned === undefined")
+            page.screenshot(path=str(tmp_path / "review.png"))
+            browser.close()
+    finally:
+        srv.shutdown()
+        srv.server_close()
+        ann.close()
+    assert not errors, errors

@@ -283,9 +283,8 @@ function draw() {
   if (L.overlay) {
     g.globalAlpha = $("opacity").value / 100;
     g.drawImage(L.overlay, 0, 0);
-    g.globalAlpha = 0.75;
-    g.drawImage(L.lines, 0, 0);
     g.globalAlpha = 1;
+    g.drawImage(L.lines, 0, 0);
   }
   if (ui.review && L.review) g.drawImage(L.review, 0, 0);
   if (L.preview) { g.globalAlpha = 0.5; g.drawImage(L.preview, 0, 0); g.globalAlpha = 1; }
