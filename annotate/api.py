@@ -29,11 +29,18 @@ def pack(arr: np.ndarray) -> str:
     return base64.b64encode(zlib.compress(np.ascontiguousarray(arr, np.uint8).tobytes(), 1)).decode("ascii")
 
 
-def labelled_share(ann, view: str) -> float:
-    """Share of the scan mask's pixels with a class (not 255): the overview's progress."""
+def labelled_share(ann, view: str, fresh: bool = True) -> float | None:
+    """Share of the scan mask's pixels with a class (not 255): the overview's progress.
+
+    ``fresh=False`` never composes: a view whose labels are being recomputed (after a propagated
+    click) reports its last known share, so a click's reply waits for its own view only."""
+    if not fresh and not ann.has_labels(view):
+        return ann.last_share.get(view)
     alpha = ann.pixels(view)["alpha"]
     lab = ann.labels(view)
-    return float(((lab != IGNORE) & alpha).sum() / max(int(alpha.sum()), 1))
+    share = round(float(((lab != IGNORE) & alpha).sum() / max(int(alpha.sum()), 1)), 4)
+    ann.last_share[view] = share
+    return share
 
 
 def unlabelled_regions(ann, view: str) -> list[dict]:
@@ -47,9 +54,9 @@ def unlabelled_regions(ann, view: str) -> list[dict]:
     return regions[:MAX_REGIONS]
 
 
-def view_summary(ann, v: str) -> dict:
+def view_summary(ann, v: str, fresh: bool = True) -> dict:
     vs = ann.state["views"][v]
-    return {"done": vs["done"], "points": len(vs["points"]), "labelled": round(labelled_share(ann, v), 4)}
+    return {"done": vs["done"], "points": len(vs["points"]), "labelled": labelled_share(ann, v, fresh)}
 
 
 def view_state(ann, view: str) -> dict:
@@ -66,7 +73,7 @@ def view_state(ann, view: str) -> dict:
             "prior_from": vs["prior_from"], "objects": objects,
             "labels": pack(lab), "undo": undo, "redo": redo,
             "unlabelled": unlabelled_regions(ann, view),
-            "views": {v: view_summary(ann, v) for v in ann.views},
+            "views": {v: view_summary(ann, v, fresh=v == view) for v in ann.views},
         }
 
 

@@ -74,11 +74,15 @@ class ObjectMasks:
     """One object's result for its current chain: candidate count, SAM's pick, and the candidate
     masks made so far, bit-packed (an object costs H·W/8 bytes, not a K×H×W prediction)."""
 
-    __slots__ = ("best", "chain", "n", "packed")
+    __slots__ = ("best", "chain", "low", "n", "packed")
 
     def __init__(self, chain: tuple, pred: Prediction, idx: int):
         self.chain, self.n, self.best = chain, pred.n, pred.best
         self.packed = {idx % pred.n: _packed(pred.mask(idx % pred.n))}
+        # The chain's last low-res logits: the next click on this object starts from them
+        # whatever the prefix cache evicted (so a long session never re-runs whole chains).
+        # (a copy: a view would keep all K candidates' logits alive)
+        self.low = pred.low_res[pred.best].copy() if pred.low_res is not None else None
 
 
 class Composer:
@@ -98,6 +102,7 @@ class Composer:
         self._stroke_masks = _LRU(self.STROKE_MASKS)
         self._labels: dict[str, np.ndarray] = {}
         self._own: dict[str, np.ndarray] = {}  # labels without the propagated prior
+        self.last_share: dict[str, float] = {}  # labelled share per view, as last composed
 
     @staticmethod
     def object_key(cls: int, obj: int = 0) -> str:
@@ -110,9 +115,10 @@ class Composer:
             groups.setdefault(self.object_key(p["class"], p.get("object", 0)), []).append(p)
         return list(groups.items())
 
-    def predict_object(self, view: str, pts: list[dict]) -> Prediction | None:
+    def predict_object(self, view: str, pts: list[dict], known: ObjectMasks | None = None) -> Prediction | None:
         """The object's prediction: SAM is run along the click chain, feeding each step's
-        low-res mask into the next (one decoder call per new click; prefixes are cached)."""
+        low-res mask into the next (one decoder call per new click; prefixes are cached, and
+        ``known``, the object's previous result, is a prefix too)."""
         chain = prompt_chain(pts)
         if not any(c[0] == "box" or c[2] for c in chain):
             return None
@@ -123,6 +129,9 @@ class Composer:
             return self.engine.predict(emb, coords, labels, None, region, box=box)
         start, low = 0, None
         for i in range(len(chain) - 1, 0, -1):
+            if known is not None and known.low is not None and known.chain == chain[:i]:
+                start, low = i, known.low
+                break
             low = self._low.get((view, chain[:i]))
             if low is not None:
                 start = i
@@ -130,7 +139,7 @@ class Composer:
         for i in range(start, len(chain)):
             coords, labels, box = chain_inputs(chain[: i + 1])
             pred = self.engine.predict(emb, coords, labels, low, region, box=box)
-            low = pred.low_res[pred.best]
+            low = pred.low_res[pred.best].copy()  # not a view: it would pin all K candidates
             self._low.put((view, chain[: i + 1]), low)
         return pred
 
@@ -145,7 +154,7 @@ class Composer:
                 self._objects[(view, key)] = ent
         if ent is not None and ent.chain == chain and (idx is None or idx % ent.n in ent.packed):
             return ent
-        pred = self.predict_object(view, pts)
+        pred = self.predict_object(view, pts, known=self._objects.get((view, key)))
         if pred is None:
             self._objects.pop((view, key), None)
             return None
@@ -216,6 +225,9 @@ class Composer:
             if view not in self._own:
                 self._own[view] = self._compose(view, propagated=False)
             return self._own[view]
+
+    def has_labels(self, view: str) -> bool:
+        return view in self._labels
 
     def labels(self, view: str) -> np.ndarray:
         """The view's label map (uint8 class ids, 255 = unlabelled)."""

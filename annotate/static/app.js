@@ -189,6 +189,7 @@ async function setState(st) {
     if (!v) continue;
     t.classList.toggle("done", v.done);
     if (v.done) done++;
+    if (v.labelled === null) continue; // being recomputed (propagated edit): keep the last value
     t.querySelector(".pct").textContent = `${Math.round(100 * v.labelled)}%`;
     t.querySelector(".bar").style.width = `${Math.round(100 * v.labelled)}%`;
   }
