@@ -61,9 +61,15 @@ def prompt_chain(pts: list[dict]) -> tuple:
     return tuple(out)
 
 
-def chain_inputs(chain: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """coords N×2, labels N (1/0) and the latest box (or None) of a chain."""
-    pts = [c for c in chain if c[0] != "box"]
+def chain_inputs(chain: tuple, lifted=None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """coords N×2, labels N (1/0) and the latest box (or None) of a chain; a lifted element
+    ("lift", view, digest) stands for its sampled points (``lifted(el)`` gives them)."""
+    pts = []
+    for c in chain:
+        if c[0] == "lift":
+            pts.extend((x, y, True) for x, y in lifted(c).points)
+        elif c[0] != "box":
+            pts.append(c)
     boxes = [c for c in chain if c[0] == "box"]
     coords = np.array([c[:2] for c in pts], np.float64).reshape(-1, 2)
     labels = np.array([1.0 if c[2] else 0.0 for c in pts], np.float32)
@@ -119,13 +125,17 @@ class Composer:
         """The object's prediction: SAM is run along the click chain, feeding each step's
         low-res mask into the next (one decoder call per new click; prefixes are cached, and
         ``known``, the object's previous result, is a prefix too)."""
-        chain = prompt_chain(pts)
-        if not any(c[0] == "box" or c[2] for c in chain):
+        chain = self.chain_of(view, pts)
+        if not any(c[0] in ("box", "lift") or c[2] for c in chain):
             return None
         emb = self.embedding(view)
         region = self.pixels(view)["alpha"]
+
+        def lifted(el):
+            return self.lift_prompt(view, el)
+
         if self.engine.family == "classical":
-            coords, labels, box = chain_inputs(chain)
+            coords, labels, box = chain_inputs(chain, lifted)
             return self.engine.predict(emb, coords, labels, None, region, box=box)
         start, low = 0, None
         for i in range(len(chain) - 1, 0, -1):
@@ -137,7 +147,9 @@ class Composer:
                 start = i
                 break
         for i in range(start, len(chain)):
-            coords, labels, box = chain_inputs(chain[: i + 1])
+            coords, labels, box = chain_inputs(chain[: i + 1], lifted)
+            if i == 0 and chain[0][0] == "lift":  # the source's projected mask as SAM's mask prompt
+                low = lifted(chain[0]).mask_input
             pred = self.engine.predict(emb, coords, labels, low, region, box=box)
             low = pred.low_res[pred.best].copy()  # not a view: it would pin all K candidates
             self._low.put((view, chain[: i + 1]), low)
@@ -146,7 +158,7 @@ class Composer:
     def object_masks(self, view: str, key: str, pts: list[dict], idx: int | None) -> ObjectMasks | None:
         """The object's cached result, recomputed only when its chain changed (or a candidate
         not made yet is asked for: one decoder call through the prefix cache)."""
-        chain = prompt_chain(pts)
+        chain = self.chain_of(view, pts)
         ent = self._objects.get((view, key))
         if ent is None or ent.chain != chain:
             ent = self._recent.get((view, key, chain))
@@ -216,7 +228,13 @@ class Composer:
         for _key, cls, mask, _i, _n in self.masks(view):
             np.copyto(lab, np.uint8(cls), where=mask)  # masks are already clipped to alpha
         for s in vs["strokes"]:
-            m = self.stroke_mask_cached(view, s, lab.shape) & px["alpha"]
+            if "lift" in s:  # a stroke of another view, seen through the surface
+                m = self.lifted_stroke_mask(view, s, lab.shape)
+                if m is None:
+                    continue
+                m &= px["alpha"]
+            else:
+                m = self.stroke_mask_cached(view, s, lab.shape) & px["alpha"]
             lab[m] = base[m] if s["class"] is None else s["class"]
         return lab
 
@@ -243,12 +261,14 @@ class Composer:
 
     def _invalidate(self, views) -> None:
         views = set(views)
-        # A view's propagated prior depends on its sources' own labels.
+        # Own labels change with the view's prompts and with the sources its lifted entries name;
+        # a view's propagated prior depends on its sources' own labels.
+        own = views | self.lift_dependants(views)
         dependants = {v for v in self.views
-                      if set(self.state["views"].get(v, {}).get("prior_from", [])) & views}
-        for v in views:
+                      if set(self.state["views"].get(v, {}).get("prior_from", [])) & own}
+        for v in own:
             self._own.pop(v, None)
-        for v in views | dependants:
+        for v in own | dependants:
             self._labels.pop(v, None)
             self._dirty.add(v)
 

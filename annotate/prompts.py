@@ -170,6 +170,19 @@ def parse_point(p, w: int, h: int, views, what: str, default_id: str) -> dict:
     """One point (or box) prompt from a file or request, validated."""
     if not isinstance(p, dict):
         raise AnnotationError(f"{what}: point {p!r} is not an object")
+    if "lift" in p:  # a mask lifted from another view: names its source only
+        src = p["lift"].get("view") if isinstance(p["lift"], dict) else None
+        if src not in views:
+            raise AnnotationError(f"{what}: 'lift' names unknown view {str(src)[:80]!r}")
+        try:
+            pt = {"id": prompt_id(p.get("id") or default_id, what), "lift": {"view": src},
+                  "class": class_id(p["class"]), "object": int(finite(p.get("object", 0), what)),
+                  "positive": True}
+        except KeyError as e:
+            raise AnnotationError(f"{what}: lifted prompt lacks {e}") from None
+        if isinstance(p.get("from"), dict) and p["from"].get("view") in views:
+            pt["from"] = {"view": p["from"]["view"], "id": prompt_id(p["from"].get("id"), what)}
+        return pt
     try:
         pt = {"id": prompt_id(p.get("id") or default_id, what),
               "x": finite(p["x"], what) if "box" not in p else 0.0,
@@ -226,6 +239,16 @@ def parse_views(data, views: list[str], sizes: dict[str, tuple[int, int]],
         for s in vs.get("strokes", []):
             if not isinstance(s, dict):
                 raise AnnotationError(f"{what}: stroke {str(s)[:80]} is not an object")
+            if "lift" in s:
+                src = s["lift"].get("view") if isinstance(s["lift"], dict) else None
+                if src not in views:
+                    raise AnnotationError(f"{what}: 'lift' names unknown view {str(src)[:80]!r}")
+                st = {"id": prompt_id(s.get("id") or f"s{next_id}", what),
+                      "class": None if s.get("class") is None else class_id(s["class"]),
+                      "lift": {"view": src, "stroke": prompt_id(s["lift"].get("stroke"), what)}}
+                out["strokes"].append(st)
+                next_id = max(next_id, _num(st["id"]) + 1)
+                continue
             st = {"id": prompt_id(s.get("id") or f"s{next_id}", what),
                   "class": None if s.get("class") is None else class_id(s["class"]),
                   "radius": finite(s.get("radius", 5), what),

@@ -15,11 +15,11 @@ API (all JSON; ``S`` = scan id, ``V`` = view name):
   GET  /api/scan/S/view/V/state            points, objects, done, label map (base64 uint8),
                                            unlabelled regions, per-view summary
   GET  /api/scan/S/view/V/review           disagreement with labels_fused (or the other views)
-  POST /api/scan/S/view/V/click            {x, y, positive, class, object?, propagate?, box?}
+  POST /api/scan/S/view/V/click            {x, y, positive, class, object?, propagate?, box?, lift?}
   POST /api/scan/S/view/V/preview          {x, y, positive?, class, object?, box?} -> mask only
   POST /api/scan/S/view/V/delete           {id}
   POST /api/scan/S/view/V/cycle            {class, object?, step?}
-  POST /api/scan/S/view/V/stroke           {class|null, radius, points}
+  POST /api/scan/S/view/V/stroke           {class|null, radius, points, lift?}
   POST /api/scan/S/view/V/done             {done}
   POST /api/scan/S/view/V/prior            {sources?: [V...]}  (default: the done views)
   POST /api/scan/S/undo | redo             {view}: the latest edit made in that view
@@ -232,7 +232,8 @@ class Handler(BaseHTTPRequestHandler):
             if action == "click":
                 extra = ann.click(view, body.get("x", 0), body.get("y", 0), bool(body.get("positive", True)),
                                   body["class"], body.get("object", 0),
-                                  propagate=bool(body.get("propagate", True)), box=body.get("box"))
+                                  propagate=bool(body.get("propagate", True)), box=body.get("box"),
+                                  lift=bool(body.get("lift", False)))
             elif action == "preview":
                 mask = ann.preview(view, body.get("x", 0), body.get("y", 0),
                                    bool(body.get("positive", True)), body["class"],
@@ -245,7 +246,7 @@ class Handler(BaseHTTPRequestHandler):
                                                   int(body.get("step", 1)))}
             elif action == "stroke":
                 extra = {"id": ann.stroke(view, body.get("class"), body.get("radius", 5),
-                                          body["points"])}
+                                          body["points"], lift=bool(body.get("lift", False)))}
             elif action == "done":
                 ann.set_done(view, bool(body.get("done", True)))
             elif action == "prior":

@@ -18,6 +18,7 @@ from hcdata.renders import load_scan
 from . import consistency
 from .compose import Composer, stroke_mask
 from .engines import Embedding, EmbeddingCache, Engine, image_sha256
+from .lifting import Lifting
 from .persistence import Persistence
 from .prompts import (
     ANNOTATION_DIR,
@@ -54,7 +55,7 @@ __all__ = [
 ]
 
 
-class Annotation(Composer, Propagation, Persistence):
+class Annotation(Composer, Lifting, Propagation, Persistence):
     """State and logic of one scan's annotation; thread-safe (one lock around the state)."""
 
     def __init__(self, scan_dir: Path, engine: Engine, views: str | list[str] | None = None,
@@ -75,6 +76,7 @@ class Annotation(Composer, Propagation, Persistence):
         self.lock = threading.RLock()
         self._io_lock = threading.Lock()
         self._init_caches()
+        self._init_lifting()
         self._pixels: dict[str, dict] = {}
         self.history = History()
         self._tx: Entry | None = None
@@ -228,9 +230,11 @@ class Annotation(Composer, Propagation, Persistence):
             self._wake.set()
 
     def click(self, view: str, x: float, y: float, positive: bool, cls, obj: int = 0,
-              propagate: bool = True, box=None) -> dict:
+              propagate: bool = True, box=None, lift: bool = False) -> dict:
         """Add a point (or a box, corners [x0, y0, x1, y1]); with ``propagate`` also to every
-        other view that sees its 3D point, except views marked done (locked until reopened)."""
+        other view that sees its 3D point, except views marked done (locked until reopened).
+        With ``lift`` the object's mask is lifted through the surface instead: every other
+        (not done) view without prompts for the object gets a lifted entry (lifting.py)."""
         from .undo import MISSING
 
         cls = _class_id(cls)
@@ -255,7 +259,15 @@ class Annotation(Composer, Propagation, Persistence):
             self._add(view, "points", pt)
             self._set(view, "choices", self.object_key(cls, obj), MISSING)
             added = []
-            if propagate and box is None:
+            if lift:
+                key = self.object_key(cls, obj)
+                for other in self.targets(view):
+                    if key not in dict(self.objects(other)):
+                        q = {"id": self._new_id("p"), "lift": {"view": view}, "class": cls,
+                             "object": obj, "positive": True, "from": {"view": view, "id": pid}}
+                        self._add(other, "points", q)
+                        added.append({"view": other, "id": q["id"], "lift": True})
+            elif propagate and box is None:
                 for other, (ox, oy) in self.propagate_point(view, x, y).items():
                     q = dict(pt, id=self._new_id("p"), x=ox, y=oy, **{"from": {"view": view, "id": pid}})
                     self._add(other, "points", q)
@@ -317,8 +329,9 @@ class Annotation(Composer, Propagation, Persistence):
             self._commit()
             return ch[key]
 
-    def stroke(self, view: str, cls, radius: float, points: list) -> str:
-        """Brush (class) or eraser (cls None) along a polyline of image points."""
+    def stroke(self, view: str, cls, radius: float, points: list, lift: bool = False) -> str:
+        """Brush (class) or eraser (cls None) along a polyline of image points; with ``lift``
+        it also paints (or erases) the same surface in every other view that is not done."""
         cls = None if cls is None else _class_id(cls)
         radius = finite(radius, "stroke radius")
         if not 0 < radius <= 256:
@@ -329,6 +342,10 @@ class Annotation(Composer, Propagation, Persistence):
             self._begin(view, "stroke")
             sid = self._new_id("s")
             self._add(view, "strokes", {"id": sid, "class": cls, "radius": radius, "points": pts})
+            if lift:
+                for other in self.targets(view):
+                    self._add(other, "strokes", {"id": self._new_id("s"), "class": cls,
+                                                 "lift": {"view": view, "stroke": sid}})
             self.record["n_strokes"] = self.record.get("n_strokes", 0) + 1
             self._commit()
             return sid

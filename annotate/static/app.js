@@ -294,6 +294,7 @@ function draw() {
   const r = 4 * (window.devicePixelRatio || 1);
   const pts = ui.state.points.concat(ui.pending.filter((p) => p.view === ui.view));
   for (const p of pts) {
+    if (p.lift) continue; // a lifted mask has no point of its own (listed in the panel)
     if (p.box) {
       const [x0, y0] = toCanvas(p.box[0], p.box[1]), [x1, y1] = toCanvas(p.box[2], p.box[3]);
       g.strokeStyle = p.pending ? "#aaa" : "#2f2";
@@ -354,10 +355,11 @@ function listPoints() {
     const li = document.createElement("li");
     li.className = p.from ? "prop" : "";
     li.dataset.id = p.id;
-    const what = p.box ? `box ${p.box.map((v) => v.toFixed(0)).join(",")}` :
+    const what = p.lift ? `mask lifted from ${p.lift.view}` :
+      p.box ? `box ${p.box.map((v) => v.toFixed(0)).join(",")}` :
       `${p.positive ? "+" : "−"} (${p.x.toFixed(0)}, ${p.y.toFixed(0)})`;
     li.appendChild(text("span", `${names[p.class]}${p.object ? " #" + p.object : ""} ${what}` +
-      (p.from ? ` from ${p.from.view}` : "")));
+      (p.from && !p.lift ? ` from ${p.from.view}` : "")));
     const b = text("button", "×");
     b.title = p.from ? "drop this propagated point" : "delete this point (and its propagated copies)";
     b.onclick = () => act("POST", `/view/${ui.view}/delete`, { id: p.id });
@@ -465,14 +467,14 @@ function onDown(e) {
     // Send the clicked pixel's centre: the project's pixel convention, reproducible in replays.
     const body = {
       x: Math.floor(x) + 0.5, y: Math.floor(y) + 0.5, positive: e.button === 0,
-      class: ui.cls, object: ui.object, propagate: $("propagate").checked,
+      class: ui.cls, object: ui.object, propagate: $("propagate").checked, lift: $("lift").checked,
     };
     const pend = { ...body, pending: true, view: ui.view };
     ui.pending.push(pend);
     draw();
     act("POST", `/view/${ui.view}/click`, body, (st) => {
       ui.pending = ui.pending.filter((p) => p !== pend);
-      if (st && st.propagated) status(`saved · propagated to ${st.propagated.length} views`);
+      if (st && st.propagated) status(`saved · ${body.lift ? "mask lifted" : "point propagated"} to ${st.propagated.length} views`);
       draw();
     });
   } else if (ui.tool === "box") {
@@ -518,6 +520,7 @@ function onUp() {
   ui.stroke = null;
   act("POST", `/view/${ui.view}/stroke`, {
     class: ui.tool === "eraser" ? null : ui.cls, radius: s.radius, points: s.points,
+    lift: $("lift").checked,
   });
 }
 
@@ -617,7 +620,7 @@ function bindEvents() {
   $("next-todo").onclick = nextUnlabelled;
   // Inputs give the keyboard back as soon as they are used: shortcuts stay live.
   $("brush").addEventListener("change", (e) => e.target.blur());
-  for (const id of ["opacity", "propagate", "hover", "scans"]) $(id).addEventListener("change", (e) => e.target.blur());
+  for (const id of ["opacity", "propagate", "lift", "hover", "scans"]) $(id).addEventListener("change", (e) => e.target.blur());
   const search = $("search");
   search.addEventListener("input", filterPalette);
   search.addEventListener("keydown", (e) => {
