@@ -187,3 +187,69 @@ def test_zoom_box_unlabelled_review_and_text_only(tmp_path):
         srv.server_close()
         ann.close()
     assert not errors, errors
+
+
+def test_queue_search_live_shortcuts_undo_feedback_overview_preview(tmp_path):
+    """Two quick clicks both land (queued, not dropped); class search picks a class; shortcuts
+    work right after typing a brush size; undo says what it undid and where; the overview counts
+    done views; hovering shows a preview mask."""
+    from playwright.sync_api import sync_playwright
+
+    from annotate.engine import OnnxSamEngine
+    from annotate.server import serve_background
+    from annotate.session import Annotation
+    from hcdata.classes import CLASS_ID
+
+    enc, dec = F.export_tiny_sam(tmp_path / "m")
+    scan = F.make_toy_scan(tmp_path / "renders", size=128)
+    ann = Annotation(scan, OnnxSamEngine(enc, dec))
+    srv, _t = serve_background(ann, 0)
+    url = f"http://127.0.0.1:{srv.server_address[1]}/"
+    errors = []
+    try:
+        with sync_playwright() as p:
+            browser = launch(p)
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url)
+            page.wait_for_function("() => typeof ui !== 'undefined' && ui.state !== null")
+
+            def at(ix, iy):
+                return page.evaluate(f"() => ui.toClient({ix}, {iy})")
+
+            page.uncheck("#lift")
+            page.uncheck("#propagate")
+            # Class search: "/" focuses it, Enter takes the first match.
+            page.keyboard.press("/")
+            page.keyboard.type("hair")
+            page.keyboard.press("Enter")
+            assert page.evaluate("() => ui.cls") == CLASS_ID["Hair"]
+            # Typing a brush size does not swallow the next shortcut.
+            page.fill("#brush", "9")
+            page.keyboard.press("Enter")
+            page.keyboard.press("d")
+            assert page.evaluate("() => ui.cls") == CLASS_ID["Upper_Clothing"]
+            # Two clicks in a row, the second while the first is in flight: both arrive.
+            page.mouse.click(*at(60.5, 60.5))
+            page.mouse.click(*at(70.5, 80.5))
+            page.wait_for_function("() => ui.state.points.length === 2 && ui.pending.length === 0")
+            assert len(ann.state["views"]["full_000"]["points"]) == 2
+            # Undo names what it undid; the other view's count is untouched.
+            page.keyboard.press("Control+z")
+            page.wait_for_function("() => $('status').textContent.startsWith('undid click in full_000')")
+            assert page.evaluate("() => ui.state.points.length") == 1
+            # Overview: n/N done follows Enter.
+            assert page.text_content("#overview") == "0/4 done"
+            page.keyboard.press("Enter")
+            page.wait_for_function("() => $('overview').textContent === '1/4 done'")
+            assert page.locator("#strip .thumb.done").count() == 1
+            # Hover preview: rest the pointer on the body, a preview layer appears.
+            page.mouse.move(*at(50.5, 70.5))
+            page.mouse.move(*at(51.5, 70.5))
+            page.wait_for_function("() => ui.layers.preview !== null", timeout=10000)
+            browser.close()
+    finally:
+        srv.shutdown()
+        srv.server_close()
+        ann.close()
+    assert not errors, errors

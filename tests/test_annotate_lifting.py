@@ -49,7 +49,7 @@ def test_propagate_mask_points_land_on_the_source_mask(toy):
     surface gets prompt points on it, the back view gets nothing."""
     scan = load_scan(toy)
     _d, parts, _rgb = F.raycast(scan.camera("full_000").K, scan.camera("full_000").w2c, SIZE)
-    yy, xx = np.mgrid[0:SIZE, 0:SIZE]
+    _yy, xx = np.mgrid[0:SIZE, 0:SIZE]
     mask = (parts == F.TORSO) & (xx > 58)  # the torso's +X side, as full_090 sees it
     out = surface.propagate_mask(scan, "full_000", mask)
     assert set(out) == {"full_090", "full_180", "full_270"}

@@ -99,7 +99,7 @@ def test_labels_byte_identical_ui_restart_and_replay_in_other_processes(tmp_path
         other = F.make_toy_scan(tmp_path / f"replay{k}", textured=True)
         r = subprocess.run([sys.executable, "-m", "annotate", "--scan", "toy", "--renders",
                             str(other.parent), "--prompts", str(prompts), "--no-ui"],
-                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300, check=False)
         assert r.returncode == 0, r.stderr
         assert {v: fmt.label_path(other, v).read_bytes() for v in ann.views} == ui
 
@@ -145,7 +145,7 @@ def test_prompts_saved_compact_valid_and_complete(models, tmp_path):
     # Stroke points are stored rounded to 1/100 px and deduplicated: what is drawn is what is saved.
     s = ann.stroke("full_180", 3, 2.5, [[10.123456, 10.0], [10.123, 10.0], [12.0, 11.0]])
     saved = json.loads(ann.prompts_path.read_text())["views"]["full_180"]["strokes"]
-    assert [st for st in saved if st["id"] == s][0]["points"] == [[10.12, 10.0], [12.0, 11.0]]
+    assert next(st for st in saved if st["id"] == s)["points"] == [[10.12, 10.0], [12.0, 11.0]]
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), "x"])
@@ -168,7 +168,7 @@ def test_prompt_file_with_nan_is_one_clear_error(models, tmp_path):
     bad.write_text('{"full_000": [{"x": NaN, "y": 3, "class": 1}]}')
     r = subprocess.run([sys.executable, "-m", "annotate", "--scan", "toy", "--renders", str(scan.parent),
                         "--prompts", str(bad), "--no-ui"], cwd=ROOT, capture_output=True, text=True,
-                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=300)
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=300, check=False)
     assert r.returncode == 2
     err = [ln for ln in r.stderr.splitlines() if ln.startswith("error")]
     assert len(err) == 1 and str(bad) in err[0] and "NaN" in err[0], r.stderr
@@ -214,7 +214,7 @@ def test_auto_cannot_write_through_a_crafted_camera_name(tmp_path):
     before = sorted(str(p) for p in tmp_path.rglob("*"))
     r = subprocess.run([sys.executable, "-m", "annotate", "--scan", "toy", "--renders",
                         str(scan.parent), "--auto"], cwd=ROOT, capture_output=True, text=True,
-                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=300)
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=300, check=False)
     assert r.returncode == 2
     err = [ln for ln in r.stderr.splitlines() if ln.startswith("error")]
     assert len(err) == 1 and "meta.json" in err[0] and "unsafe camera name" in err[0], r.stderr

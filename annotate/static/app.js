@@ -164,6 +164,7 @@ async function showView(name) {
   const first = !ui.state || ui.state.width !== ui.images[name].width;
   const st = await act("GET", `/view/${encodeURIComponent(name)}/state`, undefined, () => status(name));
   if (st && first) fit();
+  act("GET", "/overview", undefined, (o) => { if (o) showOverview(o.views); });
   if (ui.review) await loadReview();
   draw();
 }
@@ -183,17 +184,7 @@ async function setState(st) {
   ui.state = st;
   ui.labels = lab;
   buildLayers();
-  let done = 0;
-  for (const t of document.querySelectorAll("#strip .thumb")) {
-    const v = st.views[t.dataset.view];
-    if (!v) continue;
-    t.classList.toggle("done", v.done);
-    if (v.done) done++;
-    if (v.labelled === null) continue; // being recomputed (propagated edit): keep the last value
-    t.querySelector(".pct").textContent = `${Math.round(100 * v.labelled)}%`;
-    t.querySelector(".bar").style.width = `${Math.round(100 * v.labelled)}%`;
-  }
-  $("overview").textContent = `${done}/${Object.keys(st.views).length} done`;
+  showOverview(st.views);
   $("done").textContent = st.done ? "Reopen view" : "Mark done";
   $("done").classList.toggle("on", st.done);
   $("undo").textContent = `Undo (${st.undo})`;
@@ -203,6 +194,21 @@ async function setState(st) {
     `${st.unlabelled.length} unlabelled regions, ${left} px (Tab: next)` : "no unlabelled pixels";
   listPoints();
   draw();
+}
+
+function showOverview(views) {
+  // The strip is the scan overview: labelled share and done state per view, n/N done.
+  let done = 0;
+  for (const t of document.querySelectorAll("#strip .thumb")) {
+    const v = views[t.dataset.view];
+    if (!v) continue;
+    t.classList.toggle("done", v.done);
+    if (v.done) done++;
+    if (v.labelled === null) continue; // being recomputed (propagated edit): keep the last value
+    t.querySelector(".pct").textContent = `${Math.round(100 * v.labelled)}%`;
+    t.querySelector(".bar").style.width = `${Math.round(100 * v.labelled)}%`;
+  }
+  $("overview").textContent = `${done}/${Object.keys(views).length} done`;
 }
 
 function layerCanvas(w, h, fill) {
@@ -637,7 +643,10 @@ function bindEvents() {
   window.addEventListener("keydown", (e) => {
     if (e.target === search) return;
     if (e.target.tagName === "INPUT" && e.target.type === "number" && /^[0-9]$|^Backspace$|^Delete$/.test(e.key)) return;
-    if (e.target.tagName === "INPUT" || e.target.tagName === "SELECT") e.target.blur();
+    if (e.target.tagName === "INPUT" || e.target.tagName === "SELECT") {
+      e.target.blur(); // give the keyboard back; Enter / Esc only confirm the input
+      if (e.key === "Enter" || e.key === "Escape") { e.preventDefault(); return; }
+    }
     const k = e.key.toLowerCase();
     if (e.ctrlKey || e.metaKey) {
       if (k === "z" && !e.shiftKey) history("undo");
