@@ -234,7 +234,8 @@ def test_prompt_ids_and_from_views_are_validated(models, tmp_path):
 
 def test_page_inserts_data_as_text_only():
     """No HTML sinks in the page's script, no inline script or style the CSP would have to allow."""
-    js = (ROOT / "annotate" / "static" / "app.js").read_text()
+    js = "".join(p.read_text() for p in sorted((ROOT / "annotate" / "static").glob("*.js")))
+    assert "function onDown" in js and "function setState" in js  # both scripts read
     for sink in ("innerHTML", "outerHTML", "insertAdjacentHTML", "document.write", "eval(",
                  "new Function"):
         assert sink not in js, sink
