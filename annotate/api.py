@@ -64,7 +64,7 @@ def view_state(ann, view: str) -> dict:
     with ann.lock:
         lab = ann.labels(view)
         vs = ann.state["views"][view]
-        objects = [{"key": k, "class": c, "choice": i, "n": n} for k, c, _m, i, n in ann.masks(view)]
+        objects = [{"key": k, "class": c, "choice": i, "n": n} for k, c, _m, i, n in ann.mask_crops(view)]
         cam = ann.scan.camera(view)
         undo, redo = ann.history.count(view)
         return {

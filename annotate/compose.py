@@ -40,13 +40,39 @@ class _LRU(OrderedDict):
 
 
 
-def _packed(mask: np.ndarray) -> tuple:
-    return mask.shape, np.packbits(mask, axis=None)
+class Crop:
+    """A mask stored as its bounding box: painting it costs the object's size, not the image's
+    (a hand is 20×30 px of a 512² view)."""
+
+    __slots__ = ("m", "shape", "x0", "y0")
+
+    def __init__(self, mask: np.ndarray):
+        self.shape = mask.shape
+        ys = np.flatnonzero(mask.any(1))
+        xs = np.flatnonzero(mask.any(0))
+        if len(ys):
+            self.y0, self.x0 = int(ys[0]), int(xs[0])
+            self.m = np.ascontiguousarray(mask[ys[0]:ys[-1] + 1, xs[0]:xs[-1] + 1])
+        else:
+            self.y0 = self.x0 = 0
+            self.m = np.zeros((0, 0), bool)
+
+    def window(self, arr: np.ndarray) -> np.ndarray:
+        h, w = self.m.shape
+        return arr[self.y0:self.y0 + h, self.x0:self.x0 + w]
+
+    def full(self) -> np.ndarray:
+        out = np.zeros(self.shape, bool)
+        self.window(out)[...] = self.m
+        return out
 
 
-def _unpacked(p: tuple) -> np.ndarray:
-    shape, bits = p
-    return np.unpackbits(bits, count=shape[0] * shape[1]).reshape(shape).astype(bool)
+def _packed(mask: np.ndarray) -> Crop:
+    return Crop(mask)
+
+
+def _unpacked(p: Crop) -> np.ndarray:
+    return p.full()
 
 
 def prompt_chain(pts: list[dict]) -> tuple:
@@ -109,6 +135,19 @@ class Composer:
         self._labels: dict[str, np.ndarray] = {}
         self._own: dict[str, np.ndarray] = {}  # labels without the propagated prior
         self.last_share: dict[str, float] = {}  # labelled share per view, as last composed
+        self._chains = _LRU(4096)  # (view, point ids) -> chain: prompts never change in place
+        self._groups: dict[str, list] = {}  # view -> objects(view), until its prompts change
+
+    def plain_chain(self, view: str, pts: list[dict]) -> tuple:
+        """prompt_chain, memoized on the points' ids (a stored prompt is never mutated)."""
+        ids = (view, *(p.get("id") for p in pts))
+        if None in ids:
+            return prompt_chain(pts)
+        hit = self._chains.get(ids)
+        if hit is None:
+            hit = prompt_chain(pts)
+            self._chains.put(ids, hit)
+        return hit
 
     @staticmethod
     def object_key(cls: int, obj: int = 0) -> str:
@@ -116,10 +155,13 @@ class Composer:
 
     def objects(self, view: str) -> list[tuple[str, list[dict]]]:
         """(key, points) per (class, object) in order of first point: the overlap order."""
-        groups: dict[str, list[dict]] = {}
-        for p in self.state["views"][view]["points"]:
-            groups.setdefault(self.object_key(p["class"], p.get("object", 0)), []).append(p)
-        return list(groups.items())
+        hit = self._groups.get(view)
+        if hit is None:
+            groups: dict[str, list[dict]] = {}
+            for p in self.state["views"][view]["points"]:
+                groups.setdefault(self.object_key(p["class"], p.get("object", 0)), []).append(p)
+            hit = self._groups[view] = list(groups.items())
+        return hit
 
     def predict_object(self, view: str, pts: list[dict], known: ObjectMasks | None = None) -> Prediction | None:
         """The object's prediction: SAM is run along the click chain, feeding each step's
@@ -181,6 +223,10 @@ class Composer:
 
     def masks(self, view: str) -> list[tuple[str, int, np.ndarray, int, int]]:
         """(key, class, mask, chosen index, n candidates) per object, in overlap order."""
+        return [(k, c, crop.full(), i, n) for k, c, crop, i, n in self.mask_crops(view)]
+
+    def mask_crops(self, view: str) -> list[tuple[str, int, Crop, int, int]]:
+        """Like masks(), each mask as a Crop."""
         out = []
         choices = self.state["views"][view]["choices"]
         live = set()
@@ -192,18 +238,21 @@ class Composer:
             idx = choices.get(key, ent.best) % ent.n
             if idx not in ent.packed:
                 ent = self.object_masks(view, key, pts, idx)
-            out.append((key, pts[0]["class"], _unpacked(ent.packed[idx]), idx, ent.n))
+            out.append((key, pts[0]["class"], ent.packed[idx], idx, ent.n))
         for k in [k for k in self._objects if k[0] == view and k[1] not in live]:
             del self._objects[k]  # objects whose points are all gone
         return out
 
-    def stroke_mask_cached(self, view: str, stroke: dict, shape) -> np.ndarray:
+    def stroke_crop(self, view: str, stroke: dict, shape) -> Crop:
         key = (view, stroke["id"], stroke["radius"], len(stroke["points"]), tuple(stroke["points"][-1]))
         hit = self._stroke_masks.get(key)
         if hit is None:
-            hit = _packed(stroke_mask(stroke, shape))
+            hit = Crop(stroke_mask(stroke, shape) & self.pixels(view)["alpha"])
             self._stroke_masks.put(key, hit)
-        return _unpacked(hit)
+        return hit
+
+    def stroke_mask_cached(self, view: str, stroke: dict, shape) -> np.ndarray:
+        return self.stroke_crop(view, stroke, shape).full()
 
     # ------------------------------------------------------------ composing labels
     def base_labels(self, view: str) -> np.ndarray:
@@ -225,17 +274,17 @@ class Composer:
             m = px["alpha"] & (warped != IGNORE)
             lab[m] = warped[m]
         base = lab.copy()
-        for _key, cls, mask, _i, _n in self.masks(view):
-            np.copyto(lab, np.uint8(cls), where=mask)  # masks are already clipped to alpha
+        for _key, cls, crop, _i, _n in self.mask_crops(view):
+            crop.window(lab)[crop.m] = cls  # masks are already clipped to alpha
         for s in vs["strokes"]:
             if "lift" in s:  # a stroke of another view, seen through the surface
-                m = self.lifted_stroke_mask(view, s, lab.shape)
-                if m is None:
+                crop = self.lifted_stroke_crop(view, s)
+                if crop is None:
                     continue
-                m &= px["alpha"]
             else:
-                m = self.stroke_mask_cached(view, s, lab.shape) & px["alpha"]
-            lab[m] = base[m] if s["class"] is None else s["class"]
+                crop = self.stroke_crop(view, s, lab.shape)  # clipped to alpha
+            win = crop.window(lab)
+            win[crop.m] = crop.window(base)[crop.m] if s["class"] is None else s["class"]
         return lab
 
     def own_labels(self, view: str) -> np.ndarray:
@@ -261,6 +310,8 @@ class Composer:
 
     def _invalidate(self, views) -> None:
         views = set(views)
+        for v in views:
+            self._groups.pop(v, None)
         # Own labels change with the view's prompts and with the sources its lifted entries name;
         # a view's propagated prior depends on its sources' own labels.
         own = views | self.lift_dependants(views)

@@ -24,6 +24,7 @@ class Lifting:
 
     def _init_lifting(self) -> None:
         self._lifted = _LRU(self.LIFTED)
+        self._lift_index: dict[str, frozenset] = {}  # view -> the sources its lifted entries name
 
     def lift_source_mask(self, source: str, key: str) -> np.ndarray | None:
         """The source's mask of an object from its own prompts (lifted entries left out)."""
@@ -43,9 +44,8 @@ class Lifting:
 
     def chain_of(self, view: str, pts: list[dict]) -> tuple:
         """prompt_chain with lifted entries resolved to ("lift", source, digest of its mask)."""
-        lifted = [p for p in pts if "lift" in p]
-        if not lifted:
-            return prompt_chain(pts)
+        if not self.lift_sources(view) or not any("lift" in p for p in pts):
+            return self.plain_chain(view, pts)
         out = []
         for p in pts:
             if "lift" not in p:
@@ -72,7 +72,7 @@ class Lifting:
     def lift_prompt(self, view: str, el: tuple) -> surface.MaskPrompt:
         return self._lifted.get((view, el))
 
-    def lifted_stroke_mask(self, view: str, entry: dict, shape) -> np.ndarray | None:
+    def lifted_stroke_crop(self, view: str, entry: dict):
         src, sid = entry["lift"]["view"], entry["lift"].get("stroke")
         if src not in self.views:
             return None
@@ -86,18 +86,23 @@ class Lifting:
             m = self.stroke_mask_cached(src, s, sx["alpha"].shape) & sx["alpha"]
             proj, _seen = surface.project_mask((sx["cam"].K, sx["cam"].w2c, sx["depth"]), m,
                                                (px["cam"].K, px["cam"].w2c, px["depth"]), self.depth_tol)
-            hit = _packed(proj)
+            hit = _packed(proj & px["alpha"])
             self._lifted.put(key, hit)
-        return _unpacked(hit)
+        return hit
+
+    def lift_sources(self, view: str) -> frozenset:
+        if view not in self._lift_index:
+            vs = self.state["views"].get(view) or {"points": [], "strokes": []}
+            self._lift_index[view] = frozenset(p["lift"]["view"] for p in vs["points"] + vs["strokes"]
+                                               if "lift" in p)
+        return self._lift_index[view]
 
     def lift_dependants(self, views: set[str]) -> set[str]:
-        """Views holding lifted entries from any of ``views``."""
-        out = set()
-        for v in self.views:
-            vs = self.state["views"].get(v)
-            if vs and any(p.get("lift", {}).get("view") in views for p in vs["points"] + vs["strokes"]):
-                out.add(v)
-        return out
+        """Views holding lifted entries from any of ``views`` (an index: the views just edited
+        are rescanned, the others answer from it)."""
+        for v in views:
+            self._lift_index.pop(v, None)
+        return {v for v in self.views if self.lift_sources(v) & views}
 
     def propagate_mask(self, source: str, mask: np.ndarray, targets: list[str] | None = None,
                        include_done: bool = False) -> dict[str, surface.MaskPrompt]:

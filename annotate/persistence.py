@@ -17,6 +17,7 @@ class Persistence:
     def _init_persistence(self) -> None:
         self._prompts_dirty = False
         self._view_json: dict[str, str] = {}  # each view's part of prompts.json, serialized
+        self._item_json: dict[tuple, str] = {}  # (view, list, id) -> a point's / stroke's JSON
 
     def _prompts_changed(self, views) -> None:
         for v in views:
@@ -30,10 +31,26 @@ class Persistence:
             parts = []
             for v in self.views:
                 if v not in self._view_json:
-                    self._view_json[v] = dumps_strict(self.state["views"][v])
+                    self._view_json[v] = self._serialize_view(v)
                 parts.append(f"{dumps_strict(v)}:{self._view_json[v]}")
             head = {k: val for k, val in self.state.items() if k != "views"}
             return dumps_strict(head)[:-1] + ',"views":{\n' + ",\n".join(parts) + "}}\n"
+
+    def _serialize_view(self, v: str) -> str:
+        """One view's JSON from its items' cached JSON: points and strokes are never changed in
+        place (an edit adds or removes whole items), so each is serialized once."""
+        vs = self.state["views"][v]
+        lists = []
+        for name in ("points", "strokes"):
+            items = []
+            for it in vs[name]:
+                k = (v, name, it["id"])
+                if k not in self._item_json:
+                    self._item_json[k] = dumps_strict(it)
+                items.append(self._item_json[k])
+            lists.append(f'"{name}":[' + ",".join(items) + "]")
+        rest = dumps_strict({k: val for k, val in vs.items() if k not in ("points", "strokes")})
+        return "{" + ",".join(lists) + ("," + rest[1:] if rest != "{}" else "}")
 
     def save_prompts(self) -> None:
         # Serialize under the state lock, write under the I/O lock only: a slow disk never
@@ -46,8 +63,13 @@ class Persistence:
 
     def save_pending(self) -> None:
         """Write prompts.json if an edit is not on disk yet (the server calls it right after
-        each reply, so the write is not on the click's latency path)."""
-        if self._prompts_dirty and self.autosave:
+        each reply). With the background writer running, its saver thread does it at once, so
+        a long session's save (it grows with the file) never delays the next request either."""
+        if not (self._prompts_dirty and self.autosave):
+            return
+        if getattr(self, "_saver", None) is not None and self._saver.is_alive():
+            self._save_now.set()
+        else:
             self.save_prompts()
 
     def _load_record(self) -> dict:
@@ -121,9 +143,25 @@ class Persistence:
         self._writer = threading.Thread(target=run, name="annotate-writer", daemon=True)
         self._writer.start()
 
+        def save():
+            while not self._stop:
+                if self._save_now.wait(timeout=5.0):
+                    self._save_now.clear()  # edits made while saving trigger the next save
+                    try:
+                        if self._prompts_dirty:
+                            self.save_prompts()
+                    except Exception as e:  # the next edit retries; close() saves for sure
+                        print(f"annotate: saving prompts failed: {e}")
+        self._save_now = threading.Event()
+        self._saver = threading.Thread(target=save, name="annotate-saver", daemon=True)
+        self._saver.start()
+
     def close(self) -> None:
         self._stop = True
         self._wake.set()
+        if getattr(self, "_saver", None) is not None:
+            self._save_now.set()
+            self._saver.join(timeout=10)
         if self._writer is not None:
             self._writer.join(timeout=10)
         self.flush()

@@ -78,6 +78,7 @@ class History:
         self.limit = limit
         self.done: list[Entry] = []
         self.undone: list[Entry] = []
+        self._count_key, self._counts = None, {}
 
     def push(self, entry: Entry) -> None:
         if not entry.ops:
@@ -111,9 +112,19 @@ class History:
 
     def count(self, view: str | None = None) -> tuple[int, int]:
         """(undoable, redoable) entries of a view (all views for None)."""
-        def n(stack):
-            return sum(1 for e in stack if view is None or e.view == view)
-        return n(self.done), n(self.undone)
+        if view is None:
+            return len(self.done), len(self.undone)
+        key = (len(self.done), len(self.undone), id(self.done[-1]) if self.done else 0,
+               id(self.undone[-1]) if self.undone else 0)
+        if self._count_key != key:  # recount after any change (cheap next to an edit)
+            self._counts = {}
+            for i, stack in enumerate((self.done, self.undone)):
+                for e in stack:
+                    c = self._counts.setdefault(e.view, [0, 0])
+                    c[i] += 1
+            self._count_key = key
+        c = self._counts.get(view, [0, 0])
+        return c[0], c[1]
 
     def clear(self) -> None:
         self.done.clear()
