@@ -1,0 +1,340 @@
+"""Prompts -> masks -> label maps: the layer order of docs/annotate.md ("Overlap priority").
+
+Layers of a view's label map, lowest first:
+  1. outside the scan mask (alpha == 0): 0 (Background), never changed;
+  2. body prior: the ``parts`` pass inside the scan mask (255 where no body part);
+  3. propagated prior: labels warped from the views in ``prior_from`` (their own layers 4-5
+     plus body prior, never their propagated prior, so there is no recursion);
+  4. one mask per (class, object), in order of the object's first point: later objects win;
+  5. brush strokes in order; the eraser puts back layers 1-3 under it.
+Masks and strokes are clipped to the scan mask. Holes and disconnected parts are kept as is.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import cv2
+import numpy as np
+
+from hcdata.classes import IGNORE, body_prior_labels
+
+from .engines import Prediction
+
+
+class _LRU(OrderedDict):
+    def __init__(self, capacity: int):
+        super().__init__()
+        self.capacity = capacity
+
+    def get(self, key, default=None):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        return default
+
+    def put(self, key, value):
+        self[key] = value
+        self.move_to_end(key)
+        while len(self) > self.capacity:
+            self.popitem(last=False)
+
+
+
+class Crop:
+    """A mask stored as its bounding box: painting it costs the object's size, not the image's
+    (a hand is 20×30 px of a 512² view)."""
+
+    __slots__ = ("m", "shape", "x0", "y0")
+
+    def __init__(self, mask: np.ndarray):
+        self.shape = mask.shape
+        ys = np.flatnonzero(mask.any(1))
+        xs = np.flatnonzero(mask.any(0))
+        if len(ys):
+            self.y0, self.x0 = int(ys[0]), int(xs[0])
+            self.m = np.ascontiguousarray(mask[ys[0]:ys[-1] + 1, xs[0]:xs[-1] + 1])
+        else:
+            self.y0 = self.x0 = 0
+            self.m = np.zeros((0, 0), bool)
+
+    def window(self, arr: np.ndarray) -> np.ndarray:
+        h, w = self.m.shape
+        return arr[self.y0:self.y0 + h, self.x0:self.x0 + w]
+
+    def full(self) -> np.ndarray:
+        out = np.zeros(self.shape, bool)
+        self.window(out)[...] = self.m
+        return out
+
+
+def _packed(mask: np.ndarray) -> Crop:
+    return Crop(mask)
+
+
+def _unpacked(p: Crop) -> np.ndarray:
+    return p.full()
+
+
+def prompt_chain(pts: list[dict]) -> tuple:
+    """An object's prompts as a hashable chain: (x, y, positive) per point, ("box", x0, y0, x1, y1)
+    per box. Rounded to 1/1000 px so equal prompts from a file and from the UI are one key."""
+    out = []
+    for p in pts:
+        if "box" in p:
+            out.append(("box", *(round(float(v), 3) for v in p["box"])))
+        else:
+            out.append((round(p["x"], 3), round(p["y"], 3), bool(p["positive"])))
+    return tuple(out)
+
+
+def chain_inputs(chain: tuple, lifted=None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """coords N×2, labels N (1/0) and the latest box (or None) of a chain; a lifted element
+    ("lift", view, digest) stands for its sampled points (``lifted(el)`` gives them)."""
+    pts = []
+    for c in chain:
+        if c[0] == "lift":
+            pts.extend((x, y, True) for x, y in lifted(c).points)
+        elif c[0] != "box":
+            pts.append(c)
+    boxes = [c for c in chain if c[0] == "box"]
+    coords = np.array([c[:2] for c in pts], np.float64).reshape(-1, 2)
+    labels = np.array([1.0 if c[2] else 0.0 for c in pts], np.float32)
+    return coords, labels, (np.array(boxes[-1][1:], np.float64) if boxes else None)
+
+
+class ObjectMasks:
+    """One object's result for its current chain: candidate count, SAM's pick, and the candidate
+    masks made so far, bit-packed (an object costs H·W/8 bytes, not a K×H×W prediction)."""
+
+    __slots__ = ("best", "chain", "low", "n", "packed")
+
+    def __init__(self, chain: tuple, pred: Prediction, idx: int):
+        self.chain, self.n, self.best = chain, pred.n, pred.best
+        self.packed = {idx % pred.n: _packed(pred.mask(idx % pred.n))}
+        # The chain's last low-res logits: the next click on this object starts from them
+        # whatever the prefix cache evicted (so a long session never re-runs whole chains).
+        # (a copy: a view would keep all K candidates' logits alive)
+        self.low = pred.low_res[pred.best].copy() if pred.low_res is not None else None
+
+
+class Composer:
+    """Mixin of Annotation: masks per object and the composed label maps (cached).
+
+    Caches hold results, never inputs: every cached value equals what a cold start computes
+    from prompts.json (the engines are deterministic), so evicting one only costs time.
+    """
+
+    OBJECT_PREFIXES = 256  # low-res logits of click-chain prefixes kept for undo / extension
+    STROKE_MASKS = 4096
+
+    def _init_caches(self) -> None:
+        self._objects: dict[tuple[str, str], ObjectMasks] = {}
+        self._low = _LRU(self.OBJECT_PREFIXES)
+        self._recent = _LRU(self.OBJECT_PREFIXES)  # (view, key, chain) -> ObjectMasks: free undo
+        self._stroke_masks = _LRU(self.STROKE_MASKS)
+        self._labels: dict[str, np.ndarray] = {}
+        self._own: dict[str, np.ndarray] = {}  # labels without the propagated prior
+        self.last_share: dict[str, float] = {}  # labelled share per view, as last composed
+        self._chains = _LRU(4096)  # (view, point ids) -> chain: prompts never change in place
+        self._groups: dict[str, list] = {}  # view -> objects(view), until its prompts change
+
+    def plain_chain(self, view: str, pts: list[dict]) -> tuple:
+        """prompt_chain, memoized on the points' ids (a stored prompt is never mutated)."""
+        ids = (view, *(p.get("id") for p in pts))
+        if None in ids:
+            return prompt_chain(pts)
+        hit = self._chains.get(ids)
+        if hit is None:
+            hit = prompt_chain(pts)
+            self._chains.put(ids, hit)
+        return hit
+
+    @staticmethod
+    def object_key(cls: int, obj: int = 0) -> str:
+        return f"{cls}:{obj}"
+
+    def objects(self, view: str) -> list[tuple[str, list[dict]]]:
+        """(key, points) per (class, object) in order of first point: the overlap order."""
+        hit = self._groups.get(view)
+        if hit is None:
+            groups: dict[str, list[dict]] = {}
+            for p in self.state["views"][view]["points"]:
+                groups.setdefault(self.object_key(p["class"], p.get("object", 0)), []).append(p)
+            hit = self._groups[view] = list(groups.items())
+        return hit
+
+    def predict_object(self, view: str, pts: list[dict], known: ObjectMasks | None = None) -> Prediction | None:
+        """The object's prediction: SAM is run along the click chain, feeding each step's
+        low-res mask into the next (one decoder call per new click; prefixes are cached, and
+        ``known``, the object's previous result, is a prefix too)."""
+        chain = self.chain_of(view, pts)
+        if not any(c[0] in ("box", "lift") or c[2] for c in chain):
+            return None
+        emb = self.embedding(view)
+        region = self.pixels(view)["alpha"]
+
+        def lifted(el):
+            return self.lift_prompt(view, el)
+
+        if self.engine.family == "classical":
+            coords, labels, box = chain_inputs(chain, lifted)
+            return self.engine.predict(emb, coords, labels, None, region, box=box)
+        start, low = 0, None
+        for i in range(len(chain) - 1, 0, -1):
+            if known is not None and known.low is not None and known.chain == chain[:i]:
+                start, low = i, known.low
+                break
+            low = self._low.get((view, chain[:i]))
+            if low is not None:
+                start = i
+                break
+        for i in range(start, len(chain)):
+            coords, labels, box = chain_inputs(chain[: i + 1], lifted)
+            if i == 0 and chain[0][0] == "lift":  # the source's projected mask as SAM's mask prompt
+                low = lifted(chain[0]).mask_input
+            pred = self.engine.predict(emb, coords, labels, low, region, box=box)
+            low = pred.low_res[pred.best].copy()  # not a view: it would pin all K candidates
+            self._low.put((view, chain[: i + 1]), low)
+        return pred
+
+    def object_masks(self, view: str, key: str, pts: list[dict], idx: int | None) -> ObjectMasks | None:
+        """The object's cached result, recomputed only when its chain changed (or a candidate
+        not made yet is asked for: one decoder call through the prefix cache)."""
+        chain = self.chain_of(view, pts)
+        ent = self._objects.get((view, key))
+        if ent is None or ent.chain != chain:
+            ent = self._recent.get((view, key, chain))
+            if ent is not None:
+                self._objects[(view, key)] = ent
+        if ent is not None and ent.chain == chain and (idx is None or idx % ent.n in ent.packed):
+            return ent
+        pred = self.predict_object(view, pts, known=self._objects.get((view, key)))
+        if pred is None:
+            self._objects.pop((view, key), None)
+            return None
+        want = pred.best if idx is None else idx
+        if ent is not None and ent.chain == chain:
+            ent.packed[want % ent.n] = _packed(pred.mask(want % pred.n))
+            return ent
+        ent = ObjectMasks(chain, pred, want)
+        self._objects[(view, key)] = ent
+        self._recent.put((view, key, chain), ent)
+        return ent
+
+    def masks(self, view: str) -> list[tuple[str, int, np.ndarray, int, int]]:
+        """(key, class, mask, chosen index, n candidates) per object, in overlap order."""
+        return [(k, c, crop.full(), i, n) for k, c, crop, i, n in self.mask_crops(view)]
+
+    def mask_crops(self, view: str) -> list[tuple[str, int, Crop, int, int]]:
+        """Like masks(), each mask as a Crop."""
+        out = []
+        choices = self.state["views"][view]["choices"]
+        live = set()
+        for key, pts in self.objects(view):
+            live.add(key)
+            ent = self.object_masks(view, key, pts, choices.get(key))
+            if ent is None:
+                continue
+            idx = choices.get(key, ent.best) % ent.n
+            if idx not in ent.packed:
+                ent = self.object_masks(view, key, pts, idx)
+            out.append((key, pts[0]["class"], ent.packed[idx], idx, ent.n))
+        for k in [k for k in self._objects if k[0] == view and k[1] not in live]:
+            del self._objects[k]  # objects whose points are all gone
+        return out
+
+    def stroke_crop(self, view: str, stroke: dict, shape) -> Crop:
+        key = (view, stroke["id"], stroke["radius"], len(stroke["points"]), tuple(stroke["points"][-1]))
+        hit = self._stroke_masks.get(key)
+        if hit is None:
+            hit = Crop(stroke_mask(stroke, shape) & self.pixels(view)["alpha"])
+            self._stroke_masks.put(key, hit)
+        return hit
+
+    def stroke_mask_cached(self, view: str, stroke: dict, shape) -> np.ndarray:
+        return self.stroke_crop(view, stroke, shape).full()
+
+    # ------------------------------------------------------------ composing labels
+    def base_labels(self, view: str) -> np.ndarray:
+        """Layers 1-2: 0 outside the scan mask, the body part map inside (255 off the body)."""
+        px = self.pixels(view)
+        if "base" not in px:
+            if self.use_prior and px["parts"] is not None:
+                px["base"] = body_prior_labels(px["alpha"], px["parts"])
+            else:
+                px["base"] = np.where(px["alpha"], IGNORE, 0).astype(np.uint8)
+        return px["base"].copy()
+
+    def _compose(self, view: str, propagated: bool) -> np.ndarray:
+        px = self.pixels(view)
+        vs = self.state["views"][view]
+        lab = self.base_labels(view)
+        if propagated and vs["prior_from"]:
+            warped = self.propagated_prior(view)
+            m = px["alpha"] & (warped != IGNORE)
+            lab[m] = warped[m]
+        base = lab.copy()
+        for _key, cls, crop, _i, _n in self.mask_crops(view):
+            crop.window(lab)[crop.m] = cls  # masks are already clipped to alpha
+        for s in vs["strokes"]:
+            if "lift" in s:  # a stroke of another view, seen through the surface
+                crop = self.lifted_stroke_crop(view, s)
+                if crop is None:
+                    continue
+            else:
+                crop = self.stroke_crop(view, s, lab.shape)  # clipped to alpha
+            win = crop.window(lab)
+            win[crop.m] = crop.window(base)[crop.m] if s["class"] is None else s["class"]
+        return lab
+
+    def own_labels(self, view: str) -> np.ndarray:
+        with self.lock:
+            if view not in self._own:
+                self._own[view] = self._compose(view, propagated=False)
+            return self._own[view]
+
+    def has_labels(self, view: str) -> bool:
+        return view in self._labels
+
+    def labels(self, view: str) -> np.ndarray:
+        """The view's label map (uint8 class ids, 255 = unlabelled)."""
+        with self.lock:
+            self.check_view(view)
+            if view not in self._labels:
+                if self.state["views"][view]["prior_from"]:
+                    self._labels[view] = self._compose(view, propagated=True)
+                else:
+                    self._labels[view] = self.own_labels(view)
+            return self._labels[view]
+
+
+    def _invalidate(self, views) -> None:
+        views = set(views)
+        for v in views:
+            self._groups.pop(v, None)
+        # Own labels change with the view's prompts and with the sources its lifted entries name;
+        # a view's propagated prior depends on its sources' own labels.
+        own = views | self.lift_dependants(views)
+        dependants = {v for v in self.views
+                      if set(self.state["views"].get(v, {}).get("prior_from", [])) & own}
+        for v in own:
+            self._own.pop(v, None)
+        for v in own | dependants:
+            self._labels.pop(v, None)
+            self._dirty.add(v)
+
+
+def stroke_mask(stroke: dict, shape) -> np.ndarray:
+    """Pixels whose centres lie within ``radius`` of the stroke's polyline."""
+    m = np.zeros(shape, np.uint8)
+    pts = np.asarray(stroke["points"], np.float64) - 0.5  # to pixel-index frame for cv2
+    r = float(stroke["radius"])
+    sh = 4  # cv2 sub-pixel shift bits
+    P = np.round(pts * (1 << sh)).astype(np.int32)
+    if len(P) == 1:
+        cv2.circle(m, tuple(P[0]), int(round(r * (1 << sh))), 1, -1, cv2.LINE_8, sh)
+    else:
+        cv2.polylines(m, [P.reshape(-1, 1, 2)], False, 1, max(1, int(round(2 * r))), cv2.LINE_8, sh)
+        for p in (P[0], P[-1]):
+            cv2.circle(m, tuple(p), int(round(r * (1 << sh))), 1, -1, cv2.LINE_8, sh)
+    return m.astype(bool)

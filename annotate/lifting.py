@@ -1,0 +1,113 @@
+"""Prompts lifted through the scan surface (issue 10): a view's mask or brush stroke, as prompts
+and layers of the other views (annotate/surface.py does the geometry).
+
+A lifted entry names its source and nothing else: ``{"lift": {"view": S}, "class", "object"}`` in
+a target's points (first of its object) or ``{"lift": {"view": S, "stroke": id}, "class"}`` in
+its strokes. What it means is recomputed from the source's current prompts, so label maps stay
+a pure function of prompts.json, and a target follows its source as the source is corrected.
+Sources contribute their own prompts only, never what was lifted into them: no recursion.
+"""
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from . import surface
+from .compose import _LRU, _packed, _unpacked, prompt_chain
+
+
+class Lifting:
+    """Mixin of Annotation."""
+
+    LIFTED = 512  # cached lifted prompts / stroke masks (bit-packed)
+
+    def _init_lifting(self) -> None:
+        self._lifted = _LRU(self.LIFTED)
+        self._lift_index: dict[str, frozenset] = {}  # view -> the sources its lifted entries name
+
+    def lift_source_mask(self, source: str, key: str) -> np.ndarray | None:
+        """The source's mask of an object from its own prompts (lifted entries left out)."""
+        own = [p for p in dict(self.objects(source)).get(key, []) if "lift" not in p]
+        if not own:
+            return None
+        choices = self.state["views"][source]["choices"]
+        full = dict(self.objects(source)).get(key, [])
+        idx = choices.get(key) if len(own) == len(full) else None
+        ent = self.object_masks(source, key if len(own) == len(full) else key + "#own", own, idx)
+        if ent is None:
+            return None
+        i = (ent.best if idx is None else idx) % ent.n
+        if i not in ent.packed:
+            ent = self.object_masks(source, key if len(own) == len(full) else key + "#own", own, i)
+        return _unpacked(ent.packed[i])
+
+    def chain_of(self, view: str, pts: list[dict]) -> tuple:
+        """prompt_chain with lifted entries resolved to ("lift", source, digest of its mask)."""
+        if not self.lift_sources(view) or not any("lift" in p for p in pts):
+            return self.plain_chain(view, pts)
+        out = []
+        for p in pts:
+            if "lift" not in p:
+                out.extend(prompt_chain([p]))
+                continue
+            src = p["lift"]["view"]
+            key = self.object_key(p["class"], p.get("object", 0))
+            m = self.lift_source_mask(src, key) if src in self.views else None
+            if m is None:
+                continue
+            digest = hashlib.sha1(np.packbits(m).tobytes()).hexdigest()[:16]
+            el = ("lift", src, digest)
+            if (view, el) not in self._lifted:
+                px, sx = self.pixels(view), self.pixels(src)
+                proj, seen = surface.project_mask((sx["cam"].K, sx["cam"].w2c, sx["depth"]), m,
+                                                  (px["cam"].K, px["cam"].w2c, px["depth"]),
+                                                  self.depth_tol)
+                self._lifted.put((view, el), surface.prompt_from_projection(
+                    proj & px["alpha"], seen, self.engine.family))
+            if not self._lifted.get((view, el)).empty:
+                out.append(el)
+        return tuple(out)
+
+    def lift_prompt(self, view: str, el: tuple) -> surface.MaskPrompt:
+        return self._lifted.get((view, el))
+
+    def lifted_stroke_crop(self, view: str, entry: dict):
+        src, sid = entry["lift"]["view"], entry["lift"].get("stroke")
+        if src not in self.views:
+            return None
+        s = next((s for s in self.state["views"][src]["strokes"] if s["id"] == sid and "lift" not in s), None)
+        if s is None:
+            return None
+        key = ("stroke", view, src, sid, s["radius"], len(s["points"]))
+        hit = self._lifted.get(key)
+        if hit is None:
+            sx, px = self.pixels(src), self.pixels(view)
+            m = self.stroke_mask_cached(src, s, sx["alpha"].shape) & sx["alpha"]
+            proj, _seen = surface.project_mask((sx["cam"].K, sx["cam"].w2c, sx["depth"]), m,
+                                               (px["cam"].K, px["cam"].w2c, px["depth"]), self.depth_tol)
+            hit = _packed(proj & px["alpha"])
+            self._lifted.put(key, hit)
+        return hit
+
+    def lift_sources(self, view: str) -> frozenset:
+        if view not in self._lift_index:
+            vs = self.state["views"].get(view) or {"points": [], "strokes": []}
+            self._lift_index[view] = frozenset(p["lift"]["view"] for p in vs["points"] + vs["strokes"]
+                                               if "lift" in p)
+        return self._lift_index[view]
+
+    def lift_dependants(self, views: set[str]) -> set[str]:
+        """Views holding lifted entries from any of ``views`` (an index: the views just edited
+        are rescanned, the others answer from it)."""
+        for v in views:
+            self._lift_index.pop(v, None)
+        return {v for v in self.views if self.lift_sources(v) & views}
+
+    def propagate_mask(self, source: str, mask: np.ndarray, targets: list[str] | None = None,
+                       include_done: bool = False) -> dict[str, surface.MaskPrompt]:
+        """Prompts for the other views from a mask of ``source`` (the session's pixel cache;
+        same result as surface.propagate_mask on the scan)."""
+        targets = self.targets(source, include_done) if targets is None else targets
+        return surface.propagate_mask(self.scan, source, mask, targets, self.depth_tol,
+                                      self.engine.family, depth=lambda v: self.pixels(v)["depth"])
