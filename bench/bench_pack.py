@@ -89,7 +89,7 @@ def bench_write(scans, renders: Path, tmp: Path, codec: str) -> dict:
     def pack_pipeline(c, renders):
         # pack() itself (manifest, one shard per scan, shard hashing overlapped with the next
         # write) with PNG loading replaced by the arrays already in memory.
-        import hcdata.pack as P
+        import hcdata.shards.pack as P
 
         by_name = {s.scan_id: s for s in scans}
 
