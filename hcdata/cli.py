@@ -1,4 +1,4 @@
-"""The `hcdata` command line: render, preview, synth, annotate, pack, verify, demo."""
+"""The `hcdata` command line: render, preview, synth, annotate, pack, verify, report."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,6 +9,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from annotate.cli import annotate_command
 from .cli_pack import pack_command, verify_command
+from .cli_report import report_command
 
 app = typer.Typer(help="HumanCrafter data toolkit: render scans, annotate parts, pack shards.",
                   no_args_is_help=True, add_completion=False)
@@ -121,6 +122,7 @@ def synth(
 app.command("annotate")(annotate_command)
 app.command("pack")(pack_command)
 app.command("verify")(verify_command)
+app.command("report")(report_command)
 
 
 if __name__ == "__main__":  # pragma: no cover

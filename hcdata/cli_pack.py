@@ -42,6 +42,12 @@ def pack_command(
     repack_changed: Annotated[bool, typer.Option("--repack-changed", help=(
         "Scans whose renders changed since they were packed get a new copy in a new shard "
         "(default: report them only)."))] = False,
+    exclude: Annotated[Optional[Path], typer.Option("--exclude", help=(
+        "Exclusion list: one scan id and a reason per line (# comments), e.g. written by "
+        "`hcdata report --exclude-flagged`. Listed scans are not packed (a packed one is dropped "
+        "from the manifest); the list is recorded in index.json. Default: curation/exclude.txt "
+        "beside RENDERS_DIR when it exists."))] = None,
+    no_exclude: Annotated[bool, typer.Option("--no-exclude", help="Ignore any exclusion list.")] = False,
     merge: Annotated[bool, typer.Option("--merge", help=(
         "Only fold the part manifests (index.p*of*.json) into index.json, then exit. "
         "Idempotent; also done by every run without --part."))] = False,
@@ -67,14 +73,15 @@ def pack_command(
                           val_ratio=val_ratio, seed=seed, val_list=val_list,
                           passes=[p.strip() for p in passes.split(",") if p.strip()] if passes else None,
                           progress=not quiet,
-                          compression=None if compression == "auto" else compression, repack_changed=repack_changed)
+                          compression=None if compression == "auto" else compression, repack_changed=repack_changed,
+                          exclude=False if no_exclude else exclude)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         if isinstance(e, typer.BadParameter):
             raise
         _err.print(f"[red]error:[/red] {e}")
         raise typer.Exit(2) from None
     for line in report.lines():
-        style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:")) else None
+        style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:", "excluded")) else None
         _err.print(line, style=style, markup=False, highlight=False)
     if strict and (report.invalid or report.changed):
         raise typer.Exit(1)
@@ -87,8 +94,10 @@ def verify_command(
     """Check shards: checksums, schema and version, label ids (0..27 or 255), finite depths and
     cameras, orthonormal rotations, manifest consistency. One line per problem; exit 1 on any.
     """
-    from .shards.verify import verify
+    from .shards.verify import excluded_scans, verify
 
+    for sid, why in excluded_scans(shards_dir).items():
+        _err.print(f"excluded: {sid}: {why}", style="yellow", markup=False, highlight=False)
     problems = verify(shards_dir, data=not quick)
     for p in problems:
         typer.echo(str(p))

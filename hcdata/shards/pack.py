@@ -36,10 +36,13 @@ from .source import LoadedScan, ScanInvalid, load_scan_for_pack, scan_sources, s
 from .writer import DEFAULT_COMPRESSION, ShardWriter, compression_kwargs
 
 DEFAULT_SHARD_MB = 1024.0
+# The curation exclusion list (hcdata report --exclude-flagged writes it): "<id> <reason>" lines.
+EXCLUDE_FILE = Path("curation") / "exclude.txt"
+_EXCLUDE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 # The pack API in one import (tests, benches and the CLI use it): pack, merge, split helpers.
 __all__ = ["DEFAULT_COMPRESSION", "DEFAULT_SEED", "DEFAULT_SHARD_MB", "DEFAULT_VAL_RATIO", "PackReport",
            "ShardWriter", "compression_kwargs", "hash_split", "load_scan_for_pack", "merge", "pack",
-           "part_manifests", "part_of", "read_val_list"]
+           "part_manifests", "part_of", "read_exclude_list", "read_val_list"]
 
 # Test hook: called as TEST_HOOK(event, **info) at "scan_written" and "shard_renamed".
 TEST_HOOK: Callable[..., None] | None = None
@@ -62,6 +65,26 @@ def _parse_part(part) -> tuple[int, int] | None:
     if not (n >= 1 and 0 <= i < n):
         raise ValueError(f"part {i}/{n}: need 0 <= i < n")
     return int(i), int(n)
+
+
+def default_exclude_path(renders_dir: str | Path) -> Path:
+    """``curation/exclude.txt`` beside the renders folder (``data/renders`` -> ``data/curation/exclude.txt``)."""
+    return Path(renders_dir).resolve().parent / EXCLUDE_FILE
+
+
+def read_exclude_list(path: str | Path) -> dict[str, str]:
+    """Scan id -> reason from an exclusion list: one id and a free-text reason per line,
+    blank lines and '#' comments ignored. A malformed id is an error naming the file and line."""
+    out: dict[str, str] = {}
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        sid, _, reason = line.partition(" ")
+        if not _EXCLUDE_ID.match(sid):
+            raise ValueError(f"{path}:{n}: {sid[:40]!r} is not a scan id")
+        out[sid] = reason.strip() or "excluded"
+    return out
 
 
 def _adopt_orphans(out_dir: Path, prefix: str, m: dict, known: dict, report: PackReport) -> None:
@@ -102,7 +125,8 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
          workers: int = 1, part: tuple[int, int] | str | None = None, val_ratio: float | None = None,
          seed: int | None = None, val_list: str | Path | None = None,
          passes: Iterable[str] | None = None, progress: bool = True,
-         compression: str | None = None, repack_changed: bool = False) -> PackReport:
+         compression: str | None = None, repack_changed: bool = False,
+         exclude: str | Path | None | bool = None) -> PackReport:
     """Pack every finished, valid scan of ``renders_dir`` not yet in ``out_dir`` into new shards.
 
     - ``target_shard_mb``: a shard is closed once it reaches this size (scans are never split).
@@ -115,6 +139,10 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
     - ``compression``: codec name (:func:`compression_kwargs`); None = DEFAULT_COMPRESSION.
     - ``repack_changed``: scans whose sources changed since packing get a new copy in a new
       shard (the manifest points at it); by default they are only reported.
+    - ``exclude``: exclusion list (:func:`read_exclude_list`); None = ``curation/exclude.txt``
+      beside ``renders_dir`` when it exists, False = none. Listed scans are not packed, an
+      already packed one is dropped from the manifest (its shard keeps the bytes, listed as
+      ``superseded``), and the list is recorded in the manifest under ``excluded``.
     """
     renders_dir, out_dir = Path(renders_dir), Path(out_dir)
     t0 = time.perf_counter()
@@ -128,6 +156,9 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
     compression = compression or DEFAULT_COMPRESSION
     compression_kwargs(compression)  # fail early on a bad name
     prt = _parse_part(part)
+    if exclude is None and default_exclude_path(renders_dir).is_file():
+        exclude = default_exclude_path(renders_dir)
+    excluded = read_exclude_list(exclude) if exclude else {}
     out_dir.mkdir(parents=True, exist_ok=True)
     prefix = "shard" if prt is None else f"p{prt[0]:03d}of{prt[1]:03d}"
     mpath = out_dir / (INDEX_FILE if prt is None else f"index.{prefix}.json")
@@ -143,7 +174,10 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
         _recover(out_dir, prefix, m, known_other, report)
         if report.adopted or report.removed or new_split is not None or not mpath.is_file():
             write_manifest(mpath, m)
-        todo = _plan(renders_dir, prt, m, known_other, passes, repack_changed, report)
+        if _apply_exclusions(m, excluded, exclude, report):
+            write_manifest(mpath, m)
+        todo = [d for d in _plan(renders_dir, prt, m, known_other, passes, repack_changed, report)
+                if d.name not in excluded]
         _ShardSequence(out_dir, prefix, mpath, m, compression, target_shard_mb * 1e6, report).run(
             todo, passes, workers, progress)
         if report.changed and not repack_changed:
@@ -169,6 +203,22 @@ def _recover(out_dir: Path, prefix: str, m: dict, known_other: dict, report: Pac
         tmp.unlink()  # we hold the lock of this prefix: any temp of it is a dead run's
         report.removed.append(tmp.name)
     _adopt_orphans(out_dir, prefix, m, known_other["shards"], report)
+
+
+def _apply_exclusions(m: dict, excluded: dict[str, str], path, report: PackReport) -> bool:
+    """Record the exclusion list in the manifest; drop excluded scans packed by earlier runs.
+    True when the manifest changed."""
+    record = {"file": str(path), "scans": dict(sorted(excluded.items()))} if excluded else {}
+    changed = m.get("excluded", {}) != record or any(sid in m["scans"] for sid in excluded)
+    m["excluded"] = record
+    for sid, why in sorted(excluded.items()):
+        if sid in m["scans"]:
+            supersede(m, sid)
+            del m["scans"][sid]
+            report.notes.append(f"excluded: {sid}: {why} (dropped from the manifest)")
+        else:
+            report.notes.append(f"excluded: {sid}: {why}")
+    return changed
 
 
 def _plan(renders_dir: Path, prt, m: dict, known_other: dict, passes, repack_changed: bool,

@@ -125,6 +125,15 @@ def _check_scan(g: h5py.Group, entry: dict, where: str, out: list[Problem]) -> N
         bad("source_digest differs from the index")
 
 
+def excluded_scans(shards_dir: str | Path) -> dict[str, str]:
+    """Scan id -> reason of the exclusion list the last pack recorded (empty when none/unreadable)."""
+    try:
+        rec = read_index(Path(shards_dir)).get("excluded") or {}
+    except ShardError:
+        return {}
+    return dict(rec.get("scans", {})) if isinstance(rec, dict) else {}
+
+
 def verify(shards_dir: str | Path, data: bool = True) -> list[Problem]:
     """All problems found in a shards folder (empty list = clean).
 
@@ -157,6 +166,9 @@ def verify(shards_dir: str | Path, data: bool = True) -> list[Problem]:
             continue
         if missing:
             out.append(Problem(p.name, f"{len(missing)} scans not merged into index.json (run hcdata pack --merge)"))
+    for sid in excluded_scans(root):
+        if sid in index["scans"]:
+            out.append(Problem(f"index.json scans/{sid}", "on the exclusion list but still listed"))
     by_shard: dict[str, list[str]] = {}
     for sid, e in index["scans"].items():
         if e.get("split") not in ("train", "val"):

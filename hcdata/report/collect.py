@@ -1,0 +1,260 @@
+"""One row per scan for the report, from what the other stages left on disk.
+
+Per scan folder: meta.json (source, stats, body, scan-to-body distances), body.npz (body size,
+for the misaligned rule), labels/ and labels_fused/ (pixel counts per class, labelled views),
+annotation/record.json (label source), annotation/fusion.json and annotation/scores.json
+(agreement, consistency, IoU against ground truth). Per renders folder: failures.json. Per
+shards folder: index.json (split, shard, exclusions).
+
+The per-scan part (:func:`scan_row`) reads pixels, so it is cached in ``<out>/cache/<id>.json``
+keyed by the size and mtime of every file it reads, and runs in worker processes.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from hcdata import format as fmt
+from hcdata.classes import IGNORE, NUM_CLASSES
+
+from .thumbs import write_thumb
+
+SCAN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")  # as hcdata annotate accepts
+CACHE_VERSION = 1
+LABEL_DIRS = ("labels", "labels_fused")
+
+
+def valid_id(name: str) -> bool:
+    return bool(SCAN_ID.match(name))
+
+
+def _stat_sig(path: Path) -> list:
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return [path.name, None]
+    return [path.name, st.st_size, st.st_mtime_ns]
+
+
+def _pngs(d: Path) -> list[Path]:
+    try:
+        return sorted(Path(e.path) for e in os.scandir(d) if e.name.endswith(".png") and e.is_file())
+    except FileNotFoundError:
+        return []
+
+
+def _json(path: Path) -> dict | None:
+    """A JSON object file, None when absent; a broken one raises ValueError naming the file."""
+    try:
+        obj = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: expected a JSON object")
+    return obj
+
+
+def _num(x) -> float | None:
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) else None
+
+
+def _label_stats(files: list[Path], views: set[str]) -> tuple[list[str], list[int]]:
+    """Views with at least one labelled pixel, and pixel counts per class over all maps."""
+    counts = np.zeros(256, np.int64)
+    labelled = []
+    for p in files:
+        if p.stem not in views:
+            continue
+        img = fmt.read_png(p)
+        c = np.bincount(img.ravel(), minlength=256)
+        if c[:IGNORE].sum():
+            labelled.append(p.stem)
+        counts += c
+    return labelled, counts[:NUM_CLASSES].tolist()
+
+
+def _label_source(record: dict | None, fused: bool) -> list[str]:
+    out = []
+    if record:
+        src = record.get("label_source")
+        pre = record.get("prelabel") if isinstance(record.get("prelabel"), dict) else {}
+        mode = str(record.get("mode", ""))
+        if src == "auto" and pre.get("source") == "body" or "prior" in mode:
+            out.append("prior")
+        elif src in ("manual", "auto"):
+            out.append(src)
+        elif record:
+            out.append("manual")  # records from before label_source: the UI wrote them
+    if fused:
+        out.append("fused")
+    return out
+
+
+def _scores(scores: dict | None) -> tuple[float | None, dict]:
+    """Consistency of the labels set and per-class IoU against ground truth (best set scored)."""
+    sets = (scores or {}).get("sets") or {}
+    cons, per_class = None, {}
+    for name in ("labels_fused", "labels"):
+        s = sets.get(name)
+        if not isinstance(s, dict):
+            continue
+        if cons is None:
+            cons = _num(s.get("consistency"))
+        gt = ((s.get("against") or {}).get("gt_labels") or {})
+        if not per_class and isinstance(gt.get("per_class_iou"), dict):
+            per_class = {str(k): v for k, v in gt["per_class_iou"].items() if _num(v) is not None}
+            per_class["_miou"] = _num(gt.get("miou"))
+    return cons, per_class
+
+
+def scan_row(scan_dir: Path, out_dir: Path) -> dict:
+    """The row of one finished scan folder (cached in out_dir/cache)."""
+    scan_dir = Path(scan_dir)
+    sid = scan_dir.name
+    ann = scan_dir / "annotation"
+    label_files = {d: _pngs(scan_dir / d) for d in LABEL_DIRS}
+    meta_path = scan_dir / fmt.META_FILE
+    watched = [meta_path, scan_dir / fmt.BODY_FILE, ann / "record.json", ann / "fusion.json",
+               ann / "scores.json", *label_files["labels"], *label_files["labels_fused"]]
+    sig = [CACHE_VERSION] + [[str(p.relative_to(scan_dir))] + _stat_sig(p)[1:] for p in watched]
+    cache = out_dir / "cache" / f"{sid}.json"
+    try:
+        hit = json.loads(cache.read_text())
+        row = hit["row"]
+        if hit.get("sig") == sig and (not row.get("thumb") or (out_dir / row["thumb"]).is_file()):
+            return row
+    except (FileNotFoundError, ValueError, KeyError, TypeError):
+        pass
+    row = _read_row(scan_dir, out_dir, label_files)
+    fmt.atomic_write_json(cache, {"sig": sig, "row": row})
+    return row
+
+
+def _read_row(scan_dir: Path, out_dir: Path, label_files: dict) -> dict:
+    sid = scan_dir.name
+    row: dict = {"id": sid, "status": "rendered", "problems": []}
+    try:
+        meta = fmt.read_meta(scan_dir)
+        if meta.get("scan_id") != sid:
+            raise fmt.FormatError(f"{scan_dir / fmt.META_FILE}: scan_id {meta.get('scan_id')!r} != folder")
+        cams = meta["cameras"]
+        views = [str(c["name"]) for c in cams]
+    except (fmt.FormatError, KeyError, TypeError) as e:
+        row.update(status="invalid", problems=[str(e).splitlines()[0]])
+        return row
+    src, stats = meta.get("source") or {}, meta.get("stats") or {}
+    body = meta.get("body") or {}
+    s2b = body.get("scan_to_body") or {}
+    scale = _num((meta.get("normalization") or {}).get("scale"))
+    row.update(
+        layout=str(src.get("layout", "")), mesh=os.path.basename(str(src.get("mesh", ""))),
+        mesh_sha256=str(src.get("mesh_sha256", "")), n_faces=stats.get("n_faces"),
+        n_vertices=stats.get("n_vertices"), textured=stats.get("textured"),
+        extent=2.0 / scale if scale else None,  # longest side in source units
+        body_kind=str(body.get("kind") or (src.get("body") or {}).get("kind") or "none"),
+        s2b_median=_num(s2b.get("median")), s2b_p95=_num(s2b.get("p95")),
+        misaligned_stored=body.get("misaligned"), n_views=len(views),
+        width=cams[0].get("width") if cams else None, height=cams[0].get("height") if cams else None,
+        thumb_view=views[0] if views else None)
+    row["body_size"] = _body_size(scan_dir / fmt.BODY_FILE, row["problems"]) if body else None
+    vset = set(views)
+    row["labelled"], row["class_pixels"] = _label_stats(label_files["labels"], vset)
+    row["fused"], row["fused_pixels"] = _label_stats(label_files["labels_fused"], vset)
+    try:
+        record = _json(scan_dir / "annotation" / "record.json")
+        fusion = _json(scan_dir / "annotation" / "fusion.json")
+        scores = _json(scan_dir / "annotation" / "scores.json")
+    except ValueError as e:
+        row["problems"].append(str(e))
+        record = fusion = scores = None
+    row["label_source"] = _label_source(record, bool(row["fused"]) or fusion is not None)
+    cons, row["per_class_iou"] = _scores(scores)
+    fusion = fusion or {}
+    row["agreement"] = _num(fusion.get("agreement"))
+    row["consistency"] = _num(fusion.get("consistency")) if cons is None else cons
+    row["outliers"] = [str(v) for v in fusion.get("outliers", []) if str(v) in vset] \
+        if isinstance(fusion.get("outliers"), list) else []
+    row["thumb"] = write_thumb(scan_dir, meta, out_dir, row["problems"])
+    return row
+
+
+def _body_size(path: Path, problems: list) -> float | None:
+    """Largest bounding-box extent of the normalized body (hcdata.body.Body.size)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            v = z["vertices"]
+        return float(np.ptp(v, axis=0).max())
+    except FileNotFoundError:
+        return None
+    except (OSError, KeyError, ValueError) as e:
+        problems.append(f"{path}: unreadable body ({e})")
+        return None
+
+
+def _failed_rows(renders: Path) -> dict[str, dict]:
+    """Rows of the scans failures.json lists (from the last render run)."""
+    path = renders / "failures.json"
+    try:
+        items = json.loads(path.read_text())
+    except FileNotFoundError:
+        return {}
+    except ValueError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    out = {}
+    for it in items if isinstance(items, list) else []:
+        sid = str(it.get("scan_id", "")) if isinstance(it, dict) else ""
+        if valid_id(sid):
+            out[sid] = {"id": sid, "status": "failed", "problems": [],
+                        "failure": str(it.get("reason", "unknown"))[:500],
+                        "layout": str(it.get("source", ""))}
+    return out
+
+
+def shard_info(shards: Path | None) -> tuple[dict, dict]:
+    """(scan id -> {split, shard}, the manifest's exclusion record) from shards/index.json."""
+    if shards is None:
+        return {}, {}
+    from hcdata.shards import read_index
+
+    index = read_index(shards)
+    scans = {sid: {"split": e.get("split"), "shard": e.get("shard")} for sid, e in index["scans"].items()}
+    return scans, index.get("excluded") or {}
+
+
+def collect(renders: Path, out_dir: Path, workers: int = 2) -> tuple[list[dict], list[str]]:
+    """Every scan's row (sorted by id) and the problems found (one line each)."""
+    renders = Path(renders)
+    problems: list[str] = []
+    dirs = []
+    for e in sorted(os.scandir(renders), key=lambda e: e.name):
+        if not e.is_dir() or e.name.startswith("."):
+            continue
+        if not valid_id(e.name):
+            problems.append(f"{renders}/{e.name[:60]!r}: folder name is not a valid scan id, left out")
+            continue
+        dirs.append(Path(e.path))
+    failed = _failed_rows(renders)
+    done = [d for d in dirs if (d / fmt.META_FILE).is_file()]
+    if workers > 1 and len(done) > 8:
+        with ProcessPoolExecutor(workers) as pool:
+            rows = list(pool.map(scan_row, done, [out_dir] * len(done), chunksize=16))
+    else:
+        rows = [scan_row(d, out_dir) for d in done]
+    by_id = {r["id"]: r for r in rows}
+    for d in dirs:
+        if d.name not in by_id and d.name not in failed:
+            by_id[d.name] = {"id": d.name, "status": "incomplete", "problems": [],
+                             "failure": "no meta.json: not rendered, or rendering did not finish"}
+    for sid, f in failed.items():
+        by_id.setdefault(sid, {}).update({k: v for k, v in f.items() if k not in by_id.get(sid, {})
+                                          or k in ("status", "failure")})
+    for r in by_id.values():
+        problems += [f"{r['id']}: {p}" for p in r.get("problems", [])]
+    return [by_id[k] for k in sorted(by_id)], problems

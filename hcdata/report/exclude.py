@@ -1,0 +1,43 @@
+"""Write the curation exclusion list (``curation/exclude.txt``) from the report's flags.
+
+The file is the one ``hcdata pack`` reads (hcdata.shards.pack.read_exclude_list): one scan id
+and a reason per line, ``#`` comments. Lines already there (written by hand or by an earlier
+run) are kept as they are; flagged scans not yet listed are appended with their reasons.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from hcdata import format as fmt
+from hcdata.shards.pack import read_exclude_list
+
+from .flags import FLAGS
+
+
+def parse_flags(text: str) -> list[str]:
+    names = [f.strip() for f in text.split(",") if f.strip()]
+    bad = [f for f in names if f not in FLAGS]
+    if bad or not names:
+        raise ValueError(f"--exclude-flagged {text!r}: flags are {', '.join(FLAGS)}")
+    return names
+
+
+def write_exclusions(path: Path, rows: list[dict], flags: list[str]) -> list[str]:
+    """Append every scan carrying one of ``flags`` (and not yet listed); the ids added."""
+    path = Path(path)
+    old = path.read_text() if path.is_file() else ""
+    listed = read_exclude_list(path) if old else {}
+    added, lines = [], []
+    for r in rows:
+        hits = [(f, why) for f, why in r.get("flags", []) if f in flags]
+        if hits and r["id"] not in listed:
+            reason = "; ".join(f"{f}: {why}" for f, why in hits).replace("\n", " ").replace("#", "no.")
+            lines.append(f"{r['id']} {reason}")
+            added.append(r["id"])
+    if not old:
+        old = ("# Scans hcdata pack leaves out: <scan id> <reason>, one per line; '#' starts a comment.\n"
+               "# Written by hcdata report --exclude-flagged; edit by hand as you like.\n")
+    if lines:
+        text = old + ("" if old.endswith("\n") else "\n") + "\n".join(lines) + "\n"
+        fmt.atomic_write_bytes(path, text.encode())
+    return added
