@@ -65,13 +65,18 @@ def build_report(renders: str | Path, out_dir: str | Path, shards: str | Path | 
         raise FileNotFoundError(f"{renders}: no such renders folder")
     out_dir.mkdir(parents=True, exist_ok=True)
     rows, problems = collect(renders, out_dir, workers)
-    split_of, shard_excl = shard_info(Path(shards) if shards else None)
+    split_of, shard_excl, split = shard_info(Path(shards) if shards else None)
+    split = split or {"method": "hash", "val_ratio": DEFAULT_VAL_RATIO, "seed": DEFAULT_SEED}
+    val_ids = set(split.get("val_ids", ()))
     for r in rows:
         info = split_of.get(r["id"])
         if info:
             r.update(split=info["split"], shard=info["shard"])
-        else:  # not packed: the split pack's default hash would give it (same function)
-            r["split"], r["shard"] = hash_split(r["id"], DEFAULT_VAL_RATIO, DEFAULT_SEED), None
+        else:  # not packed: the split pack would give it (the manifest's settings, else its defaults)
+            r["shard"] = None
+            r["split"] = (("val" if r["id"] in val_ids else "train") if split.get("method") == "list"
+                          else hash_split(r["id"], split.get("val_ratio", DEFAULT_VAL_RATIO),
+                                          split.get("seed", DEFAULT_SEED)))
     dup = duplicate_groups(rows)
     for r in rows:
         r["flags"] = flag_row(r, dup)

@@ -75,12 +75,12 @@ def untextured(row: dict) -> str | None:
 
 
 def duplicate_groups(rows: list[dict]) -> dict[str, list[str]]:
-    """Scan id -> the other ids rendered from the same source mesh (by mesh_sha256)."""
+    """Scan id -> every id rendered from the same source mesh (by mesh_sha256), itself included."""
     by_sha: dict[str, list[str]] = {}
     for r in rows:
         if r.get("mesh_sha256"):
             by_sha.setdefault(r["mesh_sha256"], []).append(r["id"])
-    return {sid: [o for o in ids if o != sid] for ids in by_sha.values() if len(ids) > 1 for sid in ids}
+    return {sid: ids for ids in by_sha.values() if len(ids) > 1 for sid in ids}  # one list per group
 
 
 def flag_row(row: dict, duplicates: dict[str, list[str]]) -> list[tuple[str, str]]:
@@ -92,5 +92,8 @@ def flag_row(row: dict, duplicates: dict[str, list[str]]) -> list[tuple[str, str
         if why:
             out.append((name, why))
     if row["id"] in duplicates:
-        out.append(("duplicate", "same source mesh as " + ", ".join(duplicates[row["id"]][:5])))
+        group = duplicates[row["id"]]
+        others = [o for o in group[:6] if o != row["id"]][:5]
+        more = f" and {len(group) - 1 - len(others)} more" if len(group) - 1 > len(others) else ""
+        out.append(("duplicate", "same source mesh as " + ", ".join(others) + more))
     return out

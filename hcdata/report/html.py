@@ -25,7 +25,7 @@ h1{font-size:20px;margin:0 0 4px} h2{font-size:16px;margin:18px 0 6px}
 table{border-collapse:collapse;width:100%} th,td{border-bottom:1px solid #ddd;padding:3px 6px;
 text-align:left;vertical-align:top} th{background:#f3f3f3;cursor:pointer;position:sticky;top:0;user-select:none}
 th[aria-sort=ascending]::after{content:" \\25B2"} th[aria-sort=descending]::after{content:" \\25BC"}
-td.n{text-align:right;font-variant-numeric:tabular-nums} img.t{display:block;height:64px}
+td.n{text-align:right;font-variant-numeric:tabular-nums;white-space:nowrap} img.t{display:block;height:64px}
 .flag{display:inline-block;border-radius:3px;padding:0 4px;margin:1px;color:#fff;background:#888;font-size:11px}
 .flag.misaligned,.flag.failed{background:#c0392b}.flag.inconsistent{background:#d35400}
 .flag.unlabelled{background:#7f8c8d}.flag.untextured{background:#8e7cc3}.flag.duplicate{background:#2e86c1}
@@ -99,10 +99,11 @@ def _row(r: dict, ctx: dict) -> str:
     sheet = ctx["sheets"].get(sid)
     if sheet:
         links.append(f'<a href="{_h(Path(os.path.relpath(sheet, out_dir)).as_posix())}">contact sheet</a>')
-    else:
+    elif r["status"] == "rendered":
         links.append(f'<code>hcdata preview {_h(shlex.quote(str(Path(renders) / sid)))}</code>')
-    cmd = f"hcdata annotate --scan {shlex.quote(sid)} --renders {shlex.quote(str(renders))}"
-    links.append(f"<code>{_h(cmd)}</code>")
+    if r["status"] == "rendered":
+        cmd = f"hcdata annotate --scan {shlex.quote(sid)} --renders {shlex.quote(str(renders))}"
+        links.append(f"<code>{_h(cmd)}</code>")
     excl = ctx["excluded"].get(sid)
     scan = f"<b>{_h(sid)}</b>" + (f' <span class="ex">excluded: {_h(excl)}</span>' if excl else "")
     scan += "".join(f"<span class=why>{x}</span>" for x in links)
@@ -156,6 +157,8 @@ def render_page(rows: list[dict], plots: list[tuple[str, str | None]], ctx: dict
                    for t, svg in plots)
     summary = " · ".join(f"{_h(k)}: {_h(v)}" for k, v in ctx["summary"].items())
     problems = "".join(f"<li>{_h(p)}</li>" for p in ctx["problems"][:500])
+    if len(ctx["problems"]) > 500:
+        problems += f"<li>… and {len(ctx['problems']) - 500} more (printed by hcdata report)</li>"
     head = "".join(f"<th>{_h(c)}</th>" for c in COLUMNS)
     body = "\n".join(_row(r, ctx) for r in rows)
     return f"""<!DOCTYPE html>

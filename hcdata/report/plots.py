@@ -22,7 +22,8 @@ _RC = {"svg.hashsalt": "hcdata-report", "svg.fonttype": "none", "font.size": 8}
 
 def _svg(fig) -> str:
     buf = io.StringIO()
-    fig.savefig(buf, format="svg", bbox_inches="tight", metadata={"Date": None, "Creator": None})
+    # Fixed margins, not bbox_inches="tight": that draws every figure twice (measured 2x slower).
+    fig.savefig(buf, format="svg", metadata={"Date": None, "Creator": None})
     plt.close(fig)
     text = buf.getvalue()
     return text[text.index("<svg"):]  # drop the XML prolog and DOCTYPE: inline in HTML
@@ -39,6 +40,7 @@ def class_frequency(rows: list[dict]) -> str | None:
         return None
     with plt.rc_context(_RC):
         fig, ax = plt.subplots(figsize=(7.5, 5.2))
+        fig.subplots_adjust(left=0.2, right=0.97, top=0.94, bottom=0.09)
         y = np.arange(len(CLASS_NAMES))
         for k, (name, t) in enumerate(tot.items()):
             share = t / t.sum() if t.sum() else t
@@ -62,6 +64,7 @@ def distance_distribution(rows: list[dict]) -> str | None:
         return None
     with plt.rc_context(_RC):
         fig, axes = plt.subplots(1, 2, figsize=(7.5, 2.6))
+        fig.subplots_adjust(left=0.08, right=0.98, top=0.86, bottom=0.19, wspace=0.25)
         for ax, vals, lim, name in ((axes[0], med, MISALIGNED_MEDIAN, "median"), (axes[1], p95, MISALIGNED_P95, "p95")):
             vals = np.asarray(vals) * 100
             hi = max(vals.max(), lim * 100) * 1.1
@@ -82,6 +85,7 @@ def labelled_views(rows: list[dict]) -> str | None:
     n = max(r.get("n_views") or 0 for r in done) or 36
     with plt.rc_context(_RC):
         fig, ax = plt.subplots(figsize=(7.5, 2.4))
+        fig.subplots_adjust(left=0.08, right=0.98, top=0.88, bottom=0.2)
         bins = np.arange(n + 2) - 0.5
         ax.hist([[len(r.get("labelled") or []) for r in done], [len(r.get("fused") or []) for r in done]],
                 bins=bins, label=["labels/", "labels_fused/"], color=["#3b6ea5", "#7fb17f"])
@@ -103,7 +107,9 @@ def class_iou(rows: list[dict]) -> str | None:
         return None
     names = [c for c in CLASS_NAMES if c in vals]
     with plt.rc_context(_RC):
-        fig, ax = plt.subplots(figsize=(7.5, 0.6 + 0.18 * len(names)))
+        h = 0.9 + 0.18 * len(names)
+        fig, ax = plt.subplots(figsize=(7.5, h))
+        fig.subplots_adjust(left=0.28, right=0.97, top=1 - 0.35 / h, bottom=0.5 / h)
         y = np.arange(len(names))
         ax.barh(y, [np.mean(vals[c]) for c in names], color=[PALETTE[CLASS_NAMES.index(c)] / 255 for c in names],
                 edgecolor="#333", linewidth=0.4)

@@ -176,8 +176,7 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
             write_manifest(mpath, m)
         if _apply_exclusions(m, excluded, exclude, report):
             write_manifest(mpath, m)
-        todo = [d for d in _plan(renders_dir, prt, m, known_other, passes, repack_changed, report)
-                if d.name not in excluded]
+        todo = _plan(renders_dir, prt, m, known_other, passes, repack_changed, report, set(excluded))
         _ShardSequence(out_dir, prefix, mpath, m, compression, target_shard_mb * 1e6, report).run(
             todo, passes, workers, progress)
         if report.changed and not repack_changed:
@@ -222,12 +221,13 @@ def _apply_exclusions(m: dict, excluded: dict[str, str], path, report: PackRepor
 
 
 def _plan(renders_dir: Path, prt, m: dict, known_other: dict, passes, repack_changed: bool,
-          report: PackReport) -> list[Path]:
-    """The scan folders to pack: finished, in this part, and new or changed (when repacking)."""
+          report: PackReport, excluded: set[str] = frozenset()) -> list[Path]:
+    """The scan folders to pack: finished, in this part, not excluded, and new or changed (when
+    repacking)."""
     todo: list[Path] = []
     for d in sorted(p for p in renders_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
         sid = d.name
-        if prt is not None and part_of(sid, prt[1]) != prt[0]:
+        if (prt is not None and part_of(sid, prt[1]) != prt[0]) or sid in excluded:
             continue
         if not (d / fmt.META_FILE).is_file():
             report.invalid.append((sid, "incomplete: no meta.json (not rendered, or rendering did not finish)"))
