@@ -229,7 +229,13 @@ def test_exclude_flagged_then_pack_leaves_them_out(dataset, tmp_path):
         assert out.exit_code == 0 and "excluded: synth_000_002: hand: pose is odd" in out.output
         # --no-exclude packs it again
         pack(dataset, shards, passes=["rgb", "alpha"], progress=False, exclude=False)
-        assert "moved_15cm" in json.loads((shards / "index.json").read_text())["scans"]
+        index = json.loads((shards / "index.json").read_text())
+        assert "moved_15cm" in index["scans"] and index["excluded"] == {}
+        # a manifest that lists an excluded scan is a problem for verify
+        index["excluded"] = {"file": "x", "scans": {"moved_15cm": "misaligned"}}
+        fmt.atomic_write_json(shards / "index.json", index)
+        assert [str(p) for p in verify(shards, data=False)] == [
+            "index.json scans/moved_15cm: on the exclusion list but still listed"]
     finally:
         shutil.rmtree(excl.parent)
 
