@@ -290,3 +290,21 @@ def test_page_in_chromium(report, tmp_path):
             browser.close()
     assert errors == []
     assert all(u.startswith("file://") for u in requests), requests
+
+
+def test_sheets_and_cli_errors(dataset, tmp_path):
+    from typer.testing import CliRunner
+
+    from hcdata.cli import app
+    from hcdata.report.build import build_report
+
+    res = build_report(dataset, tmp_path / "rep", workers=1, sheets=True)
+    sheet = tmp_path / "rep" / "sheets" / "synth_000_001.png"
+    img = fmt.read_png(sheet)
+    assert img.shape[0] == 18 + 36 * 96  # every view, preview's layout
+    assert 'href="sheets/synth_000_001.png"' in res.page.read_text()
+    assert not (tmp_path / "rep" / "sheets" / "broken_01.png").exists()
+    run = CliRunner().invoke(app, ["report", str(dataset), "--out", str(tmp_path / "r2"),
+                                   "--exclude-flagged", "misaligned,wobbly"])
+    assert run.exit_code == 2 and "flags are misaligned" in run.output
+    assert not (dataset.parent / "curation").exists()
