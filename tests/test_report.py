@@ -75,6 +75,10 @@ def dataset(rendered, sample_scans, tmp_path_factory) -> Path:
     fmt.atomic_write_json(renders / "failures.json", [
         {"scan_id": "broken_01", "source": "/scans/broken_01", "reason": f"mesh has no faces {EVIL}"}])
     (renders / "half_done" / "rgb").mkdir(parents=True)
+    (renders / "odd_meta").mkdir()  # valid JSON, format and version, wrong structure
+    fmt.atomic_write_json(renders / "odd_meta" / "meta.json", {
+        "format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "scan_id": "odd_meta", "cameras": [],
+        "source": "oops"})
     (renders / "bad name&<b>").mkdir()
     return renders
 
@@ -129,8 +133,8 @@ def test_body_moved_15cm_is_flagged_by_the_real_distance(dataset, report):
 
 def test_every_scan_has_a_row_with_its_flags(report):
     res, rows = report
-    assert sorted(rows) == ["broken_01", "half_done", "moved_15cm", "synth_000_000", "synth_000_001",
-                            "synth_000_002"]
+    assert sorted(rows) == ["broken_01", "half_done", "moved_15cm", "odd_meta", "synth_000_000",
+                            "synth_000_001", "synth_000_002"]
     assert _flags(rows["moved_15cm"]) >= {"misaligned", "duplicate"}
     assert _flags(rows["synth_000_000"]) == {"duplicate", "unlabelled", "untextured"}
     assert "moved_15cm" in dict(rows["synth_000_000"]["flags"])["duplicate"]
@@ -139,8 +143,10 @@ def test_every_scan_has_a_row_with_its_flags(report):
     assert _flags(rows["synth_000_002"]) == {"unlabelled"}  # textured, own mesh
     assert _flags(rows["broken_01"]) == {"failed"} and "no faces" in dict(rows["broken_01"]["flags"])["failed"]
     assert _flags(rows["half_done"]) == {"failed"}
+    assert _flags(rows["odd_meta"]) == {"failed"} and rows["odd_meta"]["status"] == "invalid"
+    assert "odd_meta/meta.json: unexpected content (AttributeError" in dict(rows["odd_meta"]["flags"])["failed"]
     assert any("bad name" in p and "not a valid scan id" in p for p in res.problems)
-    assert res.flag_counts()["failed"] == 2
+    assert res.flag_counts()["failed"] == 3
 
 
 def test_label_columns_from_the_files(dataset, report):
@@ -208,13 +214,13 @@ def test_exclude_flagged_then_pack_leaves_them_out(dataset, tmp_path):
     assert run.exit_code == 0, run.output
     try:
         listed = read_exclude_list(excl)
-        assert sorted(listed) == ["broken_01", "half_done", "moved_15cm"]
+        assert sorted(listed) == ["broken_01", "half_done", "moved_15cm", "odd_meta"]
         assert listed["moved_15cm"].startswith("misaligned: scan-to-body median")
         shards = tmp_path / "shards"
         rep = pack(dataset, shards, passes=["rgb", "alpha"], progress=False)  # default file picked up
         index = json.loads((shards / "index.json").read_text())
         assert sorted(index["scans"]) == ["synth_000_000", "synth_000_001", "synth_000_002"]
-        assert sorted(index["excluded"]["scans"]) == ["broken_01", "half_done", "moved_15cm"]
+        assert sorted(index["excluded"]["scans"]) == ["broken_01", "half_done", "moved_15cm", "odd_meta"]
         assert [s for s, _ in rep.invalid] == ["bad name&<b>"]  # half_done is excluded, not "skipped"
         assert verify(shards, data=False) == [] and "moved_15cm" in excluded_scans(shards)
         # a packed scan excluded by hand afterwards: dropped from the manifest, shard kept

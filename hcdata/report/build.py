@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hcdata import format as fmt
-from hcdata.shards.pack import default_exclude_path, read_exclude_list
 from hcdata.shards.manifest import DEFAULT_SEED, DEFAULT_VAL_RATIO, hash_split
+from hcdata.shards.pack import default_exclude_path, read_exclude_list
 
 from . import plots
 from .collect import collect, shard_info

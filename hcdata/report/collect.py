@@ -143,17 +143,24 @@ def scan_row(scan_dir: Path, out_dir: Path) -> dict:
 
 
 def _read_row(scan_dir: Path, out_dir: Path, label_files: dict) -> dict:
-    sid = scan_dir.name
-    row: dict = {"id": sid, "status": "rendered", "problems": []}
+    """A bad meta.json makes an ``invalid`` row naming the file, never a failed report."""
     try:
         meta = fmt.read_meta(scan_dir)
-        if meta.get("scan_id") != sid:
+        if meta.get("scan_id") != scan_dir.name:
             raise fmt.FormatError(f"{scan_dir / fmt.META_FILE}: scan_id {meta.get('scan_id')!r} != folder")
-        cams = meta["cameras"]
-        views = [str(c["name"]) for c in cams]
-    except (fmt.FormatError, KeyError, TypeError) as e:
-        row.update(status="invalid", problems=[str(e).splitlines()[0]])
-        return row
+        return _meta_row(scan_dir, out_dir, label_files, meta)
+    except fmt.FormatError as e:
+        why = str(e).splitlines()[0]
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError) as e:
+        why = f"{scan_dir / fmt.META_FILE}: unexpected content ({type(e).__name__}: {str(e)[:120]})"
+    return {"id": scan_dir.name, "status": "invalid", "problems": [why], "failure": why}
+
+
+def _meta_row(scan_dir: Path, out_dir: Path, label_files: dict, meta: dict) -> dict:
+    sid = scan_dir.name
+    row: dict = {"id": sid, "status": "rendered", "problems": []}
+    cams = meta["cameras"]
+    views = [str(c["name"]) for c in cams]
     src, stats = meta.get("source") or {}, meta.get("stats") or {}
     body = meta.get("body") or {}
     s2b = body.get("scan_to_body") or {}

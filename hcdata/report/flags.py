@@ -49,7 +49,7 @@ def misaligned(row: dict) -> str | None:
 
 def failed(row: dict) -> str | None:
     if row["status"] in ("failed", "incomplete", "invalid"):
-        return row.get("failure") or "; ".join(row.get("problems", [])) or row["status"]
+        return row.get("failure") or row["status"]
     return None
 
 
