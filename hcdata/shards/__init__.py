@@ -4,8 +4,8 @@ trainer uses (reader: ``open_shards``), and the checker (verify). The schema nam
 schema; docs/format.md "Shards" is the same contract in prose. Imports the contracts only."""
 from .reader import ShardSet, open_shards
 from .schema import (BODY_GROUP, INDEX_FILE, INDEX_FORMAT, LABEL_VIEWS, LABELS, META_JSON, SCANS_GROUP,
-                     SHARD_FORMAT, SHARD_VERSION, ShardError, needs_plugin, read_index)
+                     SHARD_FORMAT, SHARD_VERSION, ShardError, ShardReadError, needs_plugin, read_index)
 
 __all__ = ["BODY_GROUP", "INDEX_FILE", "INDEX_FORMAT", "LABEL_VIEWS", "LABELS", "META_JSON", "SCANS_GROUP",
-           "SHARD_FORMAT", "SHARD_VERSION", "ShardError", "ShardSet", "needs_plugin", "open_shards",
+           "SHARD_FORMAT", "SHARD_VERSION", "ShardError", "ShardReadError", "ShardSet", "needs_plugin", "open_shards",
            "read_index"]

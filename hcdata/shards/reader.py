@@ -24,8 +24,8 @@ import numpy as np
 from hcdata import format as fmt
 from hcdata.renders import Camera, Normalization
 
-from .schema import (BODY_GROUP, LABELS, META_JSON, SCANS_GROUP, ShardError, decode_strs, hdf5plugin,
-                     needs_plugin, read_index)
+from .schema import (BODY_GROUP, LABELS, META_JSON, SCANS_GROUP, ShardError, ShardReadError, decode_strs,
+                     hdf5plugin, needs_plugin, read_index)
 
 
 class ShardSet:
@@ -99,6 +99,14 @@ class ShardSet:
             ds = self._group(scan_id)[name]
             self._datasets[scan_id, name] = ds
         return ds
+
+    def _read(self, scan_id: str, ds: h5py.Dataset, index=(), what: str = ""):
+        """``ds[index]``; a chunk that fails its checksum raises ShardReadError naming it."""
+        try:
+            return ds[index]
+        except OSError as e:
+            raise ShardReadError.at(self.root / self.info(scan_id)["shard"], scan_id,
+                                    what or ds.name.rsplit("/", 1)[-1], e) from None
 
     def close(self) -> None:
         """Close this process's files (they reopen on the next access)."""
@@ -183,13 +191,14 @@ class ShardSet:
             if p not in have:
                 raise KeyError(f"scan {scan_id!r}: pass {p!r} not packed (have {have})")
             ds = self._dataset(scan_id, p)
+            names = self.info(scan_id)["views"]
             # One chunk per view; ds[i] measured faster than read_direct for whole chunks.
             if len(idx) == 1:
-                out[p] = ds[idx[0]][None]
+                out[p] = self._read(scan_id, ds, idx[0], f"pass {p!r} view {names[idx[0]]!r}")[None]
             else:
                 arr = np.empty((len(idx),) + ds.shape[1:], ds.dtype)
                 for k, i in enumerate(idx):
-                    arr[k] = ds[i]
+                    arr[k] = self._read(scan_id, ds, i, f"pass {p!r} view {names[i]!r}")
                 out[p] = arr
         return out
 
@@ -216,7 +225,7 @@ class ShardSet:
         ds = self._dataset(scan_id, LABELS) if any(i in slot for i in idx) else None
         for k, i in enumerate(idx):
             if i in slot:
-                out[k] = ds[slot[i]]
+                out[k] = self._read(scan_id, ds, slot[i], f"labels view {e['views'][i]!r}")
             elif not fill_unlabelled:
                 raise KeyError(f"scan {scan_id!r}: view {e['views'][i]!r} has no labels")
         return out
@@ -225,7 +234,8 @@ class ShardSet:
         """{"names", "tiers", "K" float64 [n,3,3], "w2c" float64 [n,4,4] (OpenCV), "width", "height"}."""
         e = self.info(scan_id)
         idx = self.view_indices(scan_id, views)
-        K, w2c = self._dataset(scan_id, "K")[()], self._dataset(scan_id, "w2c")[()]
+        K = self._read(scan_id, self._dataset(scan_id, "K"))
+        w2c = self._read(scan_id, self._dataset(scan_id, "w2c"))
         return {"names": [e["views"][i] for i in idx], "tiers": [e["tiers"][i] for i in idx],
                 "K": K[idx], "w2c": w2c[idx], "width": e["width"], "height": e["height"]}
 
@@ -240,7 +250,11 @@ class ShardSet:
 
     def meta(self, scan_id: str) -> dict:
         """The scan's meta.json, as packed (verbatim)."""
-        return json.loads(self._group(scan_id)[META_JSON][()].tobytes())
+        raw = self._read(scan_id, self._group(scan_id)[META_JSON], (), "meta.json")
+        try:
+            return json.loads(raw.tobytes())
+        except ValueError as e:
+            raise ShardReadError.at(self.root / self.info(scan_id)["shard"], scan_id, "meta.json", e) from None
 
     def source_checksums(self, scan_id: str) -> dict[str, str]:
         """sha256 of every source file (path relative to the scan folder)."""
@@ -253,7 +267,7 @@ class ShardSet:
         if BODY_GROUP not in g:
             return None
         b = g[BODY_GROUP]
-        out = {k: b[k][()] for k in b}
+        out = {k: self._read(scan_id, b[k], (), f"body {k!r}") for k in b}
         out["kind"] = np.array(b.attrs.get("kind", ""))
         return out
 

@@ -26,6 +26,18 @@ class ShardError(RuntimeError):
     """A shards folder that is missing, inconsistent or fails validation."""
 
 
+class ShardReadError(ShardError):
+    """A chunk that fails its fletcher32 checksum (or cannot be decoded): the message names the
+    shard file, scan, pass and view. The trainer stops on it or skips and counts it (by config).
+    One message argument only, so DataLoader workers can re-raise it in the main process."""
+
+    @classmethod
+    def at(cls, shard, scan_id: str, what: str, cause: BaseException) -> "ShardReadError":
+        first = str(cause).strip().splitlines()[0] if str(cause).strip() else type(cause).__name__
+        return cls(f"{shard}: scan {scan_id!r} {what}: damaged data, chunk checksum or decoding "
+                   f"failed ({first})")
+
+
 def needs_plugin(compression: str) -> bool:
     """Whether shards written with this codec need the hdf5plugin package to be read."""
     return compression.removesuffix("+shuffle").startswith(("blosc", "zstd"))

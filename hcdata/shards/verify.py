@@ -72,13 +72,19 @@ def _check_scan(g: h5py.Group, entry: dict, where: str, out: list[Problem]) -> N
         if ds.chunks != (1,) + shape[1:]:
             bad(f"{p}: chunks {ds.chunks}, expected one per view {(1,) + shape[1:]}")
         for i in range(V):
-            x = ds[i]
+            try:
+                x = ds[i]
+            except OSError:  # fletcher32 mismatch (or an undecodable chunk): name it, go on
+                bad(f"{p}[{views[i]}]: chunk fails its checksum or cannot be decoded")
+                continue
             if p == "parts" and not _valid_ids(x):
                 bad(f"parts[{views[i]}]: ids outside 0..{NUM_CLASSES - 1} and {IGNORE}")
             elif p in ("depth", "body_depth"):
                 dep = fmt.decode(p, x)
                 if not np.isfinite(dep).all() or (dep < 0).any():
                     bad(f"{p}[{views[i]}]: non-finite or negative depth")
+    if "alpha" in passes and "depth" in passes and "alpha" in g and "depth" in g:
+        _check_coverage(g, views, bad)
     try:
         K, w2c = g["K"][()], g["w2c"][()]
     except KeyError as e:
@@ -123,6 +129,17 @@ def _check_scan(g: h5py.Group, entry: dict, where: str, out: list[Problem]) -> N
         bad("source checksums missing or malformed")
     if a.get("source_digest") != entry.get("source_digest"):
         bad("source_digest differs from the index")
+
+
+def _check_coverage(g: h5py.Group, views: list[str], bad) -> None:
+    """The scan covers a pixel exactly where it has depth: alpha > 0 <=> depth > 0."""
+    for i, v in enumerate(views):
+        try:
+            a, d = g["alpha"][i] > 0, g["depth"][i] > 0
+        except (OSError, ValueError):
+            continue  # already reported as a damaged chunk
+        if a.shape == d.shape and (n := int((a != d).sum())):
+            bad(f"view {v}: alpha and depth disagree on {n} pixels (need alpha > 0 <=> depth > 0)")
 
 
 def verify(shards_dir: str | Path, data: bool = True) -> list[Problem]:

@@ -25,6 +25,9 @@ try:
 except ImportError:  # pragma: no cover - depends on the environment
     DEFAULT_COMPRESSION = "lzf"
 LIBVER = ("v110", "latest")  # dense attribute storage: no 64 KiB limit on attributes
+# HDF5's per-chunk checksum, applied after compression: every read of a damaged chunk fails
+# (h5py raises OSError) instead of decoding wrong pixels. Measured cost in docs/shards.md.
+CHECKSUM = {"fletcher32": True}
 
 
 def compression_kwargs(name: str) -> dict:
@@ -73,7 +76,8 @@ class ShardWriter:
         self.compression = compression
         self.f = h5py.File(self.tmp, "w", libver=LIBVER)
         self.f.attrs.update(format=SHARD_FORMAT, version=SHARD_VERSION, name=name, complete=False,
-                            compression=compression, created=fmt.utc_now(), tool=f"hcdata {_tool_version}")
+                            compression=compression, checksum="fletcher32", created=fmt.utc_now(),
+                            tool=f"hcdata {_tool_version}")
         self.scans = self.f.create_group(SCANS_GROUP)
         self.scan_ids: list[str] = []
 
@@ -81,20 +85,21 @@ class ShardWriter:
         g = self.scans.create_group(s.scan_id)
         for p, arr in s.data.items():
             # One chunk per view: reading k views of a scan touches exactly k chunks.
-            g.create_dataset(p, data=arr, chunks=(1,) + arr.shape[1:], **self.comp)
-        g.create_dataset("K", data=s.K)
-        g.create_dataset("w2c", data=s.w2c)
+            g.create_dataset(p, data=arr, chunks=(1,) + arr.shape[1:], **self.comp, **CHECKSUM)
+        g.create_dataset("K", data=s.K, **CHECKSUM)
+        g.create_dataset("w2c", data=s.w2c, **CHECKSUM)
         if s.labels is not None:
-            g.create_dataset(LABELS, data=s.labels, chunks=(1,) + s.labels.shape[1:], **self.comp)
-            g.create_dataset(LABEL_VIEWS, data=np.array([s.views.index(v) for v in s.labelled], np.int32))
-        g.create_dataset(META_JSON, data=np.frombuffer(s.meta_bytes, np.uint8))
+            g.create_dataset(LABELS, data=s.labels, chunks=(1,) + s.labels.shape[1:], **self.comp, **CHECKSUM)
+            g.create_dataset(LABEL_VIEWS, data=np.array([s.views.index(v) for v in s.labelled], np.int32),
+                             **CHECKSUM)
+        g.create_dataset(META_JSON, data=np.frombuffer(s.meta_bytes, np.uint8), **CHECKSUM)
         if s.body is not None:
             b = g.create_group(BODY_GROUP)
             for k, v in s.body.items():
                 if k == "kind":
                     b.attrs["kind"] = str(v)
                 else:
-                    b.create_dataset(k, data=v)
+                    b.create_dataset(k, data=v, **CHECKSUM)
         norm = s.meta["normalization"]
         files = sorted(s.sources)
         g.attrs.update(
