@@ -111,13 +111,52 @@ def save_checkpoint(run_dir, step: int, state: dict, keep: int = 3) -> Path:
     return path
 
 
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file."""
+
+
 def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
-    ck = torch.load(path, map_location=map_location, weights_only=True)
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no such checkpoint") from None
+    except Exception as e:  # truncated / damaged zip, or a pickle weights_only refuses
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {first[:200]})") from None
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise ValueError(f"{path}: not an hcmodel checkpoint")
+        raise CheckpointError(f"{path}: not an hcmodel checkpoint")
     if ck.get("version") != VERSION:
-        raise ValueError(f"{path}: checkpoint version {ck.get('version')} (reader is v{VERSION})")
+        raise CheckpointError(f"{path}: checkpoint version {ck.get('version')} (reader is v{VERSION})")
     return ck
+
+
+def nonfinite_tensors(state: dict) -> list[str]:
+    """Names of floating-point tensors of a state dict holding NaN or Inf."""
+    return [k for k, v in state.items()
+            if isinstance(v, torch.Tensor) and v.is_floating_point() and not torch.isfinite(v).all()]
+
+
+def load_latest_usable(run_dir, map_location="cpu", log=print) -> tuple[Path | None, dict | None]:
+    """The newest checkpoint of a run that loads and holds finite weights, saying which older one
+    it fell back to and why each newer one was passed over; (None, None) when there is none."""
+    passed = []
+    for path in reversed(list_checkpoints(run_dir)):
+        try:
+            ck = load_checkpoint(path, map_location)
+            bad = nonfinite_tensors(ck.get("model", {}))
+            if bad:
+                raise CheckpointError(f"{path}: {len(bad)} non-finite parameter tensors (e.g. {bad[0]})")
+        except CheckpointError as e:
+            log(f"WARNING: {e}: skipped")
+            passed.append(path)
+            continue
+        if passed:
+            log(f"WARNING: falling back to {path} (newer {', '.join(p.name for p in passed)} unusable)")
+        return path, ck
+    if passed:
+        raise CheckpointError(f"{checkpoint_dir(run_dir)}: no usable checkpoint "
+                              f"({len(passed)} found, none loads); use --no-resume to start over")
+    return None, None
 
 
 def resolve_checkpoint(path: str | os.PathLike) -> Path:

@@ -38,6 +38,30 @@ def normalize_overrides(items: list[str] | None) -> list[str]:
     return out
 
 
+def _one_line_errors(command: str):
+    """Expected failures (bad config, data, checkpoint, output folder) as one line, rc 1;
+    HC_TRACEBACK=1 shows the traceback instead."""
+    import contextlib
+    import os
+    import sys
+
+    @contextlib.contextmanager
+    def guard():
+        from hcdata.shards import ShardError
+
+        from .train import NonFiniteParameters
+        try:
+            yield
+        except (ShardError, NonFiniteParameters, ValueError, TypeError, KeyError, OSError) as e:
+            if os.environ.get("HC_TRACEBACK"):
+                raise
+            msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+            text = " ".join(str(msg).split()) or type(e).__name__
+            typer.echo(f"hcmodel {command}: error: {text}", err=True)
+            sys.exit(1)
+    return guard()
+
+
 def _config(config: Optional[Path], sets: list[str] | None, extra: list[str] | None):
     from .config import load_config
     return load_config(config, normalize_overrides((sets or []) + (extra or [])))
@@ -52,8 +76,9 @@ def train(shards: Path = typer.Argument(..., help="shards folder (hcdata pack ou
           no_resume: bool = typer.Option(False, "--no-resume", help="ignore checkpoints in --out")):
     """Train (auto-resumes from the latest checkpoint in --out). Works under torchrun."""
     from .train import train as run
-    cfg = _config(config, set_, overrides)
-    summary = run(cfg, shards, out, resume=not no_resume)
+    with _one_line_errors("train"):
+        cfg = _config(config, set_, overrides)
+        summary = run(cfg, shards, out, resume=not no_resume)
     if summary["world_size"] == 1 or int(__import__("os").environ.get("RANK", "0")) == 0:
         typer.echo(json.dumps({k: summary[k] for k in ("run_dir", "step", "skipped_steps", "checkpoint",
                                                        "ranks_in_sync", "wall_s")}, indent=1))

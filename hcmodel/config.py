@@ -11,6 +11,7 @@ add a dataclass and a field on ``Config``; loading, saving and overrides pick it
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import typing
 from dataclasses import dataclass, field
@@ -94,6 +95,7 @@ class DataConfig:
     num_label_views: int = 2            # k_s labelled views per sample (CE) when the scan has any
     normal_space: str = "camera"        # body-normal prior fed as camera- or world-space normals
     num_workers: int = 2                # DataLoader workers per process (0 = in-process)
+    on_corrupt: str = "stop"            # damaged shard chunk: stop (error naming it) | skip (count, log)
     eval_input_views: list[str] = field(default_factory=lambda: ["full_000", "full_006"])
     eval_view_stride: int = 3           # eval targets: every 3rd view of target_tiers + labelled
 
@@ -153,7 +155,31 @@ class Config:
 
     def validate(self) -> "Config":
         self.model.validate()
+        check_ranges(self)
         return self
+
+
+def check_ranges(cfg: "Config") -> None:
+    """Values the types allow but the trainer cannot use: one ValueError naming the key."""
+    t, d = cfg.train, cfg.data
+    need = [("train.batch_size", t.batch_size >= 1, ">= 1"), ("train.lr", t.lr > 0 and math.isfinite(t.lr), "> 0"),
+            ("train.min_lr", 0 <= t.min_lr <= t.lr, "in [0, train.lr]"),
+            ("train.warmup_steps", t.warmup_steps >= 0, ">= 0"), ("train.grad_clip", t.grad_clip >= 0, ">= 0"),
+            ("train.weight_decay", t.weight_decay >= 0, ">= 0"),
+            ("train.betas", all(0 <= b < 1 for b in t.betas), "each in [0, 1)"),
+            ("train.stages", bool(t.stages) and all(s.iters >= 1 and s.resolution >= 1 for s in t.stages),
+             "non-empty, iters and resolution >= 1"),
+            ("train.max_steps", t.max_steps is None or t.max_steps >= 0, ">= 0"),
+            ("train.keep_ckpts", t.keep_ckpts >= 0, ">= 0"), ("train.log_every", t.log_every >= 0, ">= 0"),
+            ("train.ckpt_every", t.ckpt_every >= 0, ">= 0"), ("train.val_every", t.val_every >= 0, ">= 0"),
+            ("train.val_scans", t.val_scans >= 0, ">= 0"), ("data.resolution", d.resolution >= 1, ">= 1"),
+            ("data.num_workers", d.num_workers >= 0, ">= 0"),
+            ("data.on_corrupt", d.on_corrupt in ("stop", "skip"), "stop or skip")]
+    for key, ok, what in need:
+        if not ok:
+            sec, name = key.split(".")
+            value = getattr(getattr(cfg, sec), name)
+            raise ValueError(f"config {key} must be {what}, got {value!r}")
 
 
 # Presets are dotted overrides applied on top of the defaults.

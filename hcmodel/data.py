@@ -187,8 +187,25 @@ class ShardViews(Dataset):
         return sid, inputs, targets, [i in labelled for i in targets]
 
     def __getitem__(self, key) -> dict:
-        sid, inputs, targets, use_labels = self.plan(key)
-        return self.load(sid, inputs, targets, use_labels)
+        from hcdata.shards import ShardReadError
+        corrupt: list[str] = []
+        index, epoch = key if isinstance(key, tuple) else (int(key), 0)
+        # data.on_corrupt=skip: a damaged chunk costs that scan's sample, which is replaced by
+        # the next scan's and reported in the batch ("corrupt"): the trainer counts and logs it.
+        for k in range(len(self.scan_ids)):
+            j = (int(index) + k) % len(self.scan_ids)
+            sid, inputs, targets, use_labels = self.plan((j, epoch) if isinstance(key, tuple) else j)
+            try:
+                sample = self.load(sid, inputs, targets, use_labels)
+            except ShardReadError as e:
+                if self.cfg.data.on_corrupt != "skip" or not self.train:
+                    raise
+                corrupt.append(str(e))
+                continue
+            if self.train:
+                sample["corrupt"] = corrupt
+            return sample
+        raise ShardReadError(f"{self.ss.root}: every scan of the split is damaged: {corrupt[0]}")
 
     # -- reading
     def load(self, sid: str, inputs: list[int], targets: list[int], use_labels: list[bool]) -> dict:

@@ -25,6 +25,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from hcdata.shards import ShardReadError
+
 from . import checkpoint as ckpt_mod
 from .config import Config, save_config
 from .data import ResumableSampler, ShardViews, check_data_config, make_loader, to_device
@@ -123,6 +125,14 @@ def param_checksum(model: torch.nn.Module) -> str:
         h.update(k.encode())
         h.update(v.detach().float().cpu().numpy().tobytes())
     return h.hexdigest()[:16]
+
+
+class NonFiniteParameters(RuntimeError):
+    """An optimizer step made parameters NaN/Inf: the run stops and that state is never saved."""
+
+
+def nonfinite_parameters(model: torch.nn.Module) -> list[str]:
+    return [n for n, p in model.named_parameters() if p.requires_grad and not torch.isfinite(p).all()]
 
 
 def _all_gather_object(obj, di: DistInfo) -> list:
@@ -260,10 +270,9 @@ def train(cfg: Config, shards_dir: str | os.PathLike, out_dir: str | os.PathLike
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, schedule)
     step, resumed_from = 0, None
-    latest = ckpt_mod.latest_checkpoint(out) if resume else None
+    latest, ck = ckpt_mod.load_latest_usable(out, "cpu", say) if resume else (None, None)
     rng_to_restore = None
     if latest is not None:
-        ck = ckpt_mod.load_checkpoint(latest, map_location="cpu")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
@@ -300,6 +309,7 @@ def train(cfg: Config, shards_dir: str | os.PathLike, out_dir: str | os.PathLike
     sums = {k: 0.0 for k in LOG_KEYS}
     cnts = {k: 0 for k in LOG_KEYS}
     skipped_total = 0
+    corrupt_total = 0
     skipped_since = 0
     data_time = 0.0
     t_log, step_log = time.perf_counter(), step
@@ -309,6 +319,8 @@ def train(cfg: Config, shards_dir: str | os.PathLike, out_dir: str | os.PathLike
 
     def save(step_now: int) -> None:
         nonlocal last_saved
+        if nonfinite_parameters(model):  # never reached (the step check stops first): belt and braces
+            raise NonFiniteParameters(f"step {step_now}: refusing to checkpoint non-finite parameters")
         rngs = _all_gather_object(ckpt_mod.rng_state(), di)
         if di.main:
             state = {"model": model.state_dict(), "optimizer": opt.state_dict(),
@@ -346,8 +358,17 @@ def train(cfg: Config, shards_dir: str | os.PathLike, out_dir: str | os.PathLike
                 loader_iter, cur_stage = iter(loader), si
                 runlog.event({"type": "stage", "step": step, "stage": si, "resolution": res})
             t0 = time.perf_counter()
-            batch = to_device(next(loader_iter), device)
+            try:
+                batch = to_device(next(loader_iter), device)
+            except ShardReadError as e:  # from a DataLoader worker: its text ends with ours
+                msg = str(e).strip().splitlines()[-1].split("ShardReadError: ", 1)[-1]
+                raise ShardReadError(f"{msg}; training stopped (data.on_corrupt=skip skips and counts "
+                                     f"damaged samples)") from None
             data_time += time.perf_counter() - t0
+            for msg in (m for ms in batch.pop("corrupt", []) for m in ms):  # data.on_corrupt=skip
+                corrupt_total += 1
+                say(f"WARNING: skipped a damaged sample ({corrupt_total} so far): {msg}")
+                runlog.event({"type": "corrupt", "step": step, "error": msg})
 
             with amp_context(cfg, device):
                 pred = net(batch)
@@ -365,6 +386,14 @@ def train(cfg: Config, shards_dir: str | os.PathLike, out_dir: str | os.PathLike
                 dist.all_reduce(ok, op=dist.ReduceOp.MIN)
             if ok.item() > 0:
                 opt.step()
+                # A finite gradient can still push weights to Inf (e.g. lr * decay > 1): stop
+                # before that state is used or saved; checkpoints hold only finite weights.
+                bad = nonfinite_parameters(model)
+                if bad:
+                    raise NonFiniteParameters(
+                        f"step {step + 1}: the update made {len(bad)} parameter tensors non-finite "
+                        f"(e.g. {bad[0]}; train.lr={tc.lr:g} too high?): run stopped, not checkpointed; "
+                        f"last checkpoint: {ckpt_mod.latest_checkpoint(out) if di.main else '-'}")
             else:
                 skipped_total += 1
                 skipped_since += 1
@@ -418,7 +447,7 @@ def train(cfg: Config, shards_dir: str | os.PathLike, out_dir: str | os.PathLike
 
     checks = _all_gather_object(param_checksum(model), di)
     summary = {"run_dir": str(out), "step": step, "total_steps": total, "stopped_early": step < total,
-               "skipped_steps": skipped_total, "world_size": di.world, "resumed_from": resumed_from,
+               "skipped_steps": skipped_total, "corrupt_samples": corrupt_total, "world_size": di.world, "resumed_from": resumed_from,
                "last_train": last_train, "last_val": last_val, "notes": notes,
                "checkpoint": str(ckpt_mod.latest_checkpoint(out)),
                "param_checksums": checks, "ranks_in_sync": len(set(checks)) == 1,
