@@ -85,7 +85,12 @@ def render(
                 bar.console.print(f"[yellow]warning[/] {r.scan_id}: {w}")
             bar.update(task, completed=done, description=r.scan_id)
 
-        render_all(sources, out, opts, workers=workers, force=force, on_result=on_result)
+        try:
+            render_all(sources, out, opts, workers=workers, force=force, on_result=on_result)
+        except OSError as e:  # disk full (DiskFull), read-only or missing output folder: one line
+            bar.stop()
+            console.print(f"[red]hcdata render: error:[/] {e}")
+            raise typer.Exit(1) from None
     console.print(f"{counts['rendered']} rendered, {counts['skipped']} already done, "
                   f"{counts['failed']} failed" + (f" (see {out / 'failures.json'})" if counts["failed"] else ""))
     if strict and counts["failed"]:

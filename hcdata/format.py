@@ -15,9 +15,11 @@ Every pass is stored as a PNG whose integer values decode losslessly to what rea
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -66,6 +68,19 @@ DEFAULT_PASSES = ("rgb", "alpha", "depth", "normal", "body_normal", "body_depth"
 
 class FormatError(ValueError):
     """A renders folder or file that does not follow the format."""
+
+
+# Names read from data (scan ids, view names) become folder and file names and appear in the
+# labeller's HTML: only these are accepted, everywhere (render refuses others, readers check).
+SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def check_name(kind: str, name: str, where) -> str:
+    """``name`` if it matches SAFE_NAME, else FormatError naming ``where``, the kind and the name."""
+    if not isinstance(name, str) or not SAFE_NAME.fullmatch(name):
+        raise FormatError(f"{where}: {kind} {name!r} is not a safe name (letters, digits, '.', '_', '-'; "
+                          f"starting with a letter or digit; at most 128 characters)")
+    return name
 
 
 # ---------------------------------------------------------------- encodings
@@ -125,17 +140,54 @@ def label_path(scan_dir: Path, view: str) -> Path:
 
 
 # ---------------------------------------------------------------- atomic files
+def _read_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+UMASK = _read_umask()  # read once: os.umask can only be read by setting it (not thread-safe)
+
+
+def honour_umask(fd_or_path) -> None:
+    """mkstemp creates 0600 files; outputs are shared datasets: give them 0666 & ~umask."""
+    mode = 0o666 & ~UMASK
+    if isinstance(fd_or_path, int):
+        os.fchmod(fd_or_path, mode)
+    else:
+        os.chmod(fd_or_path, mode)
+
+
+def with_path(e: OSError, path) -> OSError:
+    """The same OSError naming ``path`` (ENOSPC from a write names no file)."""
+    if e.filename:
+        return e
+    out = type(e)(e.errno, e.strerror or os.strerror(e.errno or 0), str(path))
+    out.__cause__ = e
+    return out
+
+
+def is_disk_full(e: BaseException) -> bool:
+    return isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    except OSError as e:
+        raise with_path(e, path) from None
+    try:
+        honour_umask(fd)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, OSError):
+            raise with_path(e, path) from None
         raise
 
 

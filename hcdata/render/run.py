@@ -6,7 +6,6 @@ renderer), resumes by skipping finished scans, and records failures without stop
 """
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import shutil
 import time
@@ -48,6 +47,11 @@ class ScanResult:
     seconds: float = 0.0
     warnings: list[str] = field(default_factory=list)
     n_views: int = 0
+    fatal: bool = False  # the run cannot go on (disk full): render_all stops and raises DiskFull
+
+
+class DiskFull(OSError):
+    """Rendering stopped on a full disk; finished scans are published, nothing half-done is."""
 
 
 def normalization_for(vertices: np.ndarray) -> Normalization:
@@ -109,7 +113,17 @@ def render_views(renderer, scan: shading.Surface, body: shading.Surface | None,
 
 def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanResult:
     """Render one scan into ``out_root/<scan_id>`` atomically. Raises on bad input."""
+    from .guard import scan_claim
+
+    fmt.check_name("scan id", source.scan_id, source.mesh_path or source.scan_id)
+    with scan_claim(out_root, source.scan_id):
+        return _render_claimed(source, out_root, opts, renderer)
+
+
+def _render_claimed(source, out_root: Path, opts: RenderOptions, renderer) -> ScanResult:
     from hcdata.scans import load_scan_mesh
+
+    from .guard import check_complete, dead_temps
 
     t0 = time.perf_counter()
     warnings: list[str] = []
@@ -137,14 +151,16 @@ def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanRe
     body_surf = _body_surface(body) if body is not None else None
 
     cameras = build_cameras(opts.rig, scan.vertices, joints)
+    for cam in cameras:
+        fmt.check_name("view name", cam.name, "rig")
     passes = opts.resolved_passes(body is not None)
     double = {"always": True, "never": False}.get(opts.double_sided, not watertight)
 
     out_root = Path(out_root)
     out_root.mkdir(parents=True, exist_ok=True)
-    # A killed run leaves its temp folder behind; a scan belongs to one job (--part), so any
-    # earlier temp folder of this scan is dead and can go.
-    for stale in out_root.glob(f".tmp-{source.scan_id}-*"):
+    # A killed run leaves its temp folder behind; we hold this scan's claim, so any earlier
+    # temp folder of exactly this scan (escaped glob, exact match) is dead and can go.
+    for stale in dead_temps(out_root, source.scan_id):
         shutil.rmtree(stale, ignore_errors=True)
     tmp = out_root / f".tmp-{source.scan_id}-{os.getpid()}"
     tmp.mkdir()
@@ -180,6 +196,7 @@ def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanRe
                       "render_s": round(time.perf_counter() - t0, 3), "warnings": warnings},
             "tool": {"name": "hcdata", "version": __version__},
         }
+        check_complete(tmp, passes, [c.name for c in cameras])
         fmt.atomic_write_json(tmp / fmt.META_FILE, meta)
         fmt.publish_dir(tmp, out_root / source.scan_id)
     except BaseException:
@@ -226,11 +243,35 @@ def _worker_init(width: int, height: int, gl_threads: int | None = None) -> None
 def _render_guarded(args) -> ScanResult:
     source, out_root, opts = args
     t0 = time.perf_counter()
+    if os.environ.get("HCDATA_TEST_DIE_ON") == source.scan_id:  # tests: a worker killed by the OS
+        os.kill(os.getpid(), 9)
     try:
         return render_scan(source, out_root, opts, _WORKER_RENDERER)
     except Exception as e:  # one bad scan never stops the others
+        if fmt.is_disk_full(e):
+            return ScanResult(source.scan_id, "failed", f"disk full: {fmt.with_path(e, out_root)}",
+                              time.perf_counter() - t0, fatal=True)
         return ScanResult(source.scan_id, "failed", _one_line(e), time.perf_counter() - t0,
                           warnings=[traceback.format_exc(limit=3)])
+
+
+def _worker_died(args) -> ScanResult:
+    return ScanResult(args[0].scan_id, "failed", "the worker process rendering it died (killed by the OS, "
+                      "e.g. out of memory, or kill -9)")
+
+
+def _differs(out_root: Path, source) -> str | None:
+    """Why a finished render of this scan id is not this source's, or None when it is."""
+    try:
+        old = fmt.read_meta(Path(out_root) / source.scan_id).get("source", {})
+    except fmt.FormatError:
+        return None
+    if source.mesh_path is None or old.get("mesh") == str(source.mesh_path):
+        return None  # same file: resume does not rehash every mesh
+    if old.get("mesh_sha256") == fmt.sha256_file(Path(source.mesh_path)):
+        return None
+    return (f"scan id already rendered from a different mesh ({old.get('mesh')}, other sha256) than "
+            f"{source.mesh_path}: not overwritten; rename one scan or use --force")
 
 
 def is_done(out_root: Path, scan_id: str) -> bool:
@@ -249,7 +290,9 @@ def render_all(sources: list, out_root: Path, opts: RenderOptions, workers: int 
     todo = []
     for s in sources:
         if not force and is_done(out_root, s.scan_id):
-            results.append(ScanResult(s.scan_id, "skipped", "already rendered"))
+            why = _differs(out_root, s)
+            results.append(ScanResult(s.scan_id, "failed", why) if why else
+                           ScanResult(s.scan_id, "skipped", "already rendered"))
         else:
             todo.append(s)
     total = len(sources)
@@ -258,6 +301,7 @@ def render_all(sources: list, out_root: Path, opts: RenderOptions, workers: int 
             on_result(r, len(results), total)
     size = (opts.rig.width, opts.rig.height)
     tasks = [(s, out_root, opts) for s in todo]
+    fatal = None
     if workers <= 1 or len(tasks) <= 1:
         _worker_init(*size)
         try:
@@ -265,21 +309,54 @@ def render_all(sources: list, out_root: Path, opts: RenderOptions, workers: int 
                 results.append(_render_guarded(t))
                 if on_result:
                     on_result(results[-1], len(results), total)
+                if results[-1].fatal:
+                    fatal = results[-1]
+                    break
         finally:
             _WORKER_RENDERER.close()
     elif tasks:
-        # spawn: a forked child must not inherit the parent's GL/EGL state.
-        ctx = mp.get_context("spawn")
+        from .pool import imap_tolerant
+
         n = min(workers, len(tasks))
         gl_threads = max(1, (os.cpu_count() or 1) // n)
-        with ctx.Pool(n, initializer=_worker_init, initargs=(*size, gl_threads)) as pool:
-            for r in pool.imap_unordered(_render_guarded, tasks):
-                results.append(r)
-                if on_result:
-                    on_result(r, len(results), total)
-    by_id = {s.scan_id: s for s in sources}
-    failures = [{"scan_id": r.scan_id, "reason": r.reason,
-                 "source": str(by_id[r.scan_id].mesh_path or by_id[r.scan_id].scan_id)}
-                for r in results if r.status == "failed"]
-    fmt.atomic_write_json(out_root / "failures.json", failures)
+        stream = imap_tolerant(_render_guarded, tasks, n, _worker_init, (*size, gl_threads), _worker_died)
+        for r in stream:
+            results.append(r)
+            if on_result:
+                on_result(r, len(results), total)
+            if r.fatal:
+                fatal = r
+                stream.close()  # waits for the scans in flight; starts no more
+                break
+    note = _write_failures(out_root, sources, results)
+    if fatal is not None:
+        done = sum(r.status == "rendered" for r in results)
+        raise DiskFull(f"{fatal.reason}; stopped: {done} scans rendered, {total - len(results)} not started, "
+                       f"nothing half-published (a rerun skips finished scans){note}")
     return results
+
+
+def _write_failures(out_root: Path, sources: list, results: list[ScanResult]) -> str:
+    """failures.json: this run's failures, plus earlier entries of scans this run did not try
+    (another --part's), under a lock so parts finishing together do not lose entries."""
+    import json
+
+    from .guard import waiting_lock
+    by_id = {s.scan_id: s for s in sources}
+    path = out_root / "failures.json"
+    mine = [{"scan_id": r.scan_id, "reason": r.reason,
+             "source": str(by_id[r.scan_id].mesh_path or by_id[r.scan_id].scan_id)}
+            for r in results if r.status == "failed"]
+    try:
+        with waiting_lock(out_root / ".lock-failures"):
+            try:
+                old = json.loads(path.read_text())
+                old = [e for e in old if isinstance(e, dict) and e.get("scan_id") not in by_id]
+            except (OSError, ValueError):
+                old = []
+            fmt.atomic_write_json(path, sorted(old + mine, key=lambda e: str(e["scan_id"])))
+    except OSError as e:
+        if fmt.is_disk_full(e):
+            return f"; {path} not updated either (disk full)"
+        raise
+    return ""
