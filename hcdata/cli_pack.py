@@ -68,10 +68,10 @@ def pack_command(
                           passes=[p.strip() for p in passes.split(",") if p.strip()] if passes else None,
                           progress=not quiet,
                           compression=None if compression == "auto" else compression, repack_changed=repack_changed)
-    except (ValueError, FileNotFoundError, RuntimeError) as e:
+    except (ValueError, OSError, RuntimeError) as e:
         if isinstance(e, typer.BadParameter):
             raise
-        _err.print(f"[red]error:[/red] {e}")
+        _err.print(f"[red]error:[/red] {' '.join(str(e).split())}", soft_wrap=True)
         raise typer.Exit(2) from None
     for line in report.lines():
         style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:")) else None

@@ -80,6 +80,8 @@ def atomic_torch_save(obj, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        from hcdata.format import honour_umask
+        honour_umask(fd)  # mkstemp makes 0600; runs are shared like datasets
         with os.fdopen(fd, "wb") as f:
             torch.save(obj, f)
             f.flush()

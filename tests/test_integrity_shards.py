@@ -142,3 +142,80 @@ def test_verify_checks_alpha_iff_depth(packed, tmp_path):
         f["scans/c2/alpha"][3] = a
     problems = [str(p) for p in verify(out)]
     assert any("alpha and depth disagree on 1 pixels" in p and ":c2" in p for p in problems), problems
+
+
+def _fill_disk_at(monkeypatch, n: int, h5py_style: bool):
+    """ShardWriter.add fails like a full disk from the n-th scan on (HDF5's message or errno)."""
+    import errno
+    import os
+
+    from hcdata.shards import writer as writer_mod
+    real, calls = writer_mod.ShardWriter.add, {"n": 0}
+
+    def add(self, scan):
+        calls["n"] += 1
+        if calls["n"] >= n:
+            if h5py_style:  # what h5py raises from a chunk write on a full disk
+                raise RuntimeError("Unable to synchronously write data (file write failed: time = x, "
+                                   f"filename = '{self.tmp}', errno = 28, error message = 'No space "
+                                   "left on device')")
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(self, scan)
+
+    monkeypatch.setattr(writer_mod.ShardWriter, "add", add)
+
+
+@pytest.mark.parametrize("h5py_style", [True, False])
+def test_disk_full_during_pack_one_line_nothing_half_published(tmp_path, monkeypatch, h5py_style):
+    from hcdata.shards import read_index
+    from hcdata.shards.verify import verify
+    renders = make_renders(tmp_path / "renders", ["f0", "f1", "f2", "f3"], n_views=4, size=32)
+    out = tmp_path / "shards"
+    _fill_disk_at(monkeypatch, 3, h5py_style)
+    with pytest.raises(ShardError) as e:
+        pack(renders, out, progress=False, val_ratio=0.0, target_shard_mb=0.01)  # one scan per shard
+    msg = str(e.value)
+    assert "\n" not in msg and "disk full while writing .tmp-shard-00002.h5" in msg and "2 finished shards" in msg
+    assert sorted(read_index(out)["scans"]) == ["f0", "f1"] and verify(out) == []
+    assert not list(out.glob(".tmp-*")) and sorted(p.name for p in out.glob("*.h5")) == [
+        "shard-00000.h5", "shard-00001.h5"]
+    monkeypatch.undo()
+    rep = pack(renders, out, progress=False, target_shard_mb=0.01)  # free space, rerun: the rest
+    assert sorted(rep.packed) == ["f2", "f3"] and verify(out) == []
+
+
+def test_cli_pack_disk_full_is_one_line(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from hcdata.cli import app
+    renders = make_renders(tmp_path / "renders", ["g0", "g1"], n_views=4, size=32)
+    _fill_disk_at(monkeypatch, 1, True)
+    r = CliRunner().invoke(app, ["pack", str(renders), "-o", str(tmp_path / "shards"), "--quiet"])
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and "disk full" in lines[0], r.stderr
+
+
+def test_real_full_disk_pack_does_not_crash(tmp_path):
+    """The probe itself on a 3 MB tmpfs (root only; skipped elsewhere): rc 2 and one line, not the
+    HDF5 error storm and segfault (rc 139) of a chunk cache flushed in a destructor."""
+    import os
+    import subprocess
+    import sys
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)],
+                                           capture_output=True).returncode != 0:
+        pytest.skip("needs root to mount a tiny tmpfs")
+    try:
+        renders = make_renders(tmp_path / "renders", [f"d{i}" for i in range(8)], n_views=8, size=64)
+        root = Path(__file__).resolve().parents[1]
+        cp = subprocess.run([sys.executable, "-m", "hcdata", "pack", str(renders), "-o", str(mnt / "shards"),
+                             "--compression", "none", "--shard-mb", "0.7", "--quiet"],
+                            capture_output=True, text=True, cwd=root, timeout=300,
+                            env={**os.environ, "PYTHONPATH": str(root)})
+        lines = [ln for ln in cp.stderr.splitlines() if ln.strip()]
+        assert cp.returncode == 2 and len(lines) == 1 and "disk full" in lines[0], (cp.returncode, cp.stderr[-1500:])
+        from hcdata.shards.verify import verify
+        assert verify(mnt / "shards") == [] and not list((mnt / "shards").glob(".tmp-*"))
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)

@@ -33,7 +33,7 @@ from .manifest import (DEFAULT_SEED, DEFAULT_VAL_RATIO, PackReport, flock, hash_
 from .merge import merge, merge_locked, part_manifests
 from .schema import INDEX_FILE, META_JSON, SCANS_GROUP, ShardError
 from .source import LoadedScan, ScanInvalid, load_scan_for_pack, scan_sources, source_digest
-from .writer import DEFAULT_COMPRESSION, ShardWriter, compression_kwargs
+from .writer import DEFAULT_COMPRESSION, ShardWriter, compression_kwargs, is_disk_full
 
 DEFAULT_SHARD_MB = 1024.0
 # The pack API in one import (tests, benches and the CLI use it): pack, merge, split helpers.
@@ -248,9 +248,18 @@ class _ShardSequence:
                 if self.writer is not None:
                     self._close(hasher)
                 self._register(block=True)
-        except BaseException:
+        except BaseException as e:
+            tmp = self.writer.tmp.name if self.writer is not None else None
             if self.writer is not None:
                 self.writer.abort()
+            if is_disk_full(e):
+                try:  # shards finished before the disk filled enter the manifest (else: adopted next run)
+                    self._register(block=True)
+                except Exception:  # noqa: BLE001 - the manifest write can fail on the same full disk
+                    pass
+                raise ShardError(f"{self.out_dir}: disk full while writing {tmp or self.mpath.name}: stopped; "
+                                 f"{len(self.report.shards)} finished shards listed in {self.mpath.name}, "
+                                 f"the unfinished one removed; free space and rerun to pack the rest") from None
             raise
 
     def _add(self, scan: LoadedScan, hasher: ThreadPoolExecutor) -> None:

@@ -74,7 +74,10 @@ class ShardWriter:
         self.tmp = self.out_dir / f".tmp-{name}-{os.getpid()}"
         self.comp = compression_kwargs(compression)
         self.compression = compression
-        self.f = h5py.File(self.tmp, "w", libver=LIBVER)
+        # No chunk cache: each chunk is written whole, once, inside create_dataset, so a failed
+        # write (a full disk) raises there instead of in a destructor (an error storm, then a
+        # segfault, measured on a 3 MB tmpfs).
+        self.f = h5py.File(self.tmp, "w", libver=LIBVER, rdcc_nbytes=0)
         self.f.attrs.update(format=SHARD_FORMAT, version=SHARD_VERSION, name=name, complete=False,
                             compression=compression, checksum="fletcher32", created=fmt.utc_now(),
                             tool=f"hcdata {_tool_version}")
@@ -132,8 +135,16 @@ class ShardWriter:
     def abort(self) -> None:
         try:
             self.f.close()
+        except Exception:  # noqa: BLE001 - closing a file that failed to write fails too; it goes anyway
+            pass
         finally:
             self.tmp.unlink(missing_ok=True)
+
+
+def is_disk_full(e: BaseException) -> bool:
+    """A full disk, as Python (errno) or HDF5 (its message carries errno 28) reports it."""
+    return fmt.is_disk_full(e) or (isinstance(e, (OSError, RuntimeError))
+                                   and ("errno = 28" in str(e) or "No space left on device" in str(e)))
 
 
 def fsync_dir(d: Path) -> None:
