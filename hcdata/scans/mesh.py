@@ -57,8 +57,35 @@ def _check_obj_materials(path: Path) -> None:
             parts = raw.strip().split()
             if parts and parts[0].lower() == "map_kd" and len(parts) > 1:
                 tex = parts[-1].replace("\\", "/")  # options (-s, -o ...) come before the name
-                if not ((mtl.parent / tex).is_file() or (mtl.parent / Path(tex).name).is_file()):
+                found = [p for p in (mtl.parent / tex, mtl.parent / Path(tex).name) if p.is_file()]
+                if not found:
                     raise ScanError(path, f"texture {tex!r} referenced by {mtl.name} is missing")
+                _check_image(path, found[0])
+
+
+def _check_image(path: Path, image: Path) -> None:
+    """Decode the texture fully: trimesh drops one it cannot read and the scan renders white."""
+    from PIL import Image
+    try:
+        with Image.open(image) as im:
+            im.load()  # PIL raises on truncated data here (LOAD_TRUNCATED_IMAGES is off)
+    except Exception as e:  # PIL raises several types for broken files
+        raise ScanError(path, f"texture {image.name} is corrupt or truncated ({type(e).__name__}: {e})") from None
+
+
+def _read_obj(path: Path):
+    """trimesh.load, but an OBJ that is not UTF-8 (a Latin-1 comment or name) is read as Latin-1
+    instead of failing on trimesh's optional charset_normalizer import; None = load normally."""
+    raw = path.read_bytes()
+    try:
+        raw.decode("utf-8")
+        return None
+    except UnicodeDecodeError:
+        pass
+    import io
+    text = raw.decode("latin-1").encode("utf-8")
+    return trimesh.load(io.BytesIO(text), file_type="obj", process=False,
+                        resolver=trimesh.resolvers.FilePathResolver(path))
 
 
 def _image_rgb(img, factor=None) -> np.ndarray:
@@ -134,7 +161,9 @@ def load_scan_mesh(path: str | Path) -> ScanMesh:
     if path.suffix.lower() == ".obj":
         _check_obj_materials(path)
     try:
-        loaded = trimesh.load(path, process=False)
+        loaded = _read_obj(path) if path.suffix.lower() == ".obj" else None
+        if loaded is None:
+            loaded = trimesh.load(path, process=False)
     except Exception as e:  # trimesh raises many types for broken files
         raise ScanError(path, f"unreadable mesh ({type(e).__name__}: {e})") from None
     if isinstance(loaded, trimesh.Scene):
