@@ -431,7 +431,7 @@ def test_2k2k_json_neutral(smplx_models, tmp_path):
 
 def test_missing_model_file_is_a_clear_error(tmp_path):
     p = tmp_path / "fit.json"
-    p.write_text('{"betas": [[0,0,0,0,0,0,0,0,0,0]], "body_pose": [[0]]}')
+    p.write_text('{"betas": [[0,0,0,0,0,0,0,0,0,0]], "body_pose": [[%s]]}' % ",".join(["0"] * 63))
     with pytest.raises(BodyError, match="SMPLX"):
         load_body(p, kind_hint="smplx", model_dir=tmp_path)
 

@@ -48,3 +48,34 @@ def test_latin1_obj_is_read(tmp_path):
     m = load_scan_mesh(obj)
     assert m.textured and len(m.faces) == 1
     np.testing.assert_array_equal(m.vertices, [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+
+
+GOOD = {"betas": np.zeros((1, 10)), "global_orient": np.zeros((1, 3)), "body_pose": np.zeros((1, 69)),
+        "transl": np.zeros(3), "scale": np.array([1.0])}
+
+
+@pytest.mark.parametrize("key,value,expect", [
+    ("scale", np.array([0.0]), "scale must be > 0"),
+    ("scale", np.array([-2.0]), "scale must be > 0"),
+    ("global_orient", np.array([0.3]), "global_orient has 1 values, expected 3"),
+    ("body_pose", [[0.0] * 3, [0.0] * 2], "body_pose is not a numeric array"),
+    ("body_pose", np.zeros(60), "body_pose has 60 values, expected 63 or 69"),
+    ("betas", np.full(10, 5000.0), "betas reach 5000 standard deviations"),
+    ("betas", np.zeros(5000), "betas has 5000 values, expected 1..300"),
+    ("transl", np.array([0.0, np.nan, 0.0]), "transl holds NaN/Inf"),
+])
+def test_bad_smpl_params_name_the_file_and_the_parameter(tmp_path, key, value, expect):
+    import json
+
+    from hcdata.body import BodyError
+    from hcdata.body.model import load_params
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps({k: np.asarray(v).tolist() for k, v in GOOD.items()}))
+    assert set(load_params(good)) == set(GOOD)
+    bad = tmp_path / "fit.json"
+    raw = {k: np.asarray(v).tolist() for k, v in GOOD.items()}
+    raw[key] = value if isinstance(value, list) else np.asarray(value).tolist()
+    bad.write_text(json.dumps(raw))
+    with pytest.raises(BodyError) as e:
+        load_params(bad)
+    assert str(bad) in str(e.value) and expect in str(e.value) and "\n" not in str(e.value), str(e.value)

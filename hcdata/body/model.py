@@ -243,10 +243,41 @@ def load_params(path: str | Path) -> dict[str, np.ndarray]:
         try:
             out[k] = np.asarray(v, dtype=np.float64)
         except (TypeError, ValueError):
+            if k in PARAM_SIZES:  # ragged lists, strings where numbers belong
+                raise BodyError(path, f"{k} is not a numeric array (ragged or non-numeric values)") from None
             continue  # strings / metadata we do not use
     if not any(k in out for k in ("betas", "body_pose", "global_orient")):
         raise BodyError(path, f"no SMPL/SMPL-X parameters in the file (keys: {', '.join(sorted(raw))})")
+    check_params(out, path)
     return out
+
+
+# Accepted value counts per parameter (hands: 45 axis-angle or up to 45 PCA coefficients).
+PARAM_SIZES = {"global_orient": {3}, "body_pose": {63, 69}, "transl": {3}, "translation": {3},
+               "scale": {1}, "jaw_pose": {3}, "leye_pose": {3}, "reye_pose": {3},
+               "left_hand_pose": set(range(1, 46)), "right_hand_pose": set(range(1, 46)),
+               "betas": set(range(1, 301)), "expression": set(range(1, 101))}
+MAX_ABS_SHAPE = 20.0  # betas / expression are in standard deviations: real fits stay within +-5
+
+
+def check_params(p: dict, path) -> None:
+    """Shapes and values of fitted params; BodyError naming the file and the parameter."""
+    for k, allowed in PARAM_SIZES.items():
+        if k not in p:
+            continue
+        v = p[k]
+        if v.size not in allowed:
+            want = sorted(allowed)
+            want = f"{want[0]}..{want[-1]}" if len(want) > 3 else " or ".join(map(str, want))
+            raise BodyError(path, f"{k} has {v.size} values, expected {want}")
+        if not np.isfinite(v).all():
+            raise BodyError(path, f"{k} holds NaN/Inf")
+    if "scale" in p and not p["scale"].ravel()[0] > 0:
+        raise BodyError(path, f"scale must be > 0, got {p['scale'].ravel()[0]:g}")
+    for k in ("betas", "expression"):
+        if k in p and np.abs(p[k]).max(initial=0) > MAX_ABS_SHAPE:
+            raise BodyError(path, f"{k} reach {np.abs(p[k]).max():g} standard deviations "
+                                  f"(more than {MAX_ABS_SHAPE:g}: not a body fit)")
 
 
 def params_kind(p: dict) -> str:
