@@ -24,7 +24,16 @@ def test_resize_rules_and_scaled_K_reproject():
     assert resize_images(x, 2)[0, 0].tolist() == [[2.5, 4.5], [10.5, 12.5]]   # 2x2 block means
     lab = torch.tensor([[[0, 1, 2, 3], [4, 5, 6, 7], [8, 9, 10, 11], [12, 13, 14, 15]]], dtype=torch.uint8)
     small = resize_nearest(lab, 2)
-    assert small.dtype == torch.uint8 and set(small.flatten().tolist()) <= set(range(16))
+    assert small.dtype == torch.uint8
+    # centre-aligned nearest: output pixel i samples the input pixel whose centre is nearest to
+    # its own centre, (i + 0.5) * s - 0.5 (rounded half up: torch's nearest-exact); 'nearest'
+    # (floor(i * s), a half-pixel shift) picks [[0, 2], [8, 10]]
+    assert small[0].tolist() == [[5, 7], [13, 15]]
+    big = torch.arange(36, dtype=torch.uint8).reshape(1, 6, 6)
+    src = np.floor((np.arange(4) + 0.5) * 6 / 4 - 0.5 + 0.5).astype(int)   # [0, 2, 3, 5]
+    assert resize_nearest(big, 4)[0].tolist() == big[0][src][:, src].tolist()
+    depth = torch.arange(36.0).reshape(1, 6, 6)
+    assert resize_nearest(depth, 4)[0].tolist() == depth[0][src][:, src].tolist()
     # a point projecting to pixel centre (ix + .5) at 64 px lands at the matching spot at 32 px
     K = torch.tensor([[80.0, 0, 32], [0, 80.0, 32], [0, 0, 1]])
     w2c = torch.eye(4)
@@ -89,6 +98,33 @@ def test_samples_from_shards(shards):
     # the same key gives the same views; another epoch others
     assert torch.equal(ds[(1, 4)]["target_views"], s["target_views"])
     assert any(not torch.equal(ds[(1, e)]["target_views"], s["target_views"]) for e in range(5, 9))
+
+
+def test_labels_line_up_with_images(shards):
+    """Each label slot holds the labels of the very view its image comes from: the auto labels
+    are 0 exactly off the scan's alpha, so label != 0 must equal the target's alpha, pixel for
+    pixel, and label / image / camera match the shard's own arrays for that view."""
+    from hcdata.shards import open_shards
+    ss = open_shards(shards)
+    c = cfg("data.num_targets=1", "data.num_label_views=3")
+    ds = ShardViews(ss, "train", c, 64)  # stored resolution: no resampling in the comparison
+    checked = 0
+    for key in [(i, e) for i in range(len(ds)) for e in range(2)]:
+        s = ds[key]
+        sid = ds.scan_ids[key[0]]
+        for k, v in enumerate(s["target_views"].tolist()):
+            lab = s["target_labels"][k]
+            if (lab == 255).all():
+                continue
+            assert torch.equal(lab, torch.from_numpy(ss.labels(sid, [v])[0]).long())
+            alpha = s["target_alpha"][k, 0] > 0.5
+            assert torch.equal(lab != 0, alpha), (sid, v)
+            stored = ss.read(sid, [v], ["rgb"])["rgb"][0]
+            assert torch.equal((s["target_images"][k] * 255).round().to(torch.uint8).permute(1, 2, 0),
+                               torch.from_numpy(stored))
+            torch.testing.assert_close(s["target_w2c"][k], torch.from_numpy(ss.cameras(sid, [v])["w2c"][0]).float())
+            checked += 1
+    assert checked >= 8
 
 
 def test_loader_with_workers_matches_in_process(shards):
