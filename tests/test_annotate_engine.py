@@ -200,19 +200,37 @@ def _hand_click(toy):
     return xs[i] + 0.5, ys[i] + 0.5
 
 
+def _ray_sphere(scan_dir, view, x, y, sphere):
+    """World point where the ray through image point (x, y) first meets ``sphere`` (by hand)."""
+    meta = json.loads((Path(scan_dir) / "meta.json").read_text())
+    cam = next(c for c in meta["cameras"] if c["name"] == view)
+    K, w2c = np.array(cam["K"]), np.array(cam["w2c"])
+    R, t = w2c[:3, :3], w2c[:3, 3]
+    o = -R.T @ t                                          # camera centre in the world
+    d = R.T @ np.array([(x - K[0, 2]) / K[0, 0], (y - K[1, 2]) / K[1, 1], 1.0])
+    oc = o - np.asarray(sphere[0])
+    a, b, c = d @ d, 2 * d @ oc, oc @ oc - sphere[1] ** 2
+    s = (-b - np.sqrt(b * b - 4 * a * c)) / (2 * a)      # the nearer root
+    return o + s * d
+
+
 def test_click_propagates_to_views_that_see_it(toy):
     ann = Annotation(toy, ClassicalEngine(), autosave=False)
     # A point on the hand's +X side, 45° off the front camera's axis: seen from the front and
     # from +X (full_090); hidden behind the torso from the back and behind the hand itself from -X.
     X = np.array([0.0, -0.2, 0.72]) + 0.14 * np.array([np.sqrt(0.5), 0.0, np.sqrt(0.5)])
     x, y = F.project_world(toy, "full_000", X)
+    x, y = np.floor(x) + 0.5, np.floor(y) + 0.5  # the centre of the clicked pixel: its depth is exact
     res = ann.click("full_000", x, y, True, "Left_Hand")
     got = {p["view"]: (p["x"], p["y"]) for p in res["propagated"]}
     assert set(got) == {"full_090"}
     scan = load_scan(toy)
-    want = F.project_world(toy, "full_090", X)
+    # Exact reference: the pixel-centre ray hits the hand sphere analytically; its projection
+    # is where the copy must land. Only the stored depth's 1e-4 quantization remains (~1e-3 px):
+    # a pixel-corner lift or an integer-pixel / rounded projection is off by 0.1-0.7 px.
+    want = F.project_world(toy, "full_090", _ray_sphere(toy, "full_000", x, y, F.SPHERES[2]))
     for v, (px, py) in got.items():
-        assert abs(px - want[0]) < 1.5 and abs(py - want[1]) < 1.5
+        assert abs(px - want[0]) < 0.01 and abs(py - want[1]) < 0.01, (px, py, want)
         assert scan.read(v, "parts")[int(py), int(px)] == CLASS_ID["Left_Hand"]
         pts = ann.state["views"][v]["points"]
         assert pts[-1]["from"] == {"view": "full_000", "id": res["id"]} and pts[-1]["class"] == 5
@@ -233,7 +251,9 @@ def test_visibility_tolerance_rejects_occluder():
     hand_front = np.array([0.0, -0.2, 0.72 + 0.14])
     assert consistency.visible_at(K, w2c, depth, hand_front) is None
     torso_back = np.array([0.0, -0.2, -0.5])
-    assert consistency.visible_at(K, w2c, depth, torso_back) is not None
+    # seen head-on from the back: the centre pixel passes the depth test, so the exact projection
+    p = K @ (w2c[:3, :3] @ torso_back + w2c[:3, 3])
+    assert consistency.visible_at(K, w2c, depth, torso_back) == pytest.approx((p[0] / p[2], p[1] / p[2]), abs=1e-9)
 
 
 def test_label_propagation_prior(toy):
