@@ -7,7 +7,7 @@ import json
 import os
 import socket
 import sys
-import time
+import threading
 import zlib
 from pathlib import Path
 
@@ -142,21 +142,33 @@ def test_actions_over_http(served):
 def test_autosave_and_resume(served, models):
     srv, ann, scan = served
     c = Client(srv)
-    st = c.json("POST", "/api/scan/toy/view/full_000/click",
-                {"x": 30.5, "y": 50.5, "positive": True, "class": "Apparel", "propagate": False})
-    # prompts.json is written right after the reply; the label map within the writer interval.
+    # No polling: every write of the session notifies, and the test waits for the write that
+    # holds the click (timeout = a hang, not a tuning knob).
+    wrote = threading.Condition()
+
+    def notifying(method):
+        def call(*a, **k):
+            out = method(*a, **k)
+            with wrote:
+                wrote.notify_all()
+            return out
+        return call
+
+    ann.save_prompts, ann.write_labels = notifying(ann.save_prompts), notifying(ann.write_labels)
     pf = scan / "annotation" / "prompts.json"
-    for _ in range(100):
-        if pf.is_file() and json.loads(pf.read_text())["views"]["full_000"]["points"]:
-            break
-        time.sleep(0.02)
+    p = fmt.label_path(scan, "full_000")
+    try:
+        st = c.json("POST", "/api/scan/toy/view/full_000/click",
+                    {"x": 30.5, "y": 50.5, "positive": True, "class": "Apparel", "propagate": False})
+        # prompts.json is written right after the reply; the label map by the background writer.
+        with wrote:
+            assert wrote.wait_for(lambda: pf.is_file() and json.loads(pf.read_text())["views"]["full_000"]["points"],
+                                  timeout=30)
+            assert wrote.wait_for(lambda: p.is_file() and (fmt.read_png(p) == labels_of(st)).all(), timeout=30)
+    finally:
+        del ann.save_prompts, ann.write_labels
     saved = json.loads(pf.read_text())
     assert saved["views"]["full_000"]["points"][0]["class"] == CLASS_ID["Apparel"]
-    p = fmt.label_path(scan, "full_000")
-    for _ in range(100):
-        if p.is_file() and (fmt.read_png(p) == labels_of(st)).all():
-            break
-        time.sleep(0.05)
     np.testing.assert_array_equal(fmt.read_png(p), labels_of(st))
     # A new session (crash, closed tab, restart) resumes the same prompts and labels.
     again = Annotation(scan, OnnxSamEngine(*models), autosave=False)

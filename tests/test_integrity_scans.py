@@ -5,7 +5,6 @@ import pytest
 
 from hcdata.scans import ScanError, load_scan_mesh
 
-from conftest import TEST_BODY
 
 
 def _textured_obj(d, png_bytes: bytes, comment: bytes = b"# scan\n"):
