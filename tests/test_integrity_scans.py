@@ -6,7 +6,6 @@ import pytest
 from hcdata.scans import ScanError, load_scan_mesh
 
 
-
 def _textured_obj(d, png_bytes: bytes, comment: bytes = b"# scan\n"):
     d.mkdir(parents=True, exist_ok=True)
     (d / "t.obj").write_bytes(comment + b"mtllib m.mtl\nusemtl a\nv 0 0 0\nv 1 0 0\nv 0 1 0\n"
