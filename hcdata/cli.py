@@ -1,4 +1,4 @@
-"""The `hcdata` command line: render, preview, synth, annotate, pack, verify, demo."""
+"""The `hcdata` command line: render, preview, synth, annotate, labels, pack, verify, demo."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,6 +8,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from annotate.cli import annotate_command
+from .cli_labels import labels_app
 from .cli_pack import pack_command, verify_command
 
 app = typer.Typer(help="HumanCrafter data toolkit: render scans, annotate parts, pack shards.",
@@ -121,6 +122,7 @@ def synth(
 app.command("annotate")(annotate_command)
 app.command("pack")(pack_command)
 app.command("verify")(verify_command)
+app.add_typer(labels_app, name="labels")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -58,10 +58,13 @@ PASSES: dict[str, PassSpec] = {
         PassSpec("body_depth", 1, "uint16", "float32", "body camera-space z, 0 off body"),
         PassSpec("parts", 1, "uint8", "uint8", "body part class ids (Sapiens 28), 255 off body"),
         PassSpec("rgb_lit", 3, "uint8", "uint8", "shaded colour for a quick look (optional)"),
+        PassSpec("face_id", 3, "uint8", "int32", "scan triangle index + 1 (0 = background), 24-bit in RGB"),
     )
 }
 BODY_PASSES = ("body_normal", "body_depth", "parts")
-DEFAULT_PASSES = ("rgb", "alpha", "depth", "normal", "body_normal", "body_depth", "parts")
+DEFAULT_PASSES = ("rgb", "alpha", "depth", "normal", "body_normal", "body_depth", "parts", "face_id")
+SURFACE_FILE = "surface.npz"  # welded scan triangles, for label fusion (docs/format.md)
+FACE_ID_MAX = (1 << 24) - 1  # face_id holds triangle index + 1 in 24 bits
 
 
 class FormatError(ValueError):
@@ -77,6 +80,12 @@ def encode(pass_name: str, value: np.ndarray) -> np.ndarray:
         return np.round(np.clip(value, 0, None) * DEPTH_SCALE).astype(np.uint16)
     if pass_name in ("normal", "body_normal"):
         return np.round((np.clip(value, -1, 1) + 1.0) * 0.5 * NORMAL_SCALE).astype(np.uint16)
+    if pass_name == "face_id":
+        ids = np.asarray(value)
+        if ids.min(initial=0) < 0 or ids.max(initial=0) > FACE_ID_MAX:
+            raise FormatError(f"face_id: ids outside 0..{FACE_ID_MAX}")
+        # little-endian bytes of the id: R = bits 0-7, G = 8-15, B = 16-23
+        return np.ascontiguousarray(ids.astype("<u4").view(np.uint8).reshape(ids.shape + (4,))[..., :3])
     spec = PASSES[pass_name]
     return np.ascontiguousarray(value.astype(spec.dtype))
 
@@ -93,6 +102,9 @@ def decode(pass_name: str, stored: np.ndarray) -> np.ndarray:
         # is stored as the zero vector (32768 each) and any short vector decodes to exactly 0.
         n[np.einsum("...c,...c->...", n, n) < 0.25] = 0.0
         return n
+    if pass_name == "face_id":
+        s = stored.astype(np.int32)
+        return s[..., 0] | (s[..., 1] << 8) | (s[..., 2] << 16)
     return stored
 
 

@@ -142,6 +142,17 @@ class RenderedScan:
         with np.load(p, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
 
+    # ---- the scan's triangles (for label fusion)
+    @cached_property
+    def surface_faces(self) -> np.ndarray | None:
+        """F×3 int32 welded scan triangles (surface.npz), indexed like the face_id pass; None
+        for renders made before the face_id pass existed."""
+        p = self.path / fmt.SURFACE_FILE
+        if not p.is_file():
+            return None
+        with np.load(p, allow_pickle=False) as z:
+            return z["faces"]
+
     def __repr__(self) -> str:
         return f"RenderedScan({self.scan_id!r}, {len(self.cameras)} views, passes={self.passes})"
 

@@ -143,7 +143,8 @@ def write_scan(root: Path, scan_id: str, *, size: int = 32, n_views: int = 6, n_
     scan_dir = Path(root) / scan_id
     rng = _rng(scan_id)
     cams = make_cameras(n_views, size)
-    passes = list(fmt.DEFAULT_PASSES if body else [p for p in fmt.DEFAULT_PASSES if p not in fmt.BODY_PASSES])
+    # no triangles here, so no face_id pass
+    passes = [p for p in fmt.DEFAULT_PASSES if p != "face_id" and (body or p not in fmt.BODY_PASSES)]
     labelled = [c.name for c in cams[:: max(1, n_views // max(n_labelled, 1))]][:n_labelled]
     for cam in cams:
         view = _blob_view(cam, rng) if style == "blob" else _mesh_view(cam, rng, mesh)

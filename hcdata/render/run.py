@@ -89,6 +89,7 @@ def render_views(renderer, scan: shading.Surface, body: shading.Surface | None,
         ids = renderer.face_ids("scan", cam.K, cam.w2c)
         hits = shading.intersect(scan, ids, cam.K, cam.w2c)
         out["alpha"] = (hits.mask * 255).astype(np.uint8)
+        out["face_id"] = ids + 1  # the same draw as every pass: triangle index + 1, 0 = background
         out["depth"] = shading.scatter(hits, hits.depth.astype(np.float32), 0.0)
         n = shading.normals(scan, hits)
         if "normal" in passes:
@@ -163,6 +164,9 @@ def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanRe
                 fut.result()
         if body is not None:
             np.savez(tmp / fmt.BODY_FILE, **body.to_npz_dict())
+        if "face_id" in passes:
+            # what label fusion needs beyond the face ids: which triangles touch (welded corners)
+            np.savez_compressed(tmp / fmt.SURFACE_FILE, faces=scan.welded_faces.astype(np.int32))
         meta = {
             "format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "scan_id": source.scan_id,
             "passes": list(passes), "normalization": norm.to_json(),

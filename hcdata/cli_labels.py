@@ -1,0 +1,136 @@
+"""`hcdata labels fuse|score` (registered by hcdata/cli.py; docs/labels.md)."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+labels_app = typer.Typer(help="Labels on the scan surface: fuse labelled views into all views, score label sets.",
+                         no_args_is_help=True, add_completion=False)
+_out = Console()
+_err = Console(stderr=True)
+
+RendersArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Renders folder (one sub-folder per scan).")]
+ScanOpt = Annotated[Optional[list[str]], typer.Option("--scan", help="Only this scan id (repeatable).")]
+
+
+def _scans(renders: Path, ids: list[str] | None) -> list[Path]:
+    from .renders import list_scans
+
+    found = {p.name: p for p in list_scans(renders)}
+    if not ids:
+        return list(found.values())
+    missing = []
+    for i in ids:
+        if i not in found:
+            missing.append(i)
+    if missing:
+        _err.print(f"[red]{renders}: no rendered scan {missing[0]!r}")
+        raise typer.Exit(2)
+    # scan ids are matched against the folders found, never joined into a path
+    return [found[i] for i in ids]
+
+
+def _f(x, digits: int = 4) -> str:
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+@labels_app.command("fuse")
+def fuse_command(
+    renders: RendersArg,
+    scan: ScanOpt = None,
+    input_set: Annotated[str, typer.Option("--input", help="Label set to fuse (a folder of the scan).")] = "labels",
+    max_pixels: Annotated[Optional[int], typer.Option("--max-pixels", help=(
+        "Consistency: at most this many interior pixels per view (seeded sample); default all."))] = None,
+) -> None:
+    """Fuse each scan's labelled views on its triangles and write labels_fused/ for all views
+    plus annotation/fusion.json (per-view kept share, consistency, outlier views)."""
+    from .labels.fuse import fuse_scan
+    from .labels.surface import LabelsError
+
+    table = Table("scan", "labelled", "agreement", "consistency", "filled", "outliers", "s", title="fusion")
+    failed = 0
+    for d in _scans(renders, scan):
+        try:
+            r = fuse_scan(d, input_set, max_pixels=max_pixels)
+        except LabelsError as e:
+            _err.print(f"[red]FAILED[/] {d.name}: {e}")
+            failed += 1
+            continue
+        table.add_row(d.name, str(len(r["labelled_views"])), _f(r["agreement"]), _f(r["consistency"]),
+                      str(r["unseen_faces_filled"]), ", ".join(r["outliers"]) or "-", f"{r['seconds']:.2f}")
+    _out.print(table)
+    if failed:
+        raise typer.Exit(1)
+
+
+@labels_app.command("score")
+def score_command(
+    renders: RendersArg,
+    scan: ScanOpt = None,
+    labels: Annotated[Optional[list[str]], typer.Option("--labels", help=(
+        "Label set(s) to score (repeatable; default: labels and labels_fused, those present)."))] = None,
+    against: Annotated[Optional[list[str]], typer.Option("--against", help=(
+        "Reference set(s) (repeatable; default: gt_labels). Any label folder or class pass (parts, prior)."))] = None,
+    max_pixels: Annotated[Optional[int], typer.Option("--max-pixels", help=(
+        "Consistency: at most this many interior pixels per view (seeded sample); default all."))] = None,
+) -> None:
+    """Coverage, accuracy, mIoU and per-class IoU of label sets against references, per scan and
+    overall, and every set's cross-view consistency (annotation/scores.json per scan)."""
+    import numpy as np
+
+    from .labels.labelsets import check_name
+    from .labels.score import score_scan, scores_from_confusion
+    from .labels.surface import LabelsError
+
+    try:
+        sets = [check_name(s) for s in (labels or ["labels", "labels_fused"])]
+        refs = [check_name(s) for s in (against or ["gt_labels"])]
+    except LabelsError as e:
+        raise typer.BadParameter(str(e)) from None
+    table = Table("scan", "set", "views", "consistency", "against", "coverage", "accuracy", "mIoU", title="label scores")
+    totals: dict = {}
+    cons: dict = {}
+    failed = 0
+    for d in _scans(renders, scan):
+        try:
+            r = score_scan(d, sets, refs, max_pixels=max_pixels)
+        except LabelsError as e:
+            _err.print(f"[red]FAILED[/] {d.name}: {e}")
+            failed += 1
+            continue
+        for name, e in r["sets"].items():
+            cons.setdefault(name, []).append(e["consistency"])
+            rows = e["against"].items() or [("-", None)]
+            for ref, s in rows:
+                table.add_row(d.name, name, str(e["views"]), _f(e["consistency"]), ref,
+                              *(("—",) * 3 if s is None else (_f(s["coverage"]), _f(s["accuracy"]), _f(s["miou"]))))
+        for key, conf in r["confusion"].items():
+            totals[key] = totals.get(key, 0) + conf
+    for (name, ref), conf in sorted(totals.items()):
+        s = scores_from_confusion(conf)
+        c = [x for x in cons.get(name, []) if not math.isnan(x)]
+        table.add_row("[bold]all", name, "", _f(float(np.mean(c)) if c else None), ref,
+                      _f(s["coverage"]), _f(s["accuracy"]), _f(s["miou"]))
+    _out.print(table)
+    if totals:
+        _per_class(totals)
+    if failed:
+        raise typer.Exit(1)
+
+
+def _per_class(totals: dict) -> None:
+    from .classes import CLASS_NAMES
+    from .labels.score import scores_from_confusion
+
+    keys = sorted(totals)
+    per = {k: scores_from_confusion(totals[k])["per_class_iou"] for k in keys}
+    table = Table("class", *[f"{a} vs {b}" for a, b in keys], title="per-class IoU, all scans")
+    for c in CLASS_NAMES:
+        if any(c in per[k] for k in keys):
+            table.add_row(c, *[_f(per[k].get(c), 3) for k in keys])
+    _out.print(table)

@@ -1,0 +1,188 @@
+"""Labels on the scan surface: lift a view's label map onto the triangles, vote, fill, render back.
+
+Everything goes through the ``face_id`` pass (triangle index + 1 per pixel, from the same GL draw
+as every other pass), so a label lifted from one view lands on exactly the triangles that view
+saw, and a per-triangle label renders into any view without resampling.
+
+    surf = open_surface(load_scan("renders/0001"))
+    votes = vote(surf, {"full_000": labels})           # F × 28 weighted votes
+    face = fill_unseen(surf, face_labels(votes))[0]    # one class per triangle (255 = none)
+    img = render_labels(surf, face, "full_018")        # H × W uint8
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import cv2
+import numpy as np
+from scipy import sparse
+
+from hcdata import format as fmt
+from hcdata.classes import IGNORE, NUM_CLASSES
+from hcdata.geometry import pixel_rays
+from hcdata.renders import RenderedScan
+
+# A pixel's vote weighs |cos| of the angle between its ray and the surface normal, floored so
+# that a triangle only ever seen at grazing angles still gets a (small) say.
+MIN_WEIGHT = 0.05
+
+
+class LabelsError(ValueError):
+    """A scan or label file that label fusion cannot use (one line naming the file)."""
+
+
+@dataclass
+class ScanSurface:
+    """The triangles of one rendered scan as seen through its face_id pass."""
+
+    scan: RenderedScan
+    faces: np.ndarray  # F×3 welded triangles (surface.npz)
+    _ids: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n_faces(self) -> int:
+        return len(self.faces)
+
+    def face_ids(self, view: str) -> np.ndarray:
+        """H×W int32 triangle index + 1 (0 = background), checked against the triangle count."""
+        if view not in self._ids:
+            ids = self.scan.read(view, "face_id")
+            if ids.max(initial=0) > self.n_faces:
+                raise LabelsError(f"{fmt.pass_path(self.scan.path, 'face_id', view)}: triangle id "
+                                  f"{int(ids.max())} beyond the scan's {self.n_faces} triangles")
+            self._ids[view] = ids
+        return self._ids[view]
+
+    def pixel_weights(self, view: str) -> np.ndarray:
+        """H×W float32 vote weight: |cos(ray, normal)| on the surface (floored), 0 off it."""
+        ids = self.face_ids(view)
+        if "normal" not in self.scan.passes:
+            return (ids > 0).astype(np.float32)
+        cam = self.scan.camera(view)
+        rays = pixel_rays(cam.K, cam.width, cam.height) @ cam.w2c[:3, :3]  # camera -> world dirs
+        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+        cos = np.abs(np.einsum("hwc,hwc->hw", rays, self.scan.read(view, "normal")))
+        return np.where(ids > 0, np.maximum(cos, MIN_WEIGHT), 0.0).astype(np.float32)
+
+    @cached_property
+    def adjacency(self) -> sparse.csr_matrix:
+        """F×F: triangles sharing a welded corner (an edge or a vertex), no self loops."""
+        f = self.n_faces
+        rows = np.repeat(np.arange(f), 3)
+        inc = sparse.csr_matrix((np.ones(3 * f, np.float32), (rows, self.faces.reshape(-1))),
+                                shape=(f, int(self.faces.max()) + 1))
+        adj = (inc @ inc.T).tocsr()
+        adj.setdiag(0)
+        adj.eliminate_zeros()
+        adj.data[:] = 1.0
+        return adj
+
+
+def open_surface(scan: RenderedScan) -> ScanSurface:
+    if "face_id" not in scan.passes:
+        raise LabelsError(f"{scan.path / fmt.META_FILE}: no face_id pass (rendered before it "
+                          "existed): re-render the scan with hcdata render --force")
+    faces = scan.surface_faces
+    if faces is None:
+        raise LabelsError(f"{scan.path / fmt.SURFACE_FILE}: missing (re-render the scan)")
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0 or faces.min() < 0:
+        raise LabelsError(f"{scan.path / fmt.SURFACE_FILE}: faces must be F×3 non-negative ids")
+    return ScanSurface(scan, faces.astype(np.int64))
+
+
+def check_label_map(path, lab: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    if lab.dtype != np.uint8 or lab.shape != shape:
+        raise LabelsError(f"{path}: {lab.dtype}{list(lab.shape)}, expected uint8{list(shape)}")
+    bad = (lab >= NUM_CLASSES) & (lab != IGNORE)
+    if bad.any():
+        raise LabelsError(f"{path}: class ids outside 0..{NUM_CLASSES - 1} and {IGNORE}")
+    return lab
+
+
+def vote(surf: ScanSurface, maps: dict[str, np.ndarray]) -> np.ndarray:
+    """F × NUM_CLASSES float64 votes: every labelled surface pixel adds its weight to its
+    triangle's class (255 ignored). Projected size counts through the number of pixels."""
+    votes = np.zeros(surf.n_faces * NUM_CLASSES, np.float64)
+    for view, lab in maps.items():
+        ids = surf.face_ids(view)
+        sel = (ids > 0) & (lab != IGNORE)
+        key = (ids[sel].astype(np.int64) - 1) * NUM_CLASSES + lab[sel]
+        votes += np.bincount(key, weights=surf.pixel_weights(view)[sel], minlength=len(votes))
+    return votes.reshape(surf.n_faces, NUM_CLASSES)
+
+
+def face_labels(votes: np.ndarray) -> np.ndarray:
+    """F uint8: the class with the largest vote, 255 where no vote."""
+    out = np.argmax(votes, axis=1).astype(np.uint8)
+    out[votes.max(axis=1) <= 0] = IGNORE
+    return out
+
+
+def fill_unseen(surf: ScanSurface, labels: np.ndarray, max_rounds: int = 10000) -> tuple[np.ndarray, int]:
+    """Give every unlabelled triangle the majority class of its labelled neighbours, ring by
+    ring, until nothing changes; returns (labels, number of triangles filled). Triangles in a
+    mesh component without any label stay 255."""
+    labels = labels.copy()
+    adj = surf.adjacency
+    filled = 0
+    for _ in range(max_rounds):
+        todo = np.flatnonzero(labels == IGNORE)
+        known = np.flatnonzero(labels != IGNORE)
+        if len(todo) == 0 or len(known) == 0:
+            break
+        onehot = sparse.csr_matrix((np.ones(len(known)), (known, labels[known].astype(np.int64))),
+                                   shape=(surf.n_faces, NUM_CLASSES))
+        counts = (adj[todo] @ onehot).toarray()
+        has = counts.max(axis=1) > 0
+        if not has.any():
+            break
+        labels[todo[has]] = np.argmax(counts[has], axis=1).astype(np.uint8)
+        filled += int(has.sum())
+    return labels, filled
+
+
+def render_labels(surf: ScanSurface, labels: np.ndarray, view: str, background: int = 0) -> np.ndarray:
+    """Per-triangle labels -> H×W uint8 for one view; ``background`` where no surface."""
+    table = np.concatenate([[background], labels]).astype(np.uint8)
+    return table[surf.face_ids(view)]
+
+
+def propagate_mask(scan: RenderedScan, view: str, mask: np.ndarray, targets: list[str] | None = None,
+                   n_points: int = 3, min_share: float = 0.5, seed: int = 0) -> dict[str, dict]:
+    """A mask in one view -> the triangles it covers -> their mask and prompt points in each target.
+
+    A triangle is taken when at least ``min_share`` of its pixels in ``view`` are in the mask
+    (its per-triangle vote). Per target: ``{"mask": H×W bool, "points": k×2 float (x, y) pixel
+    centres}``; the first point is the interior-most pixel of the largest projected region
+    (distance-transform maximum), the rest are drawn at random (seeded) inside the mask.
+    """
+    surf = open_surface(scan)
+    ids = surf.face_ids(view)
+    if mask.shape != ids.shape:
+        raise LabelsError(f"mask {list(mask.shape)} does not match view {view!r} {list(ids.shape)}")
+    on = ids > 0
+    total = np.bincount(ids[on], minlength=surf.n_faces + 1)
+    inside = np.bincount(ids[on & mask.astype(bool)], minlength=surf.n_faces + 1)
+    take = (total > 0) & (inside >= min_share * np.maximum(total, 1))
+    take[0] = False
+    rng = np.random.default_rng(seed)
+    out = {}
+    for t in (scan.view_names if targets is None else targets):
+        m = take[surf.face_ids(t)]
+        out[t] = {"mask": m, "points": _prompt_points(m, n_points, rng)}
+    return out
+
+
+def _prompt_points(mask: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    if not mask.any() or n <= 0:
+        return np.zeros((0, 2), np.float64)
+    n_comp, comp = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    largest = 1 + int(np.argmax(np.bincount(comp.ravel(), minlength=n_comp)[1:]))
+    dist = cv2.distanceTransform((comp == largest).astype(np.uint8), cv2.DIST_L2, 5)
+    iy, ix = np.unravel_index(int(np.argmax(dist)), dist.shape)
+    pts = [(ix + 0.5, iy + 0.5)]
+    ys, xs = np.nonzero(mask)
+    for k in rng.choice(len(xs), size=min(n - 1, len(xs)), replace=False):
+        pts.append((xs[k] + 0.5, ys[k] + 0.5))
+    return np.array(pts, np.float64)
