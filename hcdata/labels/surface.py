@@ -149,13 +149,16 @@ def render_labels(surf: ScanSurface, labels: np.ndarray, view: str, background: 
 
 
 def propagate_mask(scan: RenderedScan, view: str, mask: np.ndarray, targets: list[str] | None = None,
-                   n_points: int = 3, min_share: float = 0.5, seed: int = 0) -> dict[str, dict]:
+                   n_points: int = 3, min_share: float = 0.5, rings: int = 2, seed: int = 0) -> dict[str, dict]:
     """A mask in one view -> the triangles it covers -> their mask and prompt points in each target.
 
     A triangle is taken when at least ``min_share`` of its pixels in ``view`` are in the mask
-    (its per-triangle vote). Per target: ``{"mask": H×W bool, "points": k×2 float (x, y) pixel
-    centres}``; the first point is the interior-most pixel of the largest projected region
-    (distance-transform maximum), the rest are drawn at random (seeded) inside the mask.
+    (its per-triangle vote). Triangles too small to hold a pixel centre in ``view`` take the
+    majority of their neighbours for up to ``rings`` rings (so a closer target view gets no
+    holes); what ``view`` did not see at all stays out. Per target: ``{"mask": H×W bool,
+    "points": k×2 float (x, y) pixel centres}``; the first point is the interior-most pixel of
+    the largest projected region (distance-transform maximum), the rest are drawn at random
+    (seeded per target view) inside the mask.
     """
     surf = open_surface(scan)
     ids = surf.face_ids(view)
@@ -164,12 +167,13 @@ def propagate_mask(scan: RenderedScan, view: str, mask: np.ndarray, targets: lis
     on = ids > 0
     total = np.bincount(ids[on], minlength=surf.n_faces + 1)
     inside = np.bincount(ids[on & mask.astype(bool)], minlength=surf.n_faces + 1)
-    take = (total > 0) & (inside >= min_share * np.maximum(total, 1))
-    take[0] = False
-    rng = np.random.default_rng(seed)
+    lab = np.where(total[1:] > 0, (inside[1:] >= min_share * total[1:]).astype(np.uint8), IGNORE)
+    lab = fill_unseen(surf, lab.astype(np.uint8), max_rounds=rings)[0] if rings > 0 else lab
+    take = np.concatenate([[False], lab == 1])
     out = {}
     for t in (scan.view_names if targets is None else targets):
         m = take[surf.face_ids(t)]
+        rng = np.random.default_rng((seed, scan.view_names.index(t)))  # same points whatever else is asked
         out[t] = {"mask": m, "points": _prompt_points(m, n_points, rng)}
     return out
 
