@@ -97,7 +97,7 @@ def bench_write(scans, renders: Path, tmp: Path, codec: str) -> dict:
             out = tmp / "pp"
             shutil.rmtree(out, ignore_errors=True)
             orig = P.load_scan_for_pack
-            P.load_scan_for_pack = lambda d, passes=None: by_name[Path(d).name]
+            P.load_scan_for_pack = lambda d, passes=None, **kw: by_name[Path(d).name]
             try:
                 pack(renders, out, target_shard_mb=1e-3, progress=False, compression=c)
             finally:

@@ -36,6 +36,10 @@ def pack_command(
         "every other scan is train. Overrides --val-ratio/--seed and is kept in the manifest."))] = None,
     passes: Annotated[Optional[str], typer.Option("--passes", help=(
         f"Comma-separated passes to pack (default: all the scan has). Known: {', '.join(fmt.PASSES)}."))] = None,
+    labels: Annotated[str, typer.Option("--labels", help=(
+        "Label set to pack: default (labels_fused/ when present, else labels/), fused, manual or auto "
+        "(labels/ when annotation/record.json says so; other scans are skipped as invalid). "
+        "Recorded per scan as label_source in the manifest."))] = "default",
     compression: Annotated[str, typer.Option("--compression", help=(
         "HDF5 codec: auto (zstd-1 when hdf5plugin is installed, else lzf), none, lzf, gzip-<0..9>, "
         "zstd-<1..22>, blosc-<lz4|zstd>[-level], with optional +shuffle. Measurements: docs/shards.md."))] = "auto",
@@ -67,7 +71,8 @@ def pack_command(
                           val_ratio=val_ratio, seed=seed, val_list=val_list,
                           passes=[p.strip() for p in passes.split(",") if p.strip()] if passes else None,
                           progress=not quiet,
-                          compression=None if compression == "auto" else compression, repack_changed=repack_changed)
+                          compression=None if compression == "auto" else compression, repack_changed=repack_changed,
+                          labels=labels)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         if isinstance(e, typer.BadParameter):
             raise

@@ -31,6 +31,7 @@ FORMAT_VERSION = 1
 META_FILE = "meta.json"
 BODY_FILE = "body.npz"
 LABELS_DIR = "labels"
+FUSED_LABELS_DIR = "labels_fused"  # hcdata labels fuse: every view, from the labelled ones
 
 # Depth is stored as uint16 in units of 1/DEPTH_SCALE normalized units (0 = background):
 # 1e-4 resolution, 6.55 maximum, enough for any rig camera looking into [-1, 1]^3.

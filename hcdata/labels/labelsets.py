@@ -11,7 +11,7 @@ from hcdata.renders import RenderedScan
 
 from .surface import LabelsError, check_label_map
 
-FUSED_DIR = "labels_fused"
+FUSED_DIR = fmt.FUSED_LABELS_DIR
 CLASS_PASSES = ("gt_labels", "parts", "prior")  # render passes that hold class ids
 _NAME = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 

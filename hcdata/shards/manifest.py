@@ -72,6 +72,7 @@ def rig_id(rig) -> str:
 def scan_entry(s: LoadedScan, shard: str) -> dict:
     return {"shard": shard, "split": None, "views": s.views, "tiers": s.tiers, "n_views": len(s.views),
             "height": s.height, "width": s.width, "passes": s.passes, "labelled_views": s.labelled,
+            "label_source": s.label_source,
             "rig": rig_id(s.meta.get("rig")), "source_digest": source_digest(s.sources),
             "packed_at": fmt.utc_now()}
 

@@ -32,7 +32,7 @@ from .manifest import (DEFAULT_SEED, DEFAULT_VAL_RATIO, PackReport, flock, hash_
                        part_of, read_val_list, rig_id, scan_entry, split_settings, supersede, write_manifest)
 from .merge import merge, merge_locked, part_manifests
 from .schema import INDEX_FILE, META_JSON, SCANS_GROUP, ShardError
-from .source import LoadedScan, ScanInvalid, load_scan_for_pack, scan_sources, source_digest
+from .source import LABEL_CHOICES, LoadedScan, ScanInvalid, load_scan_for_pack, scan_sources, source_digest
 from .writer import DEFAULT_COMPRESSION, ShardWriter, compression_kwargs
 
 DEFAULT_SHARD_MB = 1024.0
@@ -82,7 +82,8 @@ def _adopt_orphans(out_dir: Path, prefix: str, m: dict, known: dict, report: Pac
                         "shard": path.name, "split": None, "views": list(a["view_names"]),
                         "tiers": list(a["tiers"]), "n_views": len(a["view_names"]),
                         "height": int(a["height"]), "width": int(a["width"]), "passes": list(a["passes"]),
-                        "labelled_views": list(a["labelled_views"]), "rig": rig_id(meta.get("rig")),
+                        "labelled_views": list(a["labelled_views"]),
+                        "label_source": str(a.get("label_source", "")) or None, "rig": rig_id(meta.get("rig")),
                         "source_digest": str(a["source_digest"]), "packed_at": str(f.attrs["created"])}
                     m["rigs"][rig_id(meta.get("rig"))] = meta.get("rig")
                 comp = str(f.attrs["compression"])
@@ -102,7 +103,7 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
          workers: int = 1, part: tuple[int, int] | str | None = None, val_ratio: float | None = None,
          seed: int | None = None, val_list: str | Path | None = None,
          passes: Iterable[str] | None = None, progress: bool = True,
-         compression: str | None = None, repack_changed: bool = False) -> PackReport:
+         compression: str | None = None, repack_changed: bool = False, labels: str = "default") -> PackReport:
     """Pack every finished, valid scan of ``renders_dir`` not yet in ``out_dir`` into new shards.
 
     - ``target_shard_mb``: a shard is closed once it reaches this size (scans are never split).
@@ -115,6 +116,8 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
     - ``compression``: codec name (:func:`compression_kwargs`); None = DEFAULT_COMPRESSION.
     - ``repack_changed``: scans whose sources changed since packing get a new copy in a new
       shard (the manifest points at it); by default they are only reported.
+    - ``labels``: default (labels_fused/ when present, else labels/) | fused | manual | auto;
+      each scan's choice is its manifest entry's ``label_source``.
     """
     renders_dir, out_dir = Path(renders_dir), Path(out_dir)
     t0 = time.perf_counter()
@@ -125,6 +128,8 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
         bad = [p for p in passes if p not in fmt.PASSES]
         if bad:
             raise ValueError(f"unknown passes {bad} (known: {list(fmt.PASSES)})")
+    if labels not in LABEL_CHOICES:
+        raise ValueError(f"labels {labels!r}: expected one of {', '.join(LABEL_CHOICES)}")
     compression = compression or DEFAULT_COMPRESSION
     compression_kwargs(compression)  # fail early on a bad name
     prt = _parse_part(part)
@@ -143,9 +148,9 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
         _recover(out_dir, prefix, m, known_other, report)
         if report.adopted or report.removed or new_split is not None or not mpath.is_file():
             write_manifest(mpath, m)
-        todo = _plan(renders_dir, prt, m, known_other, passes, repack_changed, report)
+        todo = _plan(renders_dir, prt, m, known_other, passes, repack_changed, report, labels)
         _ShardSequence(out_dir, prefix, mpath, m, compression, target_shard_mb * 1e6, report).run(
-            todo, passes, workers, progress)
+            todo, passes, workers, progress, labels)
         if report.changed and not repack_changed:
             report.notes.append(f"{len(report.changed)} changed scans not repacked (use --repack-changed)")
     report.seconds = time.perf_counter() - t0
@@ -172,7 +177,7 @@ def _recover(out_dir: Path, prefix: str, m: dict, known_other: dict, report: Pac
 
 
 def _plan(renders_dir: Path, prt, m: dict, known_other: dict, passes, repack_changed: bool,
-          report: PackReport) -> list[Path]:
+          report: PackReport, labels: str = "default") -> list[Path]:
     """The scan folders to pack: finished, in this part, and new or changed (when repacking)."""
     todo: list[Path] = []
     for d in sorted(p for p in renders_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
@@ -185,7 +190,7 @@ def _plan(renders_dir: Path, prt, m: dict, known_other: dict, passes, repack_cha
         entry = m["scans"].get(sid) or known_other["scans"].get(sid)
         if entry is not None:
             try:
-                digest = source_digest(scan_sources(d, entry["passes"] if passes is None else passes))
+                digest = source_digest(scan_sources(d, entry["passes"] if passes is None else passes, labels))
             except ScanInvalid as e:
                 report.invalid.append((sid, f"already packed, renders now invalid: {e}"))
                 continue
@@ -217,10 +222,10 @@ class _ShardSequence:
         self.pending: list[LoadedScan] = []
         self.hashing: list[tuple[str, dict, list[dict], Future]] = []
 
-    def run(self, todo: list[Path], passes, workers: int, progress: bool) -> None:
+    def run(self, todo: list[Path], passes, workers: int, progress: bool, labels: str = "default") -> None:
         def load(d: Path):
             try:
-                return load_scan_for_pack(d, passes)
+                return load_scan_for_pack(d, passes, labels=labels)
             except ScanInvalid as e:
                 return e
 

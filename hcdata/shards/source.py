@@ -4,6 +4,7 @@ changed scan from a packed one)."""
 from __future__ import annotations
 
 import hashlib
+import json
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +39,7 @@ class LoadedScan:
     labels: np.ndarray | None  # [L,H,W]
     body: dict | None
     sources: dict[str, str]  # relpath -> sha256
+    label_source: str | None = None  # fused | manual | auto | labels (unknown); None: no labels
 
     @property
     def nbytes(self) -> int:
@@ -69,8 +71,9 @@ def _read_bytes(path: Path, where: str) -> bytes:
         raise ScanInvalid(f"{where}: unreadable ({e})") from None
 
 
-def _scan_plan(scan_dir: Path, passes: Iterable[str] | None) -> tuple[dict, bytes, list[str], list[str], list[str]]:
-    """Validate meta.json; return (meta, bytes, passes, views, labelled views)."""
+def _scan_plan(scan_dir: Path, passes: Iterable[str] | None, labels: str = "default"):
+    """Validate meta.json; return (meta, bytes, passes, views, labelled views, label folder,
+    label source)."""
     try:
         meta = fmt.read_meta(scan_dir)
     except fmt.FormatError as e:
@@ -93,16 +96,63 @@ def _scan_plan(scan_dir: Path, passes: Iterable[str] | None) -> tuple[dict, byte
         raise ScanInvalid(f"passes {missing} not rendered (have {have})")
     if not views or len(set(views)) != len(views):
         raise ScanInvalid("meta.json: no cameras, or duplicate view names")
-    ldir = scan_dir / fmt.LABELS_DIR
-    labelled = [v for v in views if (ldir / f"{v}.png").is_file()]
-    return meta, meta_bytes, want, views, labelled
+    ldir, source = resolve_labels(scan_dir, views, labels)
+    labelled = [v for v in views if (scan_dir / ldir / f"{v}.png").is_file()]
+    return meta, meta_bytes, want, views, labelled, ldir, (source if labelled else None)
 
 
-def scan_sources(scan_dir: Path, passes: Iterable[str] | None = None) -> dict[str, str]:
+LABEL_CHOICES = ("default", "fused", "manual", "auto")
+
+
+def _has_maps(d: Path, views: list[str]) -> bool:
+    return any((d / f"{v}.png").is_file() for v in views)
+
+
+def recorded_label_source(scan_dir: Path) -> str | None:
+    """What annotation/record.json says labels/ holds: its "label_source", else "auto" for a
+    record of ``annotate --auto`` and "manual" for any other; None without a record."""
+    p = scan_dir / "annotation" / "record.json"
+    if not p.is_file():
+        return None
+    try:
+        rec = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ScanInvalid(f"annotation/record.json: unreadable ({e})") from None
+    if not isinstance(rec, dict):
+        raise ScanInvalid("annotation/record.json: not a JSON object")
+    src = rec.get("label_source")
+    if src in ("manual", "auto"):
+        return src
+    return "auto" if str(rec.get("mode", "")).startswith("auto") else "manual"
+
+
+def resolve_labels(scan_dir: Path, views: list[str], choice: str = "default") -> tuple[str, str]:
+    """(label folder, label source) for ``hcdata pack --labels``: fused = labels_fused/;
+    manual / auto = labels/ when annotation/record.json says so; default = fused when
+    present, else labels/ whatever it holds."""
+    if choice not in LABEL_CHOICES:
+        raise ValueError(f"--labels {choice!r}: expected one of {', '.join(LABEL_CHOICES)}")
+    if choice == "fused" or (choice == "default" and _has_maps(scan_dir / fmt.FUSED_LABELS_DIR, views)):
+        if not _has_maps(scan_dir / fmt.FUSED_LABELS_DIR, views):
+            raise ScanInvalid(f"{fmt.FUSED_LABELS_DIR}/: no fused labels (run hcdata labels fuse)")
+        return fmt.FUSED_LABELS_DIR, "fused"
+    if choice == "default":
+        try:
+            return fmt.LABELS_DIR, recorded_label_source(scan_dir) or "labels"
+        except ScanInvalid:
+            return fmt.LABELS_DIR, "labels"  # the source is only recorded; a bad record does not block
+    src = recorded_label_source(scan_dir)
+    if src != choice:
+        raise ScanInvalid(f"annotation/record.json: labels/ are {src or 'of unknown source (no record)'}, "
+                          f"not {choice}")
+    return fmt.LABELS_DIR, src
+
+
+def scan_sources(scan_dir: Path, passes: Iterable[str] | None = None, labels: str = "default") -> dict[str, str]:
     """sha256 of the files a pack of this scan reads (for change detection), without decoding."""
     scan_dir = Path(scan_dir)
-    _, meta_bytes, want, views, labelled = _scan_plan(scan_dir, passes)
-    rels = [f"{p}/{v}.png" for p in want for v in views] + [f"{fmt.LABELS_DIR}/{v}.png" for v in labelled]
+    _, meta_bytes, want, views, labelled, ldir, _ = _scan_plan(scan_dir, passes, labels)
+    rels = [f"{p}/{v}.png" for p in want for v in views] + [f"{ldir}/{v}.png" for v in labelled]
     if (scan_dir / fmt.BODY_FILE).is_file():
         rels.append(fmt.BODY_FILE)
     out = {fmt.META_FILE: hashlib.sha256(meta_bytes).hexdigest()}
@@ -111,10 +161,11 @@ def scan_sources(scan_dir: Path, passes: Iterable[str] | None = None) -> dict[st
     return out
 
 
-def load_scan_for_pack(scan_dir: Path, passes: Iterable[str] | None = None) -> LoadedScan:
-    """Read and validate a whole scan into memory; raises ScanInvalid (never a partial result)."""
+def load_scan_for_pack(scan_dir: Path, passes: Iterable[str] | None = None, labels: str = "default") -> LoadedScan:
+    """Read and validate a whole scan into memory; raises ScanInvalid (never a partial result).
+    ``labels``: which label set to pack (:func:`resolve_labels`)."""
     scan_dir = Path(scan_dir)
-    meta, meta_bytes, want, views, labelled = _scan_plan(scan_dir, passes)
+    meta, meta_bytes, want, views, labelled, ldir, label_source = _scan_plan(scan_dir, passes, labels)
     cams = meta["cameras"]
     try:
         sizes = {(int(c["height"]), int(c["width"])) for c in cams}
@@ -157,7 +208,7 @@ def load_scan_for_pack(scan_dir: Path, passes: Iterable[str] | None = None) -> L
     if labelled:
         labels = np.empty((len(labelled), H, W), np.uint8)
         for k, v in enumerate(labelled):
-            rel = f"{fmt.LABELS_DIR}/{v}.png"
+            rel = f"{ldir}/{v}.png"
             buf = _read_bytes(scan_dir / rel, rel)
             sources[rel] = hashlib.sha256(buf).hexdigest()
             img = _decode_png(buf, rel)
@@ -179,4 +230,4 @@ def load_scan_for_pack(scan_dir: Path, passes: Iterable[str] | None = None) -> L
             raise ScanInvalid(f"{fmt.BODY_FILE}: unreadable ({e})") from None
     return LoadedScan(scan_id=scan_dir.name, meta=meta, meta_bytes=meta_bytes, passes=want, views=views,
                       tiers=tiers, height=H, width=W, K=K, w2c=w2c, data=data, labelled=labelled,
-                      labels=labels, body=body, sources=sources)
+                      labels=labels, body=body, sources=sources, label_source=label_source)

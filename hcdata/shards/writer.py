@@ -105,6 +105,7 @@ class ShardWriter:
             source_to_normalized=np.asarray(norm.get("source_to_normalized", np.eye(4)), np.float64),
             source_files=files, source_sha256=[s.sources[k] for k in files],
             source_digest=source_digest(s.sources),
+            label_source=s.label_source or "",  # "" = no labels (HDF5 attributes hold no None)
         )
         self.scan_ids.append(s.scan_id)
 
