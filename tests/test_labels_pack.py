@@ -78,3 +78,23 @@ def test_cli_pack_labels_option(renders, tmp_path):
     assert set(json.loads((tmp_path / "sh" / "index.json").read_text())["scans"]) == {"b"}
     r = CliRunner().invoke(app, ["pack", str(renders), "-o", str(tmp_path / "sh2"), "--labels", "best"])
     assert r.exit_code == 2 and "expected one of" in r.output
+
+
+def test_trainer_draws_k_s_labelled_views_from_all_fused_views(renders, tmp_path):
+    """With fused labels every view is labelled: the CE's k_s views come from all of them."""
+    from hcmodel.config import tiny_config
+    from hcmodel.data import ShardViews
+
+    pack(renders, tmp_path / "sh", progress=False, val_ratio=0.0)
+    cfg = tiny_config(["data.num_label_views=2", "data.k_v=1"])
+    ds = ShardViews(tmp_path / "sh", "train", cfg, 16)
+    k = ds.scan_ids.index("a")
+    drawn = set()
+    for epoch in range(60):
+        _, inputs, targets, use = ds.plan((k, epoch))
+        lab = [t for t, u in zip(targets, use) if u]
+        assert len(lab) == 2 and not set(lab) & set(inputs)
+        drawn |= set(lab)
+    assert drawn == set(range(6))  # every view serves as a labelled target
+    sample = ds[(k, 0)]
+    assert (sample["target_labels"][-2:] != 255).all()  # fused maps label every pixel
