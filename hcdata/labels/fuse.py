@@ -3,12 +3,14 @@
 1. vote: each labelled surface pixel votes for its class on its triangle, weighted by how
    squarely the view sees it (|cos| ray/normal); the number of pixels is the projected size.
 2. each triangle takes its heaviest class; triangles no labelled view saw take the majority
-   of their labelled mesh neighbours, ring by ring (surface.fill_unseen).
+   of their labelled mesh neighbours, ring by ring (surface.fill_unseen); a triangle the
+   views saw but left unlabelled (255) stays unlabelled.
 3. the per-triangle labels are drawn into every view through its face_id pass
    (``labels_fused/<view>.png``; class 0 Background off the surface).
 
 ``annotation/fusion.json`` records, per labelled view, the share of its labelled surface pixels
-the fusion kept; a view far below the others is listed under ``outliers`` (docs/labels.md).
+the fusion kept; a view far below the others is listed under ``outliers`` and left out of
+the final vote (docs/labels.md).
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ from hcdata.renders import load_scan
 
 from .consistency import cross_view_consistency
 from .labelsets import FUSED_DIR, read_set
-from .surface import LabelsError, face_labels, fill_unseen, open_surface, render_labels, vote
+from .surface import LabelsError, face_labels, fill_unseen, open_surface, render_labels, seen_faces, vote
 
 FUSION_FORMAT = "humancrafter-fusion"
 FUSION_VERSION = 1
@@ -46,8 +48,11 @@ def outliers(kept: dict[str, float]) -> list[str]:
 
 
 def fuse_maps(surf, maps: dict[str, np.ndarray]) -> tuple[np.ndarray, int]:
-    """Per-triangle fused labels (255: none) and how many triangles the fill gave a class."""
-    return fill_unseen(surf, face_labels(vote(surf, maps)))
+    """Per-triangle fused labels (255: none) and how many triangles the fill gave a class.
+    Only triangles no labelled view saw are filled: one that every view seeing it left at
+    255 stays 255 (the annotator's "unknown" is kept, not guessed)."""
+    unseen = ~seen_faces(surf, maps)
+    return fill_unseen(surf, face_labels(vote(surf, maps)), fillable=unseen)
 
 
 def _kept(surf, maps: dict[str, np.ndarray], per_face: np.ndarray) -> dict[str, dict]:

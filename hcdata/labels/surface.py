@@ -112,6 +112,14 @@ def vote(surf: ScanSurface, maps: dict[str, np.ndarray]) -> np.ndarray:
     return votes.reshape(surf.n_faces, NUM_CLASSES)
 
 
+def seen_faces(surf: ScanSurface, views) -> np.ndarray:
+    """F bool: triangles that hold a pixel centre in any of ``views``."""
+    seen = np.zeros(surf.n_faces + 1, bool)
+    for v in views:
+        seen[surf.face_ids(v)] = True
+    return seen[1:]
+
+
 def face_labels(votes: np.ndarray) -> np.ndarray:
     """F uint8: the class with the largest vote, 255 where no vote."""
     out = np.argmax(votes, axis=1).astype(np.uint8)
@@ -119,15 +127,16 @@ def face_labels(votes: np.ndarray) -> np.ndarray:
     return out
 
 
-def fill_unseen(surf: ScanSurface, labels: np.ndarray, max_rounds: int = 10000) -> tuple[np.ndarray, int]:
-    """Give every unlabelled triangle the majority class of its labelled neighbours, ring by
-    ring, until nothing changes; returns (labels, number of triangles filled). Triangles in a
-    mesh component without any label stay 255."""
+def fill_unseen(surf: ScanSurface, labels: np.ndarray, max_rounds: int = 10000,
+                fillable: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """Give every unlabelled triangle (among ``fillable``, default all) the majority class of
+    its labelled neighbours, ring by ring, until nothing changes; returns (labels, number of
+    triangles filled). Triangles in a mesh component without any label stay 255."""
     labels = labels.copy()
     adj = surf.adjacency
     filled = 0
     for _ in range(max_rounds):
-        todo = np.flatnonzero(labels == IGNORE)
+        todo = np.flatnonzero((labels == IGNORE) if fillable is None else (labels == IGNORE) & fillable)
         known = np.flatnonzero(labels != IGNORE)
         if len(todo) == 0 or len(known) == 0:
             break
