@@ -30,6 +30,7 @@ from hcdata.labels.labelsets import read_set  # noqa: E402
 from hcdata.labels.score import score_sets, set_confusion, scores_from_confusion  # noqa: E402
 from hcdata.renders import list_scans, load_scan  # noqa: E402
 
+MAXPX = 10000  # consistency: interior pixels per view, seeded sample (the CLI's default)
 AUTO_VIEWS = ("full_000", "full_003", "full_006", "full_009", "upper_000", "upper_006", "face_000", "face_006")
 
 
@@ -77,9 +78,9 @@ def main() -> None:
         scan = load_scan(d)
         labels, fused = read_set(scan, "labels"), read_set(scan, fmt.FUSED_LABELS_DIR)
         t = time.perf_counter()
-        c_after = cross_view_consistency(scan, fused)
+        c_after = cross_view_consistency(scan, fused, max_pixels=MAXPX)
         t_cons = time.perf_counter() - t
-        c_before = cross_view_consistency(scan, labels)
+        c_before = cross_view_consistency(scan, labels, max_pixels=MAXPX)
         table = np.concatenate([[0], gt_faces(int(d.name.split("_")[-1]))]).astype(np.uint8)
         gt = {v: table[scan.read(v, "face_id")] for v in scan.view_names}
         conf["labels"] = conf["labels"] + set_confusion(labels, gt)
@@ -131,7 +132,8 @@ def simulated(renders: Path) -> None:
         print(f"  {d.name}: leaked {leak_view} (kept {rec['views'][leak_view]['kept']:.3f}, median "
               f"{np.median([x['kept'] for x in rec['views'].values()]):.3f}), outliers {rec['outliers'] or '-'}")
         fused = read_set(load_scan(d), fmt.FUSED_LABELS_DIR)
-        cons.append((cross_view_consistency(scan, sim), cross_view_consistency(scan, fused)))
+        cons.append((cross_view_consistency(scan, sim, max_pixels=MAXPX),
+                     cross_view_consistency(scan, fused, max_pixels=MAXPX)))
         conf["input@8"] = conf["input@8"] + set_confusion(sim, gt)
         conf["fused@8"] = conf["fused@8"] + set_confusion({v: fused[v] for v in sim}, gt)
         conf["fused@36"] = conf["fused@36"] + set_confusion(fused, gt)

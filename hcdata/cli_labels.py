@@ -12,6 +12,7 @@ from rich.table import Table
 labels_app = typer.Typer(help="Labels on the scan surface: fuse labelled views into all views, score label sets.",
                          no_args_is_help=True, add_completion=False)
 _out = Console()
+DEFAULT_MAX_PIXELS = 10000  # per view; at 128² every interior pixel, at 512² about one in eight
 _err = Console(stderr=True)
 
 RendersArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Renders folder (one sub-folder per scan).")]
@@ -44,11 +45,13 @@ def fuse_command(
     renders: RendersArg,
     scan: ScanOpt = None,
     input_set: Annotated[str, typer.Option("--input", help="Label set to fuse (a folder of the scan).")] = "labels",
-    max_pixels: Annotated[Optional[int], typer.Option("--max-pixels", help=(
-        "Consistency: at most this many interior pixels per view (seeded sample); default all."))] = None,
+    max_pixels: Annotated[int, typer.Option("--max-pixels", min=0, help=(
+        "Consistency: at most this many interior pixels per view, a seeded sample (0 = all; "
+        "all pixels of 36 views at 512² take minutes, docs/labels.md)."))] = DEFAULT_MAX_PIXELS,
 ) -> None:
     """Fuse each scan's labelled views on its triangles and write labels_fused/ for all views
     plus annotation/fusion.json (per-view kept share, consistency, outlier views)."""
+    from .format import FormatError
     from .labels.fuse import fuse_scan
     from .labels.surface import LabelsError
 
@@ -56,8 +59,8 @@ def fuse_command(
     failed = 0
     for d in _scans(renders, scan):
         try:
-            r = fuse_scan(d, input_set, max_pixels=max_pixels)
-        except LabelsError as e:
+            r = fuse_scan(d, input_set, max_pixels=max_pixels or None)
+        except (LabelsError, FormatError) as e:
             _err.print(f"[red]FAILED[/] {d.name}: {e}")
             failed += 1
             continue
@@ -76,13 +79,15 @@ def score_command(
         "Label set(s) to score (repeatable; default: labels and labels_fused, those present)."))] = None,
     against: Annotated[Optional[list[str]], typer.Option("--against", help=(
         "Reference set(s) (repeatable; default: gt_labels). Any label folder or class pass (parts, prior)."))] = None,
-    max_pixels: Annotated[Optional[int], typer.Option("--max-pixels", help=(
-        "Consistency: at most this many interior pixels per view (seeded sample); default all."))] = None,
+    max_pixels: Annotated[int, typer.Option("--max-pixels", min=0, help=(
+        "Consistency: at most this many interior pixels per view, a seeded sample (0 = all; "
+        "all pixels of 36 views at 512² take minutes, docs/labels.md)."))] = DEFAULT_MAX_PIXELS,
 ) -> None:
     """Coverage, accuracy, mIoU and per-class IoU of label sets against references, per scan and
     overall, and every set's cross-view consistency (annotation/scores.json per scan)."""
     import numpy as np
 
+    from .format import FormatError
     from .labels.labelsets import check_name
     from .labels.score import score_scan, scores_from_confusion
     from .labels.surface import LabelsError
@@ -98,8 +103,8 @@ def score_command(
     failed = 0
     for d in _scans(renders, scan):
         try:
-            r = score_scan(d, sets, refs, max_pixels=max_pixels)
-        except LabelsError as e:
+            r = score_scan(d, sets, refs, max_pixels=max_pixels or None)
+        except (LabelsError, FormatError) as e:
             _err.print(f"[red]FAILED[/] {d.name}: {e}")
             failed += 1
             continue

@@ -106,6 +106,44 @@ def test_fill_gives_unseen_triangles_their_neighbours_class():
     assert out.tolist() == [3, 3, 3, 7, 7, IGNORE] and n == 3
 
 
+# ---------------------------------------------------------------- votes
+def test_vote_weights_are_the_cosine_to_the_camera(rendered):
+    d = sorted(p for p in rendered.iterdir() if p.is_dir())[0]
+    scan = load_scan(d)
+    surf = open_surface(scan)
+    cam = scan.camera("upper_001")
+    assert np.abs(cam.w2c[:3, :3] - cam.w2c[:3, :3].T).max() > 0.1  # not a half turn: R ≠ Rᵀ
+    X = geometry.unproject_depth(cam.K, cam.w2c, scan.read("upper_001", "depth"))
+    ray = X - geometry.camera_center(cam.w2c)
+    ref = np.abs((ray * scan.read("upper_001", "normal")).sum(-1)) / np.linalg.norm(ray, axis=-1)
+    w = surf.pixel_weights("upper_001")
+    on = np.isfinite(ref)
+    assert np.array_equal(on, w > 0)
+    assert np.abs(w[on] - np.maximum(ref[on], 0.05)).max() < 1e-3
+
+
+def test_the_view_that_sees_a_triangle_squarely_wins(rendered):
+    from hcdata.labels.surface import face_labels, vote
+
+    d = sorted(p for p in rendered.iterdir() if p.is_dir())[0]
+    scan = load_scan(d)
+    surf = open_surface(scan)
+    a, b = "full_000", "full_002"
+    ids = {v: surf.face_ids(v) for v in (a, b)}
+    w = {v: surf.pixel_weights(v) for v in (a, b)}
+    n = {v: np.bincount(ids[v].ravel(), minlength=surf.n_faces + 1) for v in (a, b)}
+    sw = {v: np.bincount(ids[v].ravel(), w[v].ravel(), minlength=surf.n_faces + 1) for v in (a, b)}
+    # one pixel in each view, seen far more squarely from b than from a
+    cand = np.flatnonzero((n[a] == 1) & (n[b] == 1) & (sw[b] > 2 * sw[a]))
+    cand = cand[cand > 0]
+    assert len(cand) > 0
+    f = int(cand[0])
+    maps = {v: np.full(ids[v].shape, IGNORE, np.uint8) for v in (a, b)}
+    maps[a][ids[a] == f] = 2  # the grazing view says Face_Neck (the lower id: wins a tie)
+    maps[b][ids[b] == f] = 5  # the square-on view says Left_Hand
+    assert face_labels(vote(surf, maps))[f - 1] == 5
+
+
 # ---------------------------------------------------------------- fusion
 def test_fusion_corrects_a_corrupted_view_and_flags_it(scan_copy):
     scan = load_scan(scan_copy)
@@ -131,26 +169,44 @@ def test_fusion_corrects_a_corrupted_view_and_flags_it(scan_copy):
 
 
 def test_fusion_fills_a_triangle_no_view_labelled(scan_copy):
+    from hcdata.labels.surface import seen_faces
+
     scan = load_scan(scan_copy)
     surf = open_surface(scan)
     per_face = gt_faces(scan.scan_id)
     maps = {v: gt_map(scan, v, per_face) for v in LABEL_VIEWS}
-    ids0 = scan.read("full_000", "face_id")
-    # a triangle well seen from the front whose welded neighbours all share its class
-    counts = np.bincount(ids0.ravel(), minlength=surf.n_faces + 1)[1:]
+    seen = seen_faces(surf, LABEL_VIEWS)
     faces = surf.faces
-    for f in np.argsort(-counts):
-        nb = np.flatnonzero(np.isin(faces, faces[f]).any(1))
-        if len(set(per_face[nb].tolist())) == 1:
+    # hand-picked by rule: shown by an unlabelled view, seen by no labelled one, and every
+    # triangle sharing a welded corner with it has its class
+    found = None
+    for view in ("full_001", "full_004", "full_010", "upper_003"):
+        ids = scan.read(view, "face_id")
+        counts = np.bincount(ids.ravel(), minlength=surf.n_faces + 1)[1:]
+        for f in np.argsort(-counts):
+            if counts[f] < 2 or seen[f]:
+                continue
+            nb = np.flatnonzero(np.isin(faces, faces[f]).any(1))
+            if len(set(per_face[nb].tolist())) == 1 and seen[nb].any():
+                found = (view, int(f))
+                break
+        if found:
             break
+    assert found, "no unseen triangle with a uniform neighbourhood"
+    view, f = found
     cls = int(per_face[f])
+    # and one the labelled views saw but left at 255: stays unlabelled
+    ids0 = scan.read("full_000", "face_id")
+    g = int(np.argmax(np.bincount(ids0.ravel(), minlength=surf.n_faces + 1)[1:]))
     for v in LABEL_VIEWS:
-        maps[v][scan.read(v, "face_id") == f + 1] = IGNORE
+        maps[v][scan.read(v, "face_id") == g + 1] = IGNORE
     write_labels(scan_copy, maps)
     rec = fuse_scan(scan_copy, consistency=False)
     assert rec["unseen_faces_filled"] >= 1
-    out = fmt.read_png(scan_copy / FUSED_DIR / "full_000.png")
-    assert (out[ids0 == f + 1] == cls).all() and (ids0 == f + 1).sum() >= 2
+    out = fmt.read_png(scan_copy / FUSED_DIR / f"{view}.png")
+    assert (out[scan.read(view, "face_id") == f + 1] == cls).all()
+    out0 = fmt.read_png(scan_copy / FUSED_DIR / "full_000.png")
+    assert (out0[ids0 == g + 1] == IGNORE).all()
 
 
 def test_fused_auto_labels_are_consistent(scan_copy):

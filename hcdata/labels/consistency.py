@@ -13,7 +13,6 @@ import cv2
 import numpy as np
 
 from hcdata.classes import IGNORE
-from hcdata.geometry import project, unproject_depth
 from hcdata.renders import RenderedScan
 
 # Normalized units (the scan spans [-1, 1]): the tolerance of hcdata annotate's depth test, 1 %
@@ -30,12 +29,22 @@ def interior(labels: np.ndarray, depth: np.ndarray) -> np.ndarray:
     return same & surface & (labels != IGNORE)
 
 
+def _unproject(K, w2c, ix, iy, z) -> np.ndarray:
+    """Pixel centres (ix + 0.5, iy + 0.5) at camera depth z -> world points (OpenCV w2c)."""
+    pix = np.stack([ix + 0.5, iy + 0.5, np.ones(len(ix))], 1)
+    cam = (pix @ np.linalg.inv(K).T) * z[:, None]
+    return (cam - w2c[:3, 3]) @ w2c[:3, :3]  # R^T (x_cam - t), row-wise
+
+
 def consistency_counts(scan: RenderedScan, maps: dict[str, np.ndarray], tol: float = DEPTH_TOL,
                        max_pixels: int | None = None, seed: int = 0) -> tuple[int, int]:
     """(matching, compared) pixel pairs over all ordered view pairs of ``maps``.
     ``max_pixels``: use at most that many interior pixels per source view (seeded sample)."""
     rng = np.random.default_rng(seed)
     views = sorted(maps)
+    for v in views:
+        if not np.allclose(scan.camera(v).K[2], (0, 0, 1)):
+            raise ValueError(f"{scan.path}: view {v}: K's last row is not (0, 0, 1)")
     depth = {v: scan.read(v, "depth") for v in views}
     inner = {v: interior(maps[v], depth[v]) for v in views}
     same = compared = 0
@@ -47,17 +56,20 @@ def consistency_counts(scan: RenderedScan, maps: dict[str, np.ndarray], tol: flo
             iy, ix = iy[keep], ix[keep]
         if len(iy) == 0:
             continue
-        pts = unproject_depth(cam_a.K, cam_a.w2c, depth[a])[iy, ix]
+        pts = _unproject(cam_a.K, cam_a.w2c, ix, iy, depth[a][iy, ix])
         lab_a = maps[a][iy, ix]
         for b in views:
             if b == a:
                 continue
             cam_b = scan.camera(b)
-            uv, z = project(cam_b.K, cam_b.w2c, pts)
+            # one 3×4 product: K's last row is (0, 0, 1), so the third coordinate is camera z
+            P = cam_b.K @ cam_b.w2c[:3]
+            uvz = pts @ P[:, :3].T + P[:, 3]
+            z = uvz[:, 2]
             h, w = depth[b].shape
-            with np.errstate(invalid="ignore"):
-                jx = np.floor(uv[:, 0])
-                jy = np.floor(uv[:, 1])
+            with np.errstate(invalid="ignore", divide="ignore"):
+                jx = np.floor(uvz[:, 0] / z)
+                jy = np.floor(uvz[:, 1] / z)
             ok = (z > 0) & (jx >= 0) & (jx < w) & (jy >= 0) & (jy < h)
             jx, jy = jx[ok].astype(np.int64), jy[ok].astype(np.int64)
             seen = inner[b][jy, jx] & (np.abs(depth[b][jy, jx] - z[ok]) <= tol)

@@ -25,7 +25,7 @@ from hcdata.classes import IGNORE
 from hcdata.renders import load_scan
 
 from .consistency import cross_view_consistency
-from .labelsets import FUSED_DIR, read_set
+from .labelsets import FUSED_DIR, json_safe, read_set
 from .surface import LabelsError, face_labels, fill_unseen, open_surface, render_labels, seen_faces, vote
 
 FUSION_FORMAT = "humancrafter-fusion"
@@ -100,7 +100,7 @@ def fuse_scan(scan_dir: Path, input_set: str = "labels", consistency: bool = Tru
         "seconds": round(time.perf_counter() - t0, 3),
     }
     _publish(scan.path, fused)
-    fmt.atomic_write_json(scan.path / "annotation" / FUSION_FILE, record)
+    fmt.atomic_write_json(scan.path / "annotation" / FUSION_FILE, json_safe(record))
     return record
 
 

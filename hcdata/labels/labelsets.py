@@ -16,6 +16,17 @@ CLASS_PASSES = ("gt_labels", "parts", "prior")  # render passes that hold class 
 _NAME = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 
 
+def json_safe(obj):
+    """NaN (a view without labelled pixels, a set with nothing to compare) -> null: JSON has no NaN."""
+    if isinstance(obj, float):
+        return None if obj != obj else obj
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
 def check_name(name: str) -> str:
     """Set names come from the command line: a plain folder name, never a path."""
     if not _NAME.match(name):

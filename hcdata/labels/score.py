@@ -85,7 +85,7 @@ def score_scan(scan_dir, sets: list[str], against: list[str], max_pixels: int | 
     from hcdata.renders import load_scan
 
     from .consistency import cross_view_consistency
-    from .labelsets import available, read_set
+    from .labelsets import available, json_safe, read_set
 
     scan = load_scan(scan_dir)
     refs = {r: read_set(scan, r) for r in against if available(scan, r)}
@@ -104,5 +104,5 @@ def score_scan(scan_dir, sets: list[str], against: list[str], max_pixels: int | 
             entry["against"][r] = s
         out[name] = entry
     record = {"format": SCORES_FORMAT, "version": SCORES_VERSION, "created": fmt.utc_now(), "sets": out}
-    fmt.atomic_write_json(Path(scan.path) / "annotation" / SCORES_FILE, record)
+    fmt.atomic_write_json(Path(scan.path) / "annotation" / SCORES_FILE, json_safe(record))
     return {"scan_id": scan.scan_id, "sets": out, "confusion": confs}
