@@ -22,13 +22,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hcdata import format as fmt  # noqa: E402
-from hcdata.classes import body_prior_labels  # noqa: E402
-from hcdata.labels.consistency import cross_view_consistency  # noqa: E402
-from hcdata.labels.fuse import fuse_scan  # noqa: E402
-from hcdata.labels.labelsets import read_set  # noqa: E402
-from hcdata.labels.score import score_sets, set_confusion, scores_from_confusion  # noqa: E402
-from hcdata.renders import list_scans, load_scan  # noqa: E402
+from hcdata import format as fmt
+from hcdata.classes import body_prior_labels
+from hcdata.labels.consistency import cross_view_consistency
+from hcdata.labels.fuse import fuse_scan
+from hcdata.labels.labelsets import read_set
+from hcdata.labels.score import score_sets, scores_from_confusion, set_confusion
+from hcdata.renders import list_scans, load_scan
 
 MAXPX = 10000  # consistency: interior pixels per view, seeded sample (the CLI's default)
 AUTO_VIEWS = ("full_000", "full_003", "full_006", "full_009", "upper_000", "upper_006", "face_000", "face_006")

@@ -9,12 +9,13 @@ import shutil
 import numpy as np
 import pytest
 
-from hcdata import format as fmt, geometry
+from hcdata import format as fmt
+from hcdata import geometry
 from hcdata.classes import CLASS_ID, IGNORE, body_prior_labels
 from hcdata.labels.consistency import cross_view_consistency
 from hcdata.labels.fuse import FUSED_DIR, fuse_scan
 from hcdata.labels.labelsets import read_set
-from hcdata.labels.surface import ScanSurface, fill_unseen, open_surface, propagate_mask
+from hcdata.labels.surface import ScanSurface, fill_unseen, open_surface
 from hcdata.renders import load_scan
 
 LABEL_VIEWS = ("full_000", "full_003", "full_006", "full_009", "upper_000", "upper_006", "face_000", "face_006")
@@ -80,7 +81,7 @@ def test_face_id_matches_the_mesh_projected_by_hand(rendered, view):
     tri = mesh.faces[ids[iy, ix] - 1]
     p = np.stack([ix + 0.5, iy + 0.5], 1)
     a, b, c = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
-    cross = lambda u, w: u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]  # noqa: E731
+    cross = lambda u, w: u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
     area = cross(b - a, c - a)
     lam = np.stack([cross(b - p, c - p), cross(c - p, a - p), cross(a - p, b - p)], 1) / area[:, None]
     # every pixel centre lies inside its triangle's projection: signed distance to each edge,

@@ -4,9 +4,8 @@ import shutil
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
 from _fake_renders import write_scan
+from typer.testing import CliRunner
 
 from hcdata import format as fmt
 from hcdata.cli import app

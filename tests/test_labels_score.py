@@ -4,6 +4,7 @@ import shutil
 
 import numpy as np
 import pytest
+from test_labels import LABEL_VIEWS, gt_faces, gt_map
 from typer.testing import CliRunner
 
 from hcdata import format as fmt
@@ -11,8 +12,6 @@ from hcdata.cli import app
 from hcdata.labels.score import confusion, score_sets
 from hcdata.labels.surface import propagate_mask
 from hcdata.renders import load_scan
-
-from test_labels import LABEL_VIEWS, gt_faces, gt_map
 
 U = 255
 

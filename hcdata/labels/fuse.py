@@ -26,7 +26,15 @@ from hcdata.renders import load_scan
 
 from .consistency import cross_view_consistency
 from .labelsets import FUSED_DIR, json_safe, read_set
-from .surface import LabelsError, face_labels, fill_unseen, open_surface, render_labels, seen_faces, vote
+from .surface import (
+    LabelsError,
+    face_labels,
+    fill_unseen,
+    open_surface,
+    render_labels,
+    seen_faces,
+    vote,
+)
 
 FUSION_FORMAT = "humancrafter-fusion"
 FUSION_VERSION = 1

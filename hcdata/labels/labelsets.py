@@ -2,6 +2,7 @@
 ``labels_fused``) or a uint8 class pass (``gt_labels``, ``parts``, ``prior``)."""
 from __future__ import annotations
 
+import math
 import re
 
 import numpy as np
@@ -19,7 +20,7 @@ _NAME = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 def json_safe(obj):
     """NaN (a view without labelled pixels, a set with nothing to compare) -> null: JSON has no NaN."""
     if isinstance(obj, float):
-        return None if obj != obj else obj
+        return None if math.isnan(obj) else obj
     if isinstance(obj, dict):
         return {k: json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

@@ -30,6 +30,12 @@ def visualize(pass_name: str, img: np.ndarray) -> np.ndarray:
         return np.where(fg[..., None], np.uint8(np.clip((img + 1) * 127.5, 0, 255)), 0).astype(np.uint8)
     if pass_name in ("parts", "labels"):
         return classes.colorize(img)
+    if pass_name == "face_id":
+        # neighbouring triangles get unrelated colours: a multiplicative (Knuth) hash of the id
+        h = img.astype(np.uint32) * np.uint32(2654435761)
+        out = np.stack([(h >> 8) & 255, (h >> 16) & 255, (h >> 24) & 255], -1).astype(np.uint8)
+        out[img == 0] = 0
+        return out
     raise KeyError(pass_name)
 
 
