@@ -32,7 +32,7 @@ from .manifest import (DEFAULT_SEED, DEFAULT_VAL_RATIO, PackReport, flock, hash_
                        part_of, read_val_list, rig_id, scan_entry, split_settings, supersede, write_manifest)
 from .merge import merge, merge_locked, part_manifests
 from .schema import INDEX_FILE, META_JSON, SCANS_GROUP, ShardError
-from .source import LoadedScan, ScanInvalid, load_scan_for_pack, scan_sources, source_digest
+from .source import LABEL_CHOICES, LoadedScan, ScanInvalid, load_scan_for_pack, scan_sources, source_digest
 from .writer import DEFAULT_COMPRESSION, ShardWriter, compression_kwargs, is_disk_full
 
 DEFAULT_SHARD_MB = 1024.0
@@ -105,7 +105,8 @@ def _adopt_orphans(out_dir: Path, prefix: str, m: dict, known: dict, report: Pac
                         "shard": path.name, "split": None, "views": list(a["view_names"]),
                         "tiers": list(a["tiers"]), "n_views": len(a["view_names"]),
                         "height": int(a["height"]), "width": int(a["width"]), "passes": list(a["passes"]),
-                        "labelled_views": list(a["labelled_views"]), "rig": rig_id(meta.get("rig")),
+                        "labelled_views": list(a["labelled_views"]),
+                        "label_source": str(a.get("label_source", "")) or None, "rig": rig_id(meta.get("rig")),
                         "source_digest": str(a["source_digest"]), "packed_at": str(f.attrs["created"])}
                     m["rigs"][rig_id(meta.get("rig"))] = meta.get("rig")
                 comp = str(f.attrs["compression"])
@@ -126,7 +127,7 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
          seed: int | None = None, val_list: str | Path | None = None,
          passes: Iterable[str] | None = None, progress: bool = True,
          compression: str | None = None, repack_changed: bool = False,
-         exclude: str | Path | None | bool = None) -> PackReport:
+         exclude: str | Path | None | bool = None, labels: str = "default") -> PackReport:
     """Pack every finished, valid scan of ``renders_dir`` not yet in ``out_dir`` into new shards.
 
     - ``target_shard_mb``: a shard is closed once it reaches this size (scans are never split).
@@ -143,6 +144,8 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
       beside ``renders_dir`` when it exists, False = none. Listed scans are not packed, an
       already packed one is dropped from the manifest (its shard keeps the bytes, listed as
       ``superseded``), and the list is recorded in the manifest under ``excluded``.
+    - ``labels``: default (labels_fused/ when present, else labels/) | fused | manual | auto;
+      each scan's choice is its manifest entry's ``label_source``.
     """
     renders_dir, out_dir = Path(renders_dir), Path(out_dir)
     t0 = time.perf_counter()
@@ -153,6 +156,8 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
         bad = [p for p in passes if p not in fmt.PASSES]
         if bad:
             raise ValueError(f"unknown passes {bad} (known: {list(fmt.PASSES)})")
+    if labels not in LABEL_CHOICES:
+        raise ValueError(f"labels {labels!r}: expected one of {', '.join(LABEL_CHOICES)}")
     compression = compression or DEFAULT_COMPRESSION
     compression_kwargs(compression)  # fail early on a bad name
     prt = _parse_part(part)
@@ -176,9 +181,9 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
             write_manifest(mpath, m)
         if _apply_exclusions(m, excluded, exclude, report):
             write_manifest(mpath, m)
-        todo = _plan(renders_dir, prt, m, known_other, passes, repack_changed, report, set(excluded))
+        todo = _plan(renders_dir, prt, m, known_other, passes, repack_changed, report, set(excluded), labels)
         _ShardSequence(out_dir, prefix, mpath, m, compression, target_shard_mb * 1e6, report).run(
-            todo, passes, workers, progress)
+            todo, passes, workers, progress, labels)
         if report.changed and not repack_changed:
             report.notes.append(f"{len(report.changed)} changed scans not repacked (use --repack-changed)")
     report.seconds = time.perf_counter() - t0
@@ -221,7 +226,7 @@ def _apply_exclusions(m: dict, excluded: dict[str, str], path, report: PackRepor
 
 
 def _plan(renders_dir: Path, prt, m: dict, known_other: dict, passes, repack_changed: bool,
-          report: PackReport, excluded: set[str] = frozenset()) -> list[Path]:
+          report: PackReport, excluded: set[str] = frozenset(), labels: str = "default") -> list[Path]:
     """The scan folders to pack: finished, in this part, not excluded, and new or changed (when
     repacking)."""
     todo: list[Path] = []
@@ -235,7 +240,7 @@ def _plan(renders_dir: Path, prt, m: dict, known_other: dict, passes, repack_cha
         entry = m["scans"].get(sid) or known_other["scans"].get(sid)
         if entry is not None:
             try:
-                digest = source_digest(scan_sources(d, entry["passes"] if passes is None else passes))
+                digest = source_digest(scan_sources(d, entry["passes"] if passes is None else passes, labels))
             except ScanInvalid as e:
                 report.invalid.append((sid, f"already packed, renders now invalid: {e}"))
                 continue
@@ -267,10 +272,10 @@ class _ShardSequence:
         self.pending: list[LoadedScan] = []
         self.hashing: list[tuple[str, dict, list[dict], Future]] = []
 
-    def run(self, todo: list[Path], passes, workers: int, progress: bool) -> None:
+    def run(self, todo: list[Path], passes, workers: int, progress: bool, labels: str = "default") -> None:
         def load(d: Path):
             try:
-                return load_scan_for_pack(d, passes)
+                return load_scan_for_pack(d, passes, labels=labels)
             except ScanInvalid as e:
                 return e
 
