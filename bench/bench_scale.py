@@ -67,6 +67,10 @@ def run_case(res: int, views: int, attention: str, mode: str) -> dict:
     t0 = time.perf_counter()
     if grad:
         out = model(images, K, w2c, prior).gaussians
+        # what the forward alone reached, in case backward runs past the time limit
+        print("PARTIAL", json.dumps({"forward_seconds": time.perf_counter() - t0,
+                                     "forward_peak_mib": _status_kb("VmHWM") / 1024,
+                                     "model_mib": before_kb / 1024}), flush=True)
         loss = sum(t.float().mean() for t in out.as_dict().values())
         loss.backward()
     else:
@@ -92,8 +96,14 @@ def spawn(res, views, attention, mode, budget_gb: float, timeout: float) -> dict
     try:
         p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                            timeout=timeout, env=env, cwd=ROOT)
-    except subprocess.TimeoutExpired:
-        return {"error": f"over {timeout:.0f} s"}
+    except subprocess.TimeoutExpired as e:
+        out = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
+        part = [json.loads(line[8:]) for line in out.splitlines() if line.startswith("PARTIAL ")]
+        extra = ""
+        if part:
+            extra = (f"; its forward took {part[0]['forward_seconds']:.0f} s and peaked at "
+                     f"{part[0]['forward_peak_mib'] / 1024:.2f} GiB")
+        return {"error": f"over {timeout:.0f} s{extra}", **(part[0] if part else {})}
     for line in p.stdout.splitlines():
         if line.startswith("RESULT "):
             return json.loads(line[7:])
