@@ -4,7 +4,7 @@
     python bench/bench_scale.py --res 512 --views 2 --modes fwd --attention chunked
 
 Each case runs in its own subprocess (peak RSS = the child's VmHWM, so cases cannot inherit
-each other's peaks) with an address-space cap (--budget-gb, default 20: this machine has 24 GB
+each other's peaks) with an address-space cap (--budget-gb, default 20 GiB: this machine has 23 GiB
 shared with other jobs). Cases:
   attention  dense   = the dense [heads, N, N] SDPA mask per block (before issue 14; now only
                        the test reference, ``model.attention=dense``)
@@ -109,7 +109,7 @@ def spawn(res, views, attention, mode, budget_gb: float, timeout: float) -> dict
             return json.loads(line[7:])
     tail = (p.stderr.strip().splitlines() or ["?"])[-1]
     if "allocate" in tail or "MemoryError" in tail or p.returncode in (-9, 137):
-        return {"error": f"out of memory under the {budget_gb:g} GB cap"}
+        return {"error": f"out of memory under the {budget_gb:g} GiB cap"}
     return {"error": tail[:200]}
 
 
@@ -149,7 +149,7 @@ def main(argv=None) -> int:
     ap.add_argument("--views", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--attention", nargs="+", default=["dense", "chunked"])
     ap.add_argument("--modes", nargs="+", default=["fwd", "fwdbwd"])
-    ap.add_argument("--budget-gb", type=float, default=20.0)
+    ap.add_argument("--budget-gb", type=float, default=20.0, help="address-space cap, GiB")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per case")
     ap.add_argument("--json", type=Path, help="also write all rows here")
     args = ap.parse_args(argv)
@@ -163,7 +163,7 @@ def main(argv=None) -> int:
                     tokens = views * (res // P) ** 2
                     if att == "dense" and dense_mask_gb(tokens, mode) > args.budget_gb:
                         r = {"error": f"not run: the dense masks alone are "
-                                      f"{dense_mask_gb(tokens, mode):.1f} GB"}
+                                      f"{dense_mask_gb(tokens, mode):.1f} GiB"}
                     else:
                         r = spawn(res, views, att, mode, args.budget_gb, args.timeout)
                     r.update(res=res, views=views, attention=att, mode=mode, tokens=tokens)
