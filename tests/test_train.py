@@ -144,9 +144,11 @@ def test_cli_train_eval_infer_and_ply(shards, tmp_path):
 
     r = CliRunner().invoke(app, ["eval", str(shards), "--ckpt", str(run), "--max-scans", "1"])
     assert r.exit_code == 0, r.output
-    assert "| PSNR ↑ | SSIM ↑ | LPIPS ↓ | mIoU ↑ | Acc. ↑ |" in r.output and "majority-class" in r.output
+    assert ("| PSNR ↑ | SSIM ↑ | LPIPS ↓ | mIoU ↑ | mAcc (class mean) ↑ | pixel Acc (all) ↑ | "
+            "pixel Acc (foreground) ↑ |") in r.output and "majority-class" in r.output
     m = json.loads((run / "metrics_val.json").read_text())
     assert 0 < m["psnr"] < 60 and 0 <= m["miou"] <= 1 and m["step"] == 2 and m["resolution"] == 16
+    assert all(0 <= m[k] <= 1 for k in ("macc", "acc", "acc_fg", "majority_macc", "majority_acc_fg"))
 
     renders = shards.parent / "renders"
     scan = sorted(p for p in renders.iterdir() if (p / "meta.json").is_file())[0]
