@@ -153,6 +153,18 @@ def test_classical_engine_stays_in_scan_mask(toy):
     assert F.iou(m, head) > 0.6, F.iou(m, head)
 
 
+
+def test_classical_engine_negative_click_on_every_positive_seed():
+    """A negative click on the positive one leaves GrabCut no foreground sample: the seeds alone
+    decide (nothing of the blob), no cv2.error (found by the effort bench)."""
+    img = np.full((64, 64, 3), 40, np.uint8)
+    img[29:32, 29:32] = (200, 30, 30)
+    eng = ClassicalEngine()
+    pred = eng.predict(eng.encode(img), [[30.5, 30.5], [30.5, 30.5]], [1, 0])
+    assert not pred.masks[:, 29:32, 29:32].any()
+    pred = eng.predict(eng.encode(img), [[30.5, 30.5]], [1])   # without the negative: the blob
+    assert pred.masks[pred.best][29:32, 29:32].all()
+
 # ---------------------------------------------------------------- cache
 def test_embedding_cache_memory_disk_and_model_key(models, tmp_path):
     img = (np.random.default_rng(0).random((64, 48, 3)) * 255).astype(np.uint8)

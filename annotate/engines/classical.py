@@ -70,7 +70,7 @@ class ClassicalEngine(Engine):
         if colours and pos.any():
             dist = np.min([np.linalg.norm(lab - c, axis=-1) for c in colours], axis=0)
             near = (dist < self.COLOR_TOL) & inside & ~neg
-            colour = self._touching(near | pos, pos)
+            colour = self._touching(near | pos, pos) & ~neg  # negative seeds are sure background
         else:  # a box alone: everything inside it may be the object
             colour = inside & ~neg
         gc = np.where(reg, cv2.GC_PR_BGD, cv2.GC_BGD).astype(np.uint8)
@@ -78,7 +78,10 @@ class ClassicalEngine(Engine):
         gc[pos] = cv2.GC_FGD
         gc[neg | ~inside] = cv2.GC_BGD
         fg = colour
-        if (gc == cv2.GC_PR_BGD).any() or (gc == cv2.GC_BGD).any():
+        is_fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+        # GrabCut needs samples of both models: when negative clicks cover every positive seed
+        # (or nothing is background) the seeds alone decide.
+        if is_fg.any() and not is_fg.all():
             bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
             # GrabCut seeds its colour models with k-means on OpenCV's per-thread RNG, which
             # every call advances: without a fixed seed equal calls give different masks.
