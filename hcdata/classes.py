@@ -50,11 +50,13 @@ def colorize(labels: np.ndarray) -> np.ndarray:
     return lut[labels]
 
 
-def body_prior_labels(mask: np.ndarray, parts: np.ndarray) -> np.ndarray:
-    """Pre-labels from the body prior: Background (0) outside the scan mask, the body part
-    class inside it, IGNORE where the scan has no body part under it (clothes, hair, ...)."""
+def body_prior_labels(mask: np.ndarray, parts: np.ndarray, prior: np.ndarray | None = None) -> np.ndarray:
+    """Pre-labels: Background (0) outside the scan mask; inside it the garment-aware ``prior``
+    pass when the scan has one (clothing, hair and shoes decided per triangle at render time,
+    docs/prelabel.md), else the body part class under the pixel; IGNORE where neither says."""
     lab = np.full(parts.shape, IGNORE, np.uint8)
     lab[~mask] = 0
-    inside = mask & (parts < NUM_CLASSES)
-    lab[inside] = parts[inside]
+    src = parts if prior is None else prior
+    inside = mask & (src < NUM_CLASSES)
+    lab[inside] = src[inside]
     return lab

@@ -58,10 +58,17 @@ PASSES: dict[str, PassSpec] = {
         PassSpec("body_depth", 1, "uint16", "float32", "body camera-space z, 0 off body"),
         PassSpec("parts", 1, "uint8", "uint8", "body part class ids (Sapiens 28), 255 off body"),
         PassSpec("rgb_lit", 3, "uint8", "uint8", "shaded colour for a quick look (optional)"),
+        PassSpec("gt_labels", 1, "uint8", "uint8", "the scan's own class ids per triangle, 0 off the scan, "
+                 "255 unknown (only when the scan brings labels)"),
+        PassSpec("prior", 1, "uint8", "uint8", "garment-aware prior class ids per triangle, 0 off the "
+                 "scan, 255 undecided (only with a body)"),
     )
 }
 BODY_PASSES = ("body_normal", "body_depth", "parts")
-DEFAULT_PASSES = ("rgb", "alpha", "depth", "normal", "body_normal", "body_depth", "parts")
+# Per-triangle class passes: a lookup of one id per scan triangle on the triangle-id draw.
+# "prior" needs a body; "gt_labels" is added whenever the scan brings its own labels.
+FACE_LABEL_PASSES = ("gt_labels", "prior")
+DEFAULT_PASSES = ("rgb", "alpha", "depth", "normal", "body_normal", "body_depth", "parts", "prior")
 
 
 class FormatError(ValueError):

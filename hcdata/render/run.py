@@ -21,6 +21,7 @@ from hcdata import __version__, format as fmt, geometry
 from hcdata.renders import Camera, Normalization
 
 from . import shading
+from .gt_labels import find_gt_file, load_face_labels
 from .rig import RigConfig, build_cameras
 
 
@@ -33,8 +34,10 @@ class RenderOptions:
     body_models: Path | None = None  # SMPL/SMPL-X model files for parametric fits
     double_sided: str = "auto"  # auto (if not watertight) | always | never
 
-    def resolved_passes(self, has_body: bool) -> tuple[str, ...]:
-        passes = [p for p in self.passes if has_body or p not in fmt.BODY_PASSES]
+    def resolved_passes(self, has_body: bool, has_gt: bool = False) -> tuple[str, ...]:
+        passes = [p for p in self.passes if has_body or p not in fmt.BODY_PASSES + ("prior",)]
+        if has_gt and "gt_labels" not in passes:
+            passes.append("gt_labels")
         if self.lit and "rgb_lit" not in passes:
             passes.append("rgb_lit")
         return tuple(passes)
@@ -79,8 +82,10 @@ def _load_body(source, opts: RenderOptions):
 
 
 def render_views(renderer, scan: shading.Surface, body: shading.Surface | None,
-                 cameras: list[Camera], passes: tuple[str, ...], scan_double_sided: bool):
-    """Yield (camera, {pass: decoded array}) for each camera. The renderer is reused."""
+                 cameras: list[Camera], passes: tuple[str, ...], scan_double_sided: bool,
+                 face_labels: dict[str, np.ndarray] | None = None):
+    """Yield (camera, {pass: decoded array}) for each camera. The renderer is reused.
+    ``face_labels`` maps a per-triangle pass (gt_labels, prior) to one uint8 id per scan face."""
     renderer.set_mesh("scan", scan.vertices, scan.faces, double_sided=scan_double_sided)
     if body is not None:
         renderer.set_mesh("body", body.vertices, body.faces, double_sided=False)
@@ -98,6 +103,8 @@ def render_views(renderer, scan: shading.Surface, body: shading.Surface | None,
             out["rgb"] = shading.scatter(hits, rgb, 0)
             if "rgb_lit" in passes:
                 out["rgb_lit"] = shading.scatter(hits, shading.headlight(rgb, n, hits), 0)
+        for p, per_face in (face_labels or {}).items():
+            out[p] = shading.scatter(hits, per_face[hits.face], 0, np.uint8)  # 0: Background
         if body is not None and any(p in passes for p in fmt.BODY_PASSES):
             bids = renderer.face_ids("body", cam.K, cam.w2c)
             bh = shading.intersect(body, bids, cam.K, cam.w2c)
@@ -135,9 +142,18 @@ def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanRe
                      "misaligned": bool(dist.get("misaligned", False)),
                      "joints": {k: np.asarray(v).tolist() for k, v in joints.items()}}
     body_surf = _body_surface(body) if body is not None else None
+    gt_path = find_gt_file(source.mesh_path)
+    passes = opts.resolved_passes(body is not None, gt_path is not None)
+    face_labels = {}
+    if gt_path is not None:
+        face_labels["gt_labels"] = load_face_labels(gt_path, source.mesh_path, scan_mesh.vertices, scan_mesh.faces)
+    if "prior" in passes:
+        from hcdata.body.garment import face_albedo, garment_prior
+
+        face_labels["prior"] = garment_prior(scan.vertices, scan.faces, face_albedo(scan), body,
+                                             welded_faces=scan.welded_faces)
 
     cameras = build_cameras(opts.rig, scan.vertices, joints)
-    passes = opts.resolved_passes(body is not None)
     double = {"always": True, "never": False}.get(opts.double_sided, not watertight)
 
     out_root = Path(out_root)
@@ -152,7 +168,7 @@ def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanRe
         # PNG encoding releases the GIL: overlap it with the next view's GL and shading work.
         with ThreadPoolExecutor(max_workers=_WRITER_THREADS) as writer:
             pending = []
-            for cam, images in render_views(renderer, scan, body_surf, cameras, passes, double):
+            for cam, images in render_views(renderer, scan, body_surf, cameras, passes, double, face_labels):
                 for p, img in images.items():
                     pending.append(writer.submit(fmt.write_png, fmt.pass_path(tmp, p, cam.name),
                                                  fmt.encode(p, img)))
@@ -173,6 +189,8 @@ def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanRe
                 "body": None if body is None else {
                     "kind": body.kind, "path": str(source.body_path),
                     "sha256": fmt.sha256_file(Path(source.body_path))},
+                "gt_labels": None if gt_path is None else {
+                    "path": str(gt_path), "sha256": fmt.sha256_file(gt_path)},
             },
             "body": body_meta,
             "stats": {"n_vertices": int(len(scan.vertices)), "n_faces": int(len(scan.faces)),

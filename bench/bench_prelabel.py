@@ -1,0 +1,120 @@
+"""Pre-label sources scored against ground truth on fresh synthetic humans.
+
+    python bench/bench_prelabel.py                 # seeds 11..16, one human each, 128², 36 views
+    python bench/bench_prelabel.py --seeds 1-6 --size 128 --views full
+
+Renders N synthetic humans (hcdata synth: ground truth is their gt_parts.npy, rendered as the
+gt_labels pass), then scores each pre-label source over every chosen view: the body prior
+(what `annotate --auto` gave before: the body part under each pixel) and the garment-aware
+prior (the `prior` pass). mIoU is the mean over classes present in ground truth or prediction
+(a plain numpy confusion matrix over the 28 classes; pixels whose ground truth is 255 are left
+out, a predicted 255 counts as a miss). "fg" is the same over foreground classes only
+(Background excluded), the harder number.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+os.environ.setdefault("PYGLET_HEADLESS", "1")
+
+from hcdata.classes import CLASS_NAMES, IGNORE, NUM_CLASSES, body_prior_labels  # noqa: E402
+
+
+def confusion(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """(NUM_CLASSES+1)² counts, rows = ground truth, columns = prediction (last = 255)."""
+    keep = gt != IGNORE
+    p = np.where(pred[keep] < NUM_CLASSES, pred[keep], NUM_CLASSES).astype(np.int64)
+    g = gt[keep].astype(np.int64)
+    return np.bincount(g * (NUM_CLASSES + 1) + p, minlength=(NUM_CLASSES + 1) ** 2).reshape(
+        NUM_CLASSES + 1, NUM_CLASSES + 1)
+
+
+def iou_table(cm: np.ndarray) -> dict[str, float]:
+    """Per-class IoU for classes present in ground truth or prediction."""
+    tp = np.diag(cm)[:NUM_CLASSES]
+    gt_n = cm[:NUM_CLASSES].sum(1)
+    pr_n = cm[:, :NUM_CLASSES].sum(0)
+    union = gt_n + pr_n - tp
+    return {CLASS_NAMES[c]: float(tp[c] / union[c]) for c in range(NUM_CLASSES) if union[c] > 0}
+
+
+def miou(table: dict[str, float], foreground: bool = False) -> float:
+    vals = [v for k, v in table.items() if not (foreground and k == "Background")]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def parse_seeds(s: str) -> list[int]:
+    if "-" in s:
+        a, b = s.split("-")
+        return list(range(int(a), int(b) + 1))
+    return [int(x) for x in s.split(",")]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="11-16", help="synthetic seeds, e.g. 11-16 or 3,5,9")
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--views", default="all", help="all | full (the full-body tier)")
+    ap.add_argument("--work", type=Path, default=None, help="keep renders here (default: temp)")
+    args = ap.parse_args()
+
+    from hcdata.render import RenderOptions, render_all
+    from hcdata.render.rig import RigConfig
+    from hcdata.renders import list_scans, load_scan
+    from hcdata.scans import discover_scans
+    from hcdata.synth import make_human, write_human
+
+    work = args.work or Path(tempfile.mkdtemp(prefix="bench_prelabel_"))
+    seeds = parse_seeds(args.seeds)
+    for s in seeds:  # one human per seed, with synth's own seed -> template rule
+        write_human(work / "scans", f"synth_seed{s:03d}", make_human(s * 1000), textured=(s % 3 == 2))
+    t0 = time.perf_counter()
+    res = render_all(discover_scans(work / "scans"), work / "renders",
+                     RenderOptions(rig=RigConfig(width=args.size, height=args.size)))
+    bad = [(r.scan_id, r.reason) for r in res if r.status == "failed"]
+    if bad:
+        sys.exit(f"render failed: {bad}")
+    print(f"rendered {len(seeds)} humans (seeds {args.seeds}) at {args.size}² in {time.perf_counter() - t0:.1f} s "
+          f"into {work}")
+
+    totals = {"body": np.zeros((NUM_CLASSES + 1,) * 2, np.int64), "garment": np.zeros((NUM_CLASSES + 1,) * 2, np.int64)}
+    print(f"{'scan':<18} {'body mIoU':>10} {'garment mIoU':>13} {'body fg':>8} {'garment fg':>11}")
+    for d in list_scans(work / "renders"):
+        scan = load_scan(d)
+        views = [v for v in scan.view_names if args.views == "all" or v.startswith(args.views + "_")]
+        per = {k: np.zeros_like(v) for k, v in totals.items()}
+        for v in views:
+            gt = scan.read(v, "gt_labels")
+            alpha = scan.read(v, "alpha") > 0
+            per["body"] += confusion(body_prior_labels(alpha, scan.read(v, "parts")), gt)
+            per["garment"] += confusion(body_prior_labels(alpha, scan.read(v, "parts"), scan.read(v, "prior")), gt)
+        for k in totals:
+            totals[k] += per[k]
+        tb, tg = iou_table(per["body"]), iou_table(per["garment"])
+        print(f"{scan.scan_id:<18} {miou(tb):>10.3f} {miou(tg):>13.3f} {miou(tb, True):>8.3f} {miou(tg, True):>11.3f}")
+    tb, tg = iou_table(totals["body"]), iou_table(totals["garment"])
+    print(f"{'ALL':<18} {miou(tb):>10.3f} {miou(tg):>13.3f} {miou(tb, True):>8.3f} {miou(tg, True):>11.3f}")
+    print("\nper-class IoU (all scans pooled; - = class neither in ground truth nor predicted)")
+    print(f"{'class':<16} {'body':>6} {'garment':>8}   gt share")
+    gt_share = totals["body"][:NUM_CLASSES].sum(1) / max(totals["body"].sum(), 1)
+    for c, name in enumerate(CLASS_NAMES):
+        if name in tb or name in tg:
+            cell = lambda t, w: f"{t[name]:>{w}.3f}" if name in t else f"{'-':>{w}}"  # noqa: E731
+            print(f"{name:<16} {cell(tb, 6)} {cell(tg, 8)}   {gt_share[c]:.3f}")
+    for k, cm in totals.items():
+        cov = 1.0 - cm[:, NUM_CLASSES].sum() / max(cm.sum(), 1)
+        acc = np.trace(cm[:, :NUM_CLASSES]) / max(cm.sum(), 1)
+        print(f"{k:>8}: pixel accuracy {acc:.3f}, coverage (not 255) {cov:.3f}")
+
+
+if __name__ == "__main__":
+    main()

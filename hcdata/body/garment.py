@@ -1,0 +1,172 @@
+"""Garment-aware prior: one Sapiens class per scan triangle from evidence real scans have.
+
+The body prior alone calls a shirt "Torso". Here every scan triangle is decided as skin or
+"something worn over the body" from two measurements, then named by the body part under it:
+
+- offset: the signed distance from the triangle's centre to the nearest body surface point,
+  along that point's body normal (clothes and hair stand off the body; skin lies on it);
+- colour: the CIE Lab distance of the triangle's albedo to the subject's own skin colour,
+  sampled where skin is near certain (hands and face lying on the body).
+
+The two are summed into one score, smoothed over the mesh (face -> vertex -> face averaging:
+a soft majority over neighbours), and a worn triangle becomes Upper_Clothing on the torso and
+arms, Lower_Clothing on the legs, Left/Right_Shoe on the feet, Hair on the head above the neck,
+Apparel on the hands; a skin triangle keeps the body part. Triangles far off the body (a held
+object, a wide coat) stay undecided (255). It never reads ground truth. What it cannot know:
+a skin-coloured tight top, a held object against the body, socks vs shoes (docs/prelabel.md).
+
+    face_classes = garment_prior(vertices, faces, face_albedo(surface), body)   # F uint8
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from hcdata.classes import CLASS_ID as C, IGNORE
+
+
+@dataclass(frozen=True)
+class GarmentParams:
+    """Thresholds in normalized units (the scan's longest half-extent = 1, so ~1.15 mm per
+    0.001 on a 1.75 m person) and Lab units. Tuned on synthetic seeds 1..6 (bench/bench_prelabel.py),
+    measured on others."""
+
+    offset_scale: float = 0.004  # an offset this large counts as one unit of "worn" evidence
+    colour_scale: float = 12.0  # a Lab distance this large to skin counts one unit
+    threshold: float = 1.5  # summed evidence above this: worn
+    far: float = 0.15  # farther off the body than this: undecided (not the body's)
+    skin_offset: float = 0.004  # |offset| below this on hands/face: a skin colour sample
+    smooth_iters: int = 1
+    majority_iters: int = 2  # then each face takes its neighbourhood's most common class
+    n_body_samples: int = 200_000
+    seed: int = 0
+
+
+_UPPER = ("Torso", "Left_Upper_Arm", "Right_Upper_Arm", "Left_Lower_Arm", "Right_Lower_Arm")
+_LOWER = ("Left_Upper_Leg", "Right_Upper_Leg", "Left_Lower_Leg", "Right_Lower_Leg")
+
+
+def _worn_class_table() -> np.ndarray:
+    """Body part id -> the class of something worn over it."""
+    t = np.full(256, IGNORE, np.uint8)
+    for n in _UPPER:
+        t[C[n]] = C["Upper_Clothing"]
+    for n in _LOWER:
+        t[C[n]] = C["Lower_Clothing"]
+    t[C["Left_Foot"]], t[C["Right_Foot"]] = C["Left_Shoe"], C["Right_Shoe"]
+    t[C["Left_Hand"]] = t[C["Right_Hand"]] = C["Apparel"]
+    t[C["Face_Neck"]] = C["Hair"]  # below the neck joint: Upper_Clothing (a collar), see below
+    return t
+
+
+WORN_CLASS = _worn_class_table()
+
+
+def face_albedo(surface) -> np.ndarray:
+    """F×3 uint8 albedo at each triangle's centre (texture lookup, or mean vertex colour)."""
+    f = surface.faces
+    if surface.texture is not None and surface.uv is not None:
+        uv = surface.uv[f].mean(1)
+        th, tw = surface.texture.shape[:2]
+        x = np.clip(((uv[:, 0] % 1.0) * tw).astype(np.int64), 0, tw - 1)
+        y = np.clip(((1.0 - uv[:, 1] % 1.0) * th).astype(np.int64), 0, th - 1)
+        return surface.texture[y, x]
+    if surface.vertex_colors is not None:
+        return np.round(surface.vertex_colors[f].astype(np.float32).mean(1)).astype(np.uint8)
+    return np.full((len(f), 3), 180, np.uint8)
+
+
+def _lab(rgb: np.ndarray) -> np.ndarray:
+    x = (np.asarray(rgb, np.float32) / 255.0).reshape(-1, 1, 3)
+    return cv2.cvtColor(x, cv2.COLOR_RGB2LAB).reshape(-1, 3)
+
+
+def body_under(points: np.ndarray, body, p: GarmentParams) -> tuple[np.ndarray, np.ndarray]:
+    """(signed offset along the body normal, body part id) of the nearest body surface point."""
+    from scipy.spatial import cKDTree
+
+    bv, bf = np.asarray(body.vertices, np.float64), np.asarray(body.faces, np.int64)
+    rng = np.random.default_rng(p.seed)
+    tri = bv[bf]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    idx = rng.choice(len(bf), size=p.n_body_samples, p=area / area.sum())
+    r1, r2 = rng.random((2, p.n_body_samples))
+    s = np.sqrt(r1)
+    w = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    pos = np.einsum("nk,nkd->nd", w, tri[idx])
+    vn = np.zeros_like(bv)  # area-weighted vertex normals (body meshes are not split)
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    for k in range(3):
+        np.add.at(vn, bf[:, k], fn)
+    nrm = np.einsum("nk,nkd->nd", w, vn[bf[idx]])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    part = np.asarray(body.parts, np.uint8)[bf[idx, np.argmax(w, 1)]]
+    _, j = cKDTree(pos).query(points, k=1)
+    offset = np.einsum("nd,nd->n", points - pos[j], nrm[j])
+    return offset, part[j]
+
+
+def _smooth_faces(values: np.ndarray, faces: np.ndarray, iters: int) -> np.ndarray:
+    """Average a per-face field face -> vertex -> face ``iters`` times (welded faces)."""
+    from scipy import sparse
+
+    nv = int(faces.max()) + 1
+    F = len(faces)
+    inc = sparse.csr_matrix((np.ones(3 * F), (np.repeat(np.arange(F), 3), faces.ravel())), shape=(F, nv))
+    deg = np.maximum(np.asarray(inc.sum(0)).ravel(), 1)
+    for _ in range(iters):
+        values = inc @ ((inc.T @ values) / deg) / 3.0
+    return values
+
+
+def majority_filter(labels: np.ndarray, faces: np.ndarray, iters: int) -> np.ndarray:
+    """Each face takes the most common class among the faces sharing a vertex with it (area
+    ignored; ties keep the lower id): removes specks of a few triangles, keeps regions."""
+    from scipy import sparse
+
+    if iters <= 0:
+        return labels
+    nv = int(faces.max()) + 1
+    F = len(faces)
+    inc = sparse.csr_matrix((np.ones(3 * F, np.float32), (np.repeat(np.arange(F), 3), faces.ravel())), shape=(F, nv))
+    for _ in range(iters):
+        classes, idx = np.unique(labels, return_inverse=True)
+        onehot = sparse.csr_matrix((np.ones(F, np.float32), (np.arange(F), idx)), shape=(F, len(classes)))
+        votes = inc @ (inc.T @ onehot)  # F×K: corner-weighted counts over the one-ring
+        labels = classes[np.asarray(votes.argmax(1)).ravel()]
+    return labels
+
+
+def skin_colour(lab: np.ndarray, offset: np.ndarray, part: np.ndarray, p: GarmentParams) -> np.ndarray:
+    """Median Lab of triangles where skin is near certain: hands and face lying on the body."""
+    sure = np.isin(part, [C["Left_Hand"], C["Right_Hand"], C["Face_Neck"]]) & (np.abs(offset) < p.skin_offset)
+    if sure.sum() < 20:  # no bare hands or face: the triangles lying closest to the body
+        sure = np.abs(offset) <= np.percentile(np.abs(offset), 10)
+    return np.median(lab[sure], axis=0)
+
+
+def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, body,
+                  welded_faces: np.ndarray | None = None, params: GarmentParams | None = None,
+                  details: dict | None = None) -> np.ndarray:
+    """F uint8 class ids for the scan triangles (255 = undecided); ``body`` in the scan's units
+    (both normalized at render time). ``details`` (a dict) receives the evidence per face."""
+    p = params or GarmentParams()
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    centre = v[f].mean(1)
+    offset, part = body_under(centre, body, p)
+    lab = _lab(albedo)
+    skin = skin_colour(lab, offset, part, p)
+    colour = np.linalg.norm(lab - skin, axis=1)
+    score = np.clip(offset / p.offset_scale, -2.0, 4.0) + np.clip(colour / p.colour_scale, 0.0, 4.0)
+    score = _smooth_faces(score, f if welded_faces is None else welded_faces, p.smooth_iters)
+    worn = score > p.threshold
+    out = np.where(worn, WORN_CLASS[part], part).astype(np.uint8)
+    collar = worn & (part == C["Face_Neck"]) & (centre[:, 1] < body.joints["neck"][1])
+    out[collar] = C["Upper_Clothing"]
+    out[offset > p.far] = IGNORE
+    out = majority_filter(out, f if welded_faces is None else welded_faces, p.majority_iters)
+    if details is not None:
+        details.update(offset=offset, part=part, colour=colour, score=score, skin_lab=skin)
+    return out
