@@ -21,12 +21,16 @@ def annotate_command(
     prompts: Path = typer.Option(None, "--prompts", exists=True, dir_okay=False,
                                  help="Prompt file to load (the JSON the UI saves); with --no-ui it is replayed."),
     no_ui: bool = typer.Option(False, "--no-ui", help="Headless: replay --prompts (or the saved prompts) and write the label maps."),
-    auto: bool = typer.Option(False, "--auto", help="Headless: write body-prior labels only (no clicks, no model)."),
+    auto: bool = typer.Option(False, "--auto", help="Headless: write the pre-labels only (no clicks): the "
+                              "garment-aware prior, or --prelabel's model."),
     views: str = typer.Option(None, "--views",
                               help="Views to label: N (full tier, evenly in azimuth), 'all', or names "
                                    "a,b,c. Default: 8 full-body views every 45°."),
     port: int = typer.Option(8765, "--port", min=0, max=65535, help="Port on 127.0.0.1 (0 picks a free one)."),
     no_prior: bool = typer.Option(False, "--no-prior", help="Do not start views from the body part map."),
+    prelabel: Path = typer.Option(None, "--prelabel", exists=True, dir_okay=False,
+                                  help="Sapiens segmentation export (*_torchscript.pt2 or .onnx) whose "
+                                       "per-view prediction is the pre-label layer (docs/prelabel.md)."),
     depth_tol: float = typer.Option(None, "--depth-tol", min=0.0,
                                     help="Visibility depth tolerance in normalized units (default 0.02)."),
     cache: Path = typer.Option(None, "--cache", file_okay=False,
@@ -42,6 +46,7 @@ def annotate_command(
     """
     from . import consistency
     from .engine import EngineError, make_engine
+    from .prelabel_sapiens import PrelabelError, prelabel_record
     from .session import Annotation, AnnotationError, resolve_scan_dir
 
     try:
@@ -52,7 +57,15 @@ def annotate_command(
                          autosave=not (no_ui or auto), resume=not (fresh or auto))
         if prompts is not None:
             ann.load_prompts(json.loads(Path(prompts).read_text()))
-    except (AnnotationError, EngineError, json.JSONDecodeError) as e:
+        model = None
+        if prelabel is not None and not no_prior:
+            from .prelabel_sapiens import SapiensSegmenter, prelabel_views
+
+            model = SapiensSegmenter.load(prelabel, threads)
+            ann.prelabels = prelabel_views(model, ann.scan, ann.views)
+        ann.record["label_source"] = "auto" if auto else "manual"
+        ann.record["prelabel"] = prelabel_record(ann.scan.passes, not no_prior, model)
+    except (AnnotationError, EngineError, PrelabelError, json.JSONDecodeError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
     typer.echo(f"engine: {engine.name}" + ("" if engine.family != "classical" else
@@ -62,7 +75,7 @@ def annotate_command(
         t0 = time.perf_counter()
         if auto:  # body prior only; a saved prompts.json is left untouched
             ann.load_prompts({}, replace=True)
-            ann.record["mode"] = "auto (body prior only)"
+            ann.record["mode"] = f"auto ({ann.record['prelabel']['source']} pre-labels only)"
         try:
             paths = ann.flush(all_views=True, prompts=not auto)
         except (AnnotationError, EngineError) as e:

@@ -136,6 +136,7 @@ class Annotation:
         self.scan = load_scan(self.scan_dir)
         self.engine = engine
         self.use_prior = prior
+        self.prelabels: dict[str, np.ndarray] = {}  # view -> pre-label map from a model, if any
         self.depth_tol = depth_tol
         self.autosave = autosave
         self.ann_dir = self.scan_dir / ANNOTATION_DIR
@@ -190,6 +191,7 @@ class Annotation:
                  "alpha": self.scan.read(view, "alpha") > 0,
                  "depth": self.scan.read(view, "depth")}
             d["parts"] = self.scan.read(view, "parts") if "parts" in self.scan.passes else None
+            d["prior"] = self.scan.read(view, "prior") if "prior" in self.scan.passes else None
             self._pixels[view] = d
         return self._pixels[view]
 
@@ -331,8 +333,10 @@ class Annotation:
         """Layers 1-2: 0 outside the scan mask, the body part map inside (255 off the body)."""
         px = self.pixels(view)
         if "base" not in px:
-            if self.use_prior and px["parts"] is not None:
-                px["base"] = body_prior_labels(px["alpha"], px["parts"])
+            if self.use_prior and view in self.prelabels:  # a model's map (annotate/prelabel_sapiens.py)
+                px["base"] = self.prelabels[view].copy()
+            elif self.use_prior and px["parts"] is not None:
+                px["base"] = body_prior_labels(px["alpha"], px["parts"], px["prior"])
             else:
                 px["base"] = np.where(px["alpha"], IGNORE, 0).astype(np.uint8)
         return px["base"].copy()

@@ -305,7 +305,7 @@ DEFAULT_LABEL_VIEWS = ("full_000", "full_003", "full_006", "full_009",
 
 def auto_labels(scan_dir, views: Sequence[str] = DEFAULT_LABEL_VIEWS) -> list[str]:
     """Write body-prior label maps (what ``hcdata annotate --auto`` writes) for ``views``:
-    0 outside the scan mask, the ``parts`` pass inside it, 255 where no body part."""
+    0 outside the scan mask, the ``prior`` pass inside it (else ``parts``), 255 where undecided."""
     from pathlib import Path
 
     from hcdata import format as fmt
@@ -318,7 +318,9 @@ def auto_labels(scan_dir, views: Sequence[str] = DEFAULT_LABEL_VIEWS) -> list[st
             continue
         parts = fmt.decode("parts", fmt.read_png(ppath))
         alpha = fmt.decode("alpha", fmt.read_png(fmt.pass_path(scan_dir, "alpha", v))) > 0
-        fmt.write_png(fmt.label_path(scan_dir, v), body_prior_labels(alpha, parts))
+        prior_path = fmt.pass_path(scan_dir, "prior", v)  # garment-aware prior, when rendered
+        prior = fmt.decode("prior", fmt.read_png(prior_path)) if prior_path.is_file() else None
+        fmt.write_png(fmt.label_path(scan_dir, v), body_prior_labels(alpha, parts, prior))
         done.append(v)
     return done
 
