@@ -64,8 +64,31 @@ def main() -> None:
     ap.add_argument("--seeds", default="11-16", help="synthetic seeds, e.g. 11-16 or 3,5,9")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--views", default="all", help="all | full (the full-body tier)")
-    ap.add_argument("--work", type=Path, default=None, help="keep renders here (default: temp)")
+    ap.add_argument("--work", type=Path, default=None, help="keep renders here (default: a temp folder, removed)")
+    ap.add_argument("--fit-error", type=float, default=0.0,
+                    help="mm: move the body off the true one by a smooth random field along its normals "
+                         "(a fitted SMPL-X is never exact); 0 = the exact body")
     args = ap.parse_args()
+    if args.work is None:
+        with tempfile.TemporaryDirectory(prefix="bench_prelabel_") as tmp:
+            args.work = Path(tmp)
+            run(args)
+    else:
+        run(args)
+
+
+def perturb_body(h: dict, fit_error_mm: float, seed: int) -> None:
+    """Offset the body mesh along its normals by a smooth field of RMS ``fit_error_mm``."""
+    from hcdata.synth.humans import _normals, _smooth
+
+    rng = np.random.default_rng(10_000 + seed)
+    v = h["body_vertices"]
+    field = _smooth(rng.standard_normal(len(v)), h["faces"], 8)
+    field *= (fit_error_mm / 1000.0) * h["units"] / max(field.std(), 1e-12)
+    h["body_vertices"] = v + _normals(v, h["faces"]) * field[:, None]
+
+
+def run(args) -> None:
 
     from hcdata.render import RenderOptions, render_all
     from hcdata.render.rig import RigConfig
@@ -73,18 +96,21 @@ def main() -> None:
     from hcdata.scans import discover_scans
     from hcdata.synth import make_human, write_human
 
-    work = args.work or Path(tempfile.mkdtemp(prefix="bench_prelabel_"))
+    work = args.work
     seeds = parse_seeds(args.seeds)
     for s in seeds:  # one human per seed, with synth's own seed -> template rule
-        write_human(work / "scans", f"synth_seed{s:03d}", make_human(s * 1000), textured=(s % 3 == 2))
+        h = make_human(s * 1000)
+        if args.fit_error > 0:
+            perturb_body(h, args.fit_error, s)
+        write_human(work / "scans", f"synth_seed{s:03d}", h, textured=(s % 3 == 2))
     t0 = time.perf_counter()
     res = render_all(discover_scans(work / "scans"), work / "renders",
                      RenderOptions(rig=RigConfig(width=args.size, height=args.size)))
     bad = [(r.scan_id, r.reason) for r in res if r.status == "failed"]
     if bad:
         sys.exit(f"render failed: {bad}")
-    print(f"rendered {len(seeds)} humans (seeds {args.seeds}) at {args.size}² in {time.perf_counter() - t0:.1f} s "
-          f"into {work}")
+    print(f"rendered {len(seeds)} humans (seeds {args.seeds}, body fit error {args.fit_error} mm RMS) at "
+          f"{args.size}² in {time.perf_counter() - t0:.1f} s")
 
     totals = {"body": np.zeros((NUM_CLASSES + 1,) * 2, np.int64), "garment": np.zeros((NUM_CLASSES + 1,) * 2, np.int64)}
     print(f"{'scan':<18} {'body mIoU':>10} {'garment mIoU':>13} {'body fg':>8} {'garment fg':>11}")

@@ -133,9 +133,10 @@ def majority_filter(labels: np.ndarray, faces: np.ndarray, iters: int) -> np.nda
     inc = sparse.csr_matrix((np.ones(3 * F, np.float32), (np.repeat(np.arange(F), 3), faces.ravel())), shape=(F, nv))
     for _ in range(iters):
         classes, idx = np.unique(labels, return_inverse=True)
-        onehot = sparse.csr_matrix((np.ones(F, np.float32), (np.arange(F), idx)), shape=(F, len(classes)))
+        onehot = np.zeros((F, len(classes)), np.float32)  # dense: K is a handful of classes
+        onehot[np.arange(F), idx] = 1.0
         votes = inc @ (inc.T @ onehot)  # F×K: corner-weighted counts over the one-ring
-        labels = classes[np.asarray(votes.argmax(1)).ravel()]
+        labels = classes[votes.argmax(1)]
     return labels
 
 

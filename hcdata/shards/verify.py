@@ -73,8 +73,8 @@ def _check_scan(g: h5py.Group, entry: dict, where: str, out: list[Problem]) -> N
             bad(f"{p}: chunks {ds.chunks}, expected one per view {(1,) + shape[1:]}")
         for i in range(V):
             x = ds[i]
-            if p == "parts" and not _valid_ids(x):
-                bad(f"parts[{views[i]}]: ids outside 0..{NUM_CLASSES - 1} and {IGNORE}")
+            if p in ("parts", "prior", "gt_labels") and not _valid_ids(x):
+                bad(f"{p}[{views[i]}]: ids outside 0..{NUM_CLASSES - 1} and {IGNORE}")
             elif p in ("depth", "body_depth"):
                 dep = fmt.decode(p, x)
                 if not np.isfinite(dep).all() or (dep < 0).any():
