@@ -72,6 +72,36 @@ def test_constructed_shirt_trousers_hair_and_skin_top():
     assert (got[_face_mode(shirt, f) & inner] == C["Upper_Clothing"]).mean() < 0.05
 
 
+def test_loose_fit_does_not_dress_bare_skin():
+    """A body fit off by a smooth ~8 mm field: bare arms, hands and legs stay skin, the shirt
+    stays a shirt (the offset unit follows the noise measured on the hands)."""
+    body, parts = _template_body()
+    v, f = body.vertices, body.faces
+    n = _vertex_normals(v, f)
+    shirt = np.isin(parts, [C["Torso"], C["Left_Upper_Arm"], C["Right_Upper_Arm"]])
+    col = np.where(shirt[:, None], np.array([[150, 110, 90]]), np.array([[200, 150, 120]])).astype(np.uint8)
+    scan_v = v + n * np.where(shirt, 0.014, 0.0)[:, None]
+    rng = np.random.default_rng(3)
+    field = rng.standard_normal(len(v))
+    for _ in range(8):  # smooth over the mesh: a fit error is low-frequency
+        acc, cnt = np.zeros(len(v)), np.zeros(len(v))
+        for a in range(3):
+            for b in range(3):
+                np.add.at(acc, f[:, a], field[f[:, b]])
+                np.add.at(cnt, f[:, a], 1)
+        field = acc / cnt
+    field *= 0.009 / field.std()
+    loose = body_from_vertices(v + n * field[:, None], f, "mesh")
+    got = garment_prior(scan_v, f, np.round(col[f].mean(1)).astype(np.uint8), loose)
+    pf = _face_mode(parts, f)
+    bare = np.isin(pf, [C[n] for n in ("Left_Lower_Arm", "Right_Lower_Arm", "Left_Hand", "Right_Hand",
+                                       "Left_Upper_Leg", "Right_Upper_Leg", "Left_Lower_Leg", "Right_Lower_Leg")])
+    bare &= shirt[f].sum(1) == 0
+    assert (got[bare] == pf[bare]).mean() > 0.95  # 0.87 when offsets are not scaled by the noise
+    inner_shirt = shirt[f].all(1)
+    assert (got[inner_shirt] == C["Upper_Clothing"]).mean() > 0.9
+
+
 def _ious(pred, gt):
     keep = gt != IGNORE
     p, g = np.where(pred[keep] < NUM_CLASSES, pred[keep], NUM_CLASSES), gt[keep]

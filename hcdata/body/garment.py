@@ -8,7 +8,9 @@ The body prior alone calls a shirt "Torso". Here every scan triangle is decided 
 - colour: the CIE Lab distance of the triangle's albedo to the subject's own skin colour,
   sampled where skin is near certain (hands and face lying on the body).
 
-The two are summed into one score, smoothed over the mesh (face -> vertex -> face averaging:
+Offsets count in units of at least three times the fit's own noise (the spread of offsets on
+the hands, which are bare in nearly every scan), so an imperfect SMPL-X fit does not dress
+bare skin. The two are summed into one score, smoothed over the mesh (face -> vertex -> face averaging:
 a soft majority over neighbours), and a worn triangle becomes Upper_Clothing on the torso and
 arms, Lower_Clothing on the legs, Left/Right_Shoe on the feet, Hair on the head above the neck,
 Apparel on the hands; a skin triangle keeps the body part. Triangles far off the body (a held
@@ -19,7 +21,7 @@ a skin-coloured tight top, a held object against the body, socks vs shoes (docs/
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -39,6 +41,7 @@ class GarmentParams:
     far: float = 0.15  # farther off the body than this: undecided (not the body's)
     skin_offset: float = 0.004  # |offset| below this on hands/face: a skin colour sample
     smooth_iters: int = 1
+    noise_factor: float = 3.0  # offset unit >= this many times the fit's noise (fit_noise)
     majority_iters: int = 2  # then each face takes its neighbourhood's most common class
     n_body_samples: int = 200_000
     seed: int = 0
@@ -140,6 +143,16 @@ def majority_filter(labels: np.ndarray, faces: np.ndarray, iters: int) -> np.nda
     return labels
 
 
+def fit_noise(offset: np.ndarray, part: np.ndarray) -> float:
+    """How far off the body fit is where the scan is bare: a robust spread (1.4826 · MAD) of
+    the hands' offsets (hands are bare in nearly every scan). 0 when too few hand triangles."""
+    hands = np.isin(part, [C["Left_Hand"], C["Right_Hand"]])
+    if hands.sum() < 50:
+        return 0.0
+    o = offset[hands]
+    return float(1.4826 * np.median(np.abs(o - np.median(o))))
+
+
 def skin_colour(lab: np.ndarray, offset: np.ndarray, part: np.ndarray, p: GarmentParams) -> np.ndarray:
     """Median Lab of triangles where skin is near certain: hands and face lying on the body."""
     sure = np.isin(part, [C["Left_Hand"], C["Right_Hand"], C["Face_Neck"]]) & (np.abs(offset) < p.skin_offset)
@@ -158,9 +171,12 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     centre = v[f].mean(1)
     offset, part = body_under(centre, body, p)
     lab = _lab(albedo)
-    skin = skin_colour(lab, offset, part, p)
+    noise = fit_noise(offset, part)
+    p_eff = replace(p, offset_scale=max(p.offset_scale, p.noise_factor * noise),
+                    skin_offset=max(p.skin_offset, 2.0 * noise))
+    skin = skin_colour(lab, offset, part, p_eff)
     colour = np.linalg.norm(lab - skin, axis=1)
-    score = np.clip(offset / p.offset_scale, -2.0, 4.0) + np.clip(colour / p.colour_scale, 0.0, 4.0)
+    score = np.clip(offset / p_eff.offset_scale, -2.0, 4.0) + np.clip(colour / p.colour_scale, 0.0, 4.0)
     score = _smooth_faces(score, f if welded_faces is None else welded_faces, p.smooth_iters)
     worn = score > p.threshold
     out = np.where(worn, WORN_CLASS[part], part).astype(np.uint8)
