@@ -58,7 +58,9 @@ def annotate_command(
         if prompts is not None:
             ann.load_prompts(json.loads(Path(prompts).read_text()))
         model = None
-        if prelabel is not None and not no_prior:
+        if prelabel is not None and no_prior:
+            raise PrelabelError("--prelabel and --no-prior exclude each other")
+        if prelabel is not None:
             from .prelabel_sapiens import SapiensSegmenter, prelabel_views
 
             model = SapiensSegmenter.load(prelabel, threads)
@@ -73,7 +75,7 @@ def annotate_command(
 
     if auto or no_ui:
         t0 = time.perf_counter()
-        if auto:  # body prior only; a saved prompts.json is left untouched
+        if auto:  # pre-labels only; a saved prompts.json is left untouched
             ann.load_prompts({}, replace=True)
             ann.record["mode"] = f"auto ({ann.record['prelabel']['source']} pre-labels only)"
         try:

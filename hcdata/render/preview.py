@@ -28,7 +28,7 @@ def visualize(pass_name: str, img: np.ndarray) -> np.ndarray:
     if pass_name in ("normal", "body_normal"):
         fg = np.linalg.norm(img, axis=-1) > 0
         return np.where(fg[..., None], np.uint8(np.clip((img + 1) * 127.5, 0, 255)), 0).astype(np.uint8)
-    if pass_name in ("parts", "labels"):
+    if pass_name in ("parts", "labels", "prior", "gt_labels"):
         return classes.colorize(img)
     raise KeyError(pass_name)
 
