@@ -144,6 +144,7 @@ def write_scan(root: Path, scan_id: str, *, size: int = 32, n_views: int = 6, n_
     rng = _rng(scan_id)
     cams = make_cameras(n_views, size)
     passes = list(fmt.DEFAULT_PASSES if body else [p for p in fmt.DEFAULT_PASSES if p not in fmt.BODY_PASSES])
+    passes = [p for p in passes if p not in fmt.FACE_LABEL_PASSES]  # per-triangle passes need a real mesh
     labelled = [c.name for c in cams[:: max(1, n_views // max(n_labelled, 1))]][:n_labelled]
     for cam in cams:
         view = _blob_view(cam, rng) if style == "blob" else _mesh_view(cam, rng, mesh)
