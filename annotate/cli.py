@@ -21,12 +21,16 @@ def annotate_command(
     prompts: Path = typer.Option(None, "--prompts", exists=True, dir_okay=False,
                                  help="Prompt file to load (the JSON the UI saves); with --no-ui it is replayed."),
     no_ui: bool = typer.Option(False, "--no-ui", help="Headless: replay --prompts (or the saved prompts) and write the label maps."),
-    auto: bool = typer.Option(False, "--auto", help="Headless: write body-prior labels only (no clicks, no model)."),
+    auto: bool = typer.Option(False, "--auto", help="Headless: write the pre-labels only (no clicks): the "
+                              "garment-aware prior, or --prelabel's model."),
     views: str = typer.Option(None, "--views",
                               help="Views to label: N (full tier, evenly in azimuth), 'all', or names "
                                    "a,b,c. Default: 8 full-body views every 45°."),
     port: int = typer.Option(8765, "--port", min=0, max=65535, help="Port on 127.0.0.1 (0 picks a free one)."),
     no_prior: bool = typer.Option(False, "--no-prior", help="Do not start views from the body part map."),
+    prelabel: Path = typer.Option(None, "--prelabel", exists=True, dir_okay=False,
+                                  help="Sapiens segmentation export (*_torchscript.pt2 or .onnx) whose "
+                                       "per-view prediction is the pre-label layer (docs/prelabel.md)."),
     depth_tol: float = typer.Option(None, "--depth-tol", min=0.0,
                                     help="Visibility depth tolerance in normalized units (default 0.02)."),
     cache: Path = typer.Option(None, "--cache", file_okay=False,
@@ -45,6 +49,7 @@ def annotate_command(
 
     from . import consistency
     from .engines import EngineError, make_engine
+    from .prelabel_sapiens import PrelabelError, SapiensSegmenter, prelabel_record, prelabel_views
     from .prompts import loads_strict
     from .session import Annotation, AnnotationError, resolve_scan_dir
 
@@ -61,13 +66,21 @@ def annotate_command(
             raise AnnotationError(f"{renders}: no finished scans (folders with meta.json)")
         dirs = [resolve_scan_dir(renders, i) for i in ids] if headless else []
         engine = make_engine(encoder, decoder, models, threads)
-    except (AnnotationError, EngineError, FormatError) as e:
+        if prelabel is not None and no_prior:
+            raise PrelabelError("--prelabel and --no-prior exclude each other")
+        model = SapiensSegmenter.load(prelabel, threads) if prelabel is not None else None
+    except (AnnotationError, EngineError, FormatError, PrelabelError) as e:
         fail(e)
 
     def open_session(scan_dir: Path) -> Annotation:
-        return Annotation(scan_dir, engine, views=views, cache_dir=cache, prior=not no_prior,
-                          depth_tol=consistency.DEPTH_TOL if depth_tol is None else depth_tol,
-                          autosave=not headless, resume=not (fresh or auto))
+        ann = Annotation(scan_dir, engine, views=views, cache_dir=cache, prior=not no_prior,
+                         depth_tol=consistency.DEPTH_TOL if depth_tol is None else depth_tol,
+                         autosave=not headless, resume=not (fresh or auto))
+        if model is not None:
+            ann.prelabels = prelabel_views(model, ann.scan, ann.views)
+        ann.record["label_source"] = "auto" if auto else "manual"
+        ann.record["prelabel"] = prelabel_record(ann.scan.passes, not no_prior, model)
+        return ann
 
     typer.echo(f"engine: {engine.name}" + ("" if engine.family != "classical" else
                "  (no --encoder/--decoder given: classical fallback)"), err=True)
@@ -83,11 +96,11 @@ def annotate_command(
                         msg = str(e)
                         raise AnnotationError(msg if msg.startswith(str(prompts))
                                               else f"{prompts}: {msg}") from None
-                if auto:  # body prior only; a saved prompts.json is left untouched
+                if auto:  # pre-labels only; a saved prompts.json is left untouched
                     ann.load_prompts({}, replace=True)
-                    ann.record["mode"] = "auto (body prior only)"
+                    ann.record["mode"] = f"auto ({ann.record['prelabel']['source']} pre-labels only)"
                 paths = ann.flush(all_views=True, prompts=not auto)
-            except (AnnotationError, EngineError, FormatError) as e:
+            except (AnnotationError, EngineError, FormatError, PrelabelError) as e:
                 fail(e)
             typer.echo(f"wrote {len(paths)} label maps to {scan_dir / 'labels'} "
                        f"in {time.perf_counter() - t0:.1f} s", err=True)

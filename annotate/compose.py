@@ -256,11 +256,14 @@ class Composer:
 
     # ------------------------------------------------------------ composing labels
     def base_labels(self, view: str) -> np.ndarray:
-        """Layers 1-2: 0 outside the scan mask, the body part map inside (255 off the body)."""
+        """Layers 1-2: 0 outside the scan mask; inside, the pre-labels: a model's map (--prelabel),
+        else the garment-aware prior pass, else the body part map (255 where none says)."""
         px = self.pixels(view)
         if "base" not in px:
-            if self.use_prior and px["parts"] is not None:
-                px["base"] = body_prior_labels(px["alpha"], px["parts"])
+            if self.use_prior and view in self.prelabels:  # a model's map (annotate/prelabel_sapiens.py)
+                px["base"] = self.prelabels[view].copy()
+            elif self.use_prior and px["parts"] is not None:
+                px["base"] = body_prior_labels(px["alpha"], px["parts"], px.get("prior"))
             else:
                 px["base"] = np.where(px["alpha"], IGNORE, 0).astype(np.uint8)
         return px["base"].copy()

@@ -66,6 +66,7 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
         self.scan = load_scan(self.scan_dir)
         self.engine = engine
         self.use_prior = prior
+        self.prelabels: dict[str, np.ndarray] = {}  # view -> pre-label map from a model, if any
         self.depth_tol = depth_tol
         self.autosave = autosave
         self.ann_dir = self.scan_dir / ANNOTATION_DIR
@@ -121,6 +122,7 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
                  "alpha": self.scan.read(view, "alpha") > 0,
                  "depth": self.scan.read(view, "depth")}
             d["parts"] = self.scan.read(view, "parts") if "parts" in self.scan.passes else None
+            d["prior"] = self.scan.read(view, "prior") if "prior" in self.scan.passes else None
             self._pixels[view] = d
         return self._pixels[view]
 

@@ -62,10 +62,17 @@ PASSES: dict[str, PassSpec] = {
         PassSpec("parts", 1, "uint8", "uint8", "body part class ids (Sapiens 28), 255 off body"),
         PassSpec("rgb_lit", 3, "uint8", "uint8", "shaded colour for a quick look (optional)"),
         PassSpec("face_id", 3, "uint8", "int32", "scan triangle index + 1 (0 = background), 24-bit in RGB"),
+        PassSpec("gt_labels", 1, "uint8", "uint8", "the scan's own class ids per triangle, 0 off the scan, "
+                 "255 unknown (only when the scan brings labels)"),
+        PassSpec("prior", 1, "uint8", "uint8", "garment-aware prior class ids per triangle, 0 off the "
+                 "scan, 255 undecided (only with a body)"),
     )
 }
 BODY_PASSES = ("body_normal", "body_depth", "parts")
-DEFAULT_PASSES = ("rgb", "alpha", "depth", "normal", "body_normal", "body_depth", "parts", "face_id")
+# Per-triangle class passes: a lookup of one id per scan triangle on the triangle-id draw.
+# "prior" needs a body; "gt_labels" is added whenever the scan brings its own labels.
+FACE_LABEL_PASSES = ("gt_labels", "prior")
+DEFAULT_PASSES = ("rgb", "alpha", "depth", "normal", "body_normal", "body_depth", "parts", "face_id", "prior")
 SURFACE_FILE = "surface.npz"  # welded scan triangles, for label fusion (docs/format.md)
 FACE_ID_MAX = (1 << 24) - 1  # face_id holds triangle index + 1 in 24 bits
 

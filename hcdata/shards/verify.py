@@ -77,8 +77,8 @@ def _check_scan(g: h5py.Group, entry: dict, where: str, out: list[Problem]) -> N
             except OSError:  # fletcher32 mismatch (or an undecodable chunk): name it, go on
                 bad(f"{p}[{views[i]}]: chunk fails its checksum or cannot be decoded")
                 continue
-            if p == "parts" and not _valid_ids(x):
-                bad(f"parts[{views[i]}]: ids outside 0..{NUM_CLASSES - 1} and {IGNORE}")
+            if p in ("parts", "prior", "gt_labels") and not _valid_ids(x):
+                bad(f"{p}[{views[i]}]: ids outside 0..{NUM_CLASSES - 1} and {IGNORE}")
             elif p in ("depth", "body_depth"):
                 dep = fmt.decode(p, x)
                 if not np.isfinite(dep).all() or (dep < 0).any():
