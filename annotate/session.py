@@ -12,6 +12,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from hcdata.classes import CLASS_NAMES
 from hcdata.renders import load_scan
 

@@ -199,7 +199,7 @@ def main() -> None:
               f"({'meets' if worst <= 5 else 'MISSES'} the 5 ms goal)")
         if not args.no_encoder:
             ts = time_vit_b_encoder(sam)
-            print(f"SAM ViT-B image encoder (torch, 1024², random weights): "
+            print("SAM ViT-B image encoder (torch, 1024², random weights): "
                   + ", ".join(f"{t:.2f} s" for t in ts) + " per view (first includes warm-up)")
 
 
