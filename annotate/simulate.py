@@ -1,0 +1,206 @@
+"""A simulated annotator with the protocol of interactive-segmentation papers (RITM, SimpleClick).
+
+For one class in one view, each next click goes to the interior-most point of the largest error
+region: the connected components (8-connectivity) of the false negatives (ground truth is the
+class, the label map is not) and of the false positives (the label map says the class, ground
+truth does not) are ranked by pixel count; inside the largest, the click lands on the maximum of
+the exact Euclidean distance transform of the region padded by one background pixel (so the image
+border counts as a boundary, as in RITM's ``get_next_points``). Ties go to the first pixel in
+row-major order. A click in a false-negative region is positive, in a false-positive one
+negative. The class stops when its IoU reaches the target or after ``cap`` clicks (20 in the
+papers); a capped class counts the cap.
+
+:func:`simulate_view` runs that loop for every ground-truth class of a view on a label map
+composed like annotate's (docs/annotate.md, "Overlap priority"): a start map (empty, pre-labels
+or fused labels), then one mask per clicked class in order of its latest click, so the fix the
+annotator just made is on top. A class's mask comes from the engine (annotate.engine's
+``predict``) fed with its automatic prompt points (propagated from other views; they cost no
+click), the simulated clicks, and as ``mask_input`` the class's known mask (first call) or the
+previous call's low-res logits (the chain SAM's own predictor uses).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from hcdata.classes import IGNORE
+
+from .engine import LONG_SIDE, LOW_RES, Embedding, Engine
+
+CAP = 20  # clicks per class per view (NoC papers)
+MASK_LOGIT = 8.0  # magnitude of the logits a binary mask becomes as a mask prompt
+
+
+@dataclass
+class Click:
+    x: float  # continuous image coordinates: pixel (ix, iy) has its centre at (ix + .5, iy + .5)
+    y: float
+    positive: bool
+
+
+@dataclass
+class ClassPrompt:
+    """What is known about one class in a view before the annotator clicks it."""
+
+    points: list[Click] = field(default_factory=list)  # automatic points (propagated)
+    mask: np.ndarray | None = None  # H×W bool known mask, given as mask_input on the first call
+    apply: bool = False  # predict the class's mask from the prompt before any click
+
+
+@dataclass
+class ViewResult:
+    labels: np.ndarray  # H×W uint8 final label map
+    clicks: dict[int, int]  # clicks spent per ground-truth class
+    iou: dict[int, float]  # final IoU per ground-truth class (on the composed map)
+    capped: list[int]  # classes that used the cap without reaching the target
+
+
+def iou(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """IoU of two boolean masks over the valid pixels (1.0 when both are empty)."""
+    if valid is not None:
+        pred, gt = pred & valid, gt & valid
+    union = int((pred | gt).sum())
+    return 1.0 if union == 0 else float((pred & gt).sum()) / union
+
+
+def next_click(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> Click | None:
+    """The protocol's next click for a binary prediction against a binary ground truth."""
+    pred, gt = pred.astype(bool), gt.astype(bool)
+    if valid is not None:
+        pred, gt = pred & valid, gt & valid
+    best = None  # (area, -sign order, region, positive)
+    for positive, err in ((True, gt & ~pred), (False, pred & ~gt)):
+        if not err.any():
+            continue
+        n, comp, stats, _ = cv2.connectedComponentsWithStats(err.astype(np.uint8), connectivity=8)
+        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        area = int(stats[k, cv2.CC_STAT_AREA])
+        if best is None or area > best[0]:  # equal areas: the false negative (checked first)
+            best = (area, comp == k, positive)
+    if best is None:
+        return None
+    _, region, positive = best
+    padded = np.pad(region.astype(np.uint8), 1)
+    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    iy, ix = np.unravel_index(int(np.argmax(dist)), dist.shape)
+    return Click(ix + 0.5, iy + 0.5, positive)
+
+
+def interior_points(mask: np.ndarray, n: int = 3, min_area: int = 4) -> list[Click]:
+    """Positive points on a known mask: the interior-most point of each of its ``n`` largest
+    connected parts (same rule as the clicks, so a propagated prompt sits where a person would
+    click)."""
+    mask = mask.astype(bool)
+    if not mask.any():
+        return []
+    count, comp, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable")[:n] + 1
+    out = []
+    for k in order:
+        if stats[k, cv2.CC_STAT_AREA] < min_area and out:
+            break
+        padded = np.pad((comp == k).astype(np.uint8), 1)
+        dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+        iy, ix = np.unravel_index(int(np.argmax(dist)), dist.shape)
+        out.append(Click(ix + 0.5, iy + 0.5, True))
+    return out
+
+
+def mask_to_low_res(mask: np.ndarray, emb: Embedding, family: str) -> np.ndarray:
+    """An H×W boolean mask as the 256² logits SAM takes as ``mask_input``: SAM's low-res frame
+    covers the resized image in the top-left of the padded 1024² input; SAM2's covers the image
+    stretched to 1024²."""
+    out = np.full((LOW_RES, LOW_RES), -MASK_LOGIT, np.float32)
+    m = mask.astype(np.float32)
+    if family == "sam2":
+        rh = rw = LOW_RES
+    else:
+        rh, rw = (max(1, int(round(s * LOW_RES / LONG_SIDE))) for s in emb.resized)
+    small = cv2.resize(m, (rw, rh), interpolation=cv2.INTER_LINEAR)
+    out[:rh, :rw] = np.where(small >= 0.5, MASK_LOGIT, -MASK_LOGIT)
+    return out
+
+
+class _Object:
+    """One class's prompt chain in a view."""
+
+    def __init__(self, prompt: ClassPrompt):
+        self.prompt = prompt
+        self.clicks: list[Click] = []
+        self.low: np.ndarray | None = None
+        self.mask: np.ndarray | None = None
+
+    def predict(self, engine: Engine, emb: Embedding, region: np.ndarray) -> None:
+        pts = self.prompt.points + self.clicks
+        if not any(p.positive for p in pts):
+            self.mask = np.zeros(region.shape, bool)  # the tool shows nothing without a positive
+            return
+        coords = np.array([[p.x, p.y] for p in pts], np.float64)
+        labels = np.array([1.0 if p.positive else 0.0 for p in pts], np.float32)
+        mask_input = self.low
+        if mask_input is None and self.prompt.mask is not None and engine.family in ("sam", "sam2"):
+            mask_input = mask_to_low_res(self.prompt.mask, emb, engine.family)
+        pred = engine.predict(emb, coords, labels, mask_input if engine.family != "classical" else None,
+                              region)
+        self.mask = pred.mask(pred.best) & region
+        if engine.family != "classical":
+            self.low = pred.low_res[pred.best]
+
+
+def compose(start: np.ndarray, alpha: np.ndarray, objects: dict[int, _Object]) -> np.ndarray:
+    """Start map, minus the start's pixels of every class that has a mask, then the masks in
+    order (later wins); 0 outside the scan mask."""
+    lab = start.copy()
+    for c, ob in objects.items():
+        if ob.mask is not None:
+            lab[lab == c] = IGNORE
+    for c, ob in objects.items():
+        if ob.mask is not None:
+            lab[ob.mask] = c
+    lab[~alpha] = 0
+    return lab
+
+
+def simulate_view(engine: Engine, emb: Embedding, alpha: np.ndarray, gt: np.ndarray,
+                  start: np.ndarray, prompts: dict[int, ClassPrompt] | None = None,
+                  target: float = 0.85, cap: int = CAP, on_click=None) -> ViewResult:
+    """Label one view: every ground-truth class (largest first) clicked until its IoU on the
+    composed label map reaches ``target`` or ``cap`` clicks. ``gt`` uses IGNORE (255) for
+    unknown pixels, which are not scored. ``on_click(cls, click, labels)`` is called after each
+    click with the composed map (for propagation and budget snapshots)."""
+    alpha = alpha.astype(bool)
+    valid = alpha & (gt != IGNORE)
+    prompts = dict(prompts or {})
+    objects: dict[int, _Object] = {}
+    for c, p in prompts.items():
+        if p.apply:
+            ob = objects[c] = _Object(p)
+            ob.predict(engine, emb, alpha)
+    lab = compose(start, alpha, objects)
+    classes, counts = np.unique(gt[valid], return_counts=True)
+    order = [int(c) for c in classes[np.lexsort((classes, -counts))]]
+    clicks: dict[int, int] = {}
+    capped = []
+    for c in order:
+        g = gt == c
+        n = 0
+        while iou(lab == c, g, valid) < target:
+            if n >= cap:
+                capped.append(c)
+                break
+            click = next_click(lab == c, g, valid)
+            if click is None:
+                break
+            ob = objects.pop(c, None) or _Object(prompts.get(c, ClassPrompt()))
+            objects[c] = ob  # the class just clicked goes on top
+            ob.clicks.append(click)
+            ob.predict(engine, emb, alpha)
+            n += 1
+            lab = compose(start, alpha, objects)
+            if on_click is not None:
+                on_click(c, click, lab)
+        clicks[c] = n
+    ious = {c: iou(lab == c, gt == c, valid) for c in order}
+    return ViewResult(lab, clicks, ious, capped)
