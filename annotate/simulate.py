@@ -55,6 +55,9 @@ class ViewResult:
     clicks: dict[int, int]  # clicks spent per ground-truth class
     iou: dict[int, float]  # final IoU per ground-truth class (on the composed map)
     capped: list[int]  # classes that used the cap without reaching the target
+    # per threshold, per class: clicks until its IoU first reached the threshold (the cap if it
+    # never did): NoC at lower thresholds from the same click sequence, as RITM counts them
+    reached: dict[float, dict[int, int]] = field(default_factory=dict)
 
 
 def iou(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> float:
@@ -165,7 +168,8 @@ def compose(start: np.ndarray, alpha: np.ndarray, objects: dict[int, _Object]) -
 
 def simulate_view(engine: Engine, emb: Embedding, alpha: np.ndarray, gt: np.ndarray,
                   start: np.ndarray, prompts: dict[int, ClassPrompt] | None = None,
-                  target: float = 0.85, cap: int = CAP, on_click=None) -> ViewResult:
+                  target: float = 0.85, cap: int = CAP, on_click=None,
+                  thresholds: tuple[float, ...] = ()) -> ViewResult:
     """Label one view: every ground-truth class (largest first) clicked until its IoU on the
     composed label map reaches ``target`` or ``cap`` clicks. ``gt`` uses IGNORE (255) for
     unknown pixels, which are not scored. ``on_click(cls, click, labels)`` is called after each
@@ -183,10 +187,17 @@ def simulate_view(engine: Engine, emb: Embedding, alpha: np.ndarray, gt: np.ndar
     order = [int(c) for c in classes[np.lexsort((classes, -counts))]]
     clicks: dict[int, int] = {}
     capped = []
+    reached: dict[float, dict[int, int]] = {t: {} for t in thresholds}
     for c in order:
         g = gt == c
         n = 0
-        while iou(lab == c, g, valid) < target:
+        while True:
+            now = iou(lab == c, g, valid)
+            for t in thresholds:
+                if now >= t:
+                    reached[t].setdefault(c, n)
+            if now >= target:
+                break
             if n >= cap:
                 capped.append(c)
                 break
@@ -202,5 +213,7 @@ def simulate_view(engine: Engine, emb: Embedding, alpha: np.ndarray, gt: np.ndar
             if on_click is not None:
                 on_click(c, click, lab)
         clicks[c] = n
+        for t in thresholds:
+            reached[t].setdefault(c, cap)  # stopped (cap or target) before reaching t
     ious = {c: iou(lab == c, gt == c, valid) for c in order}
-    return ViewResult(lab, clicks, ious, capped)
+    return ViewResult(lab, clicks, ious, capped, reached)

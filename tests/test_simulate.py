@@ -155,3 +155,15 @@ def test_mask_prompt_round_trips_through_sam_frame():
     back = OnnxSamEngine._low_res_to_image(types.SimpleNamespace(family="sam"), low, emb) > 0
     assert iou(back, m) > 0.97
     assert (low[192:] < 0).all()  # padding rows below the resized image stay background
+
+
+def test_noc_at_lower_thresholds_from_one_click_sequence():
+    gt, sq, alpha, start, emb = _view()
+    # IoU 0, 1/3, 2/3, 1 after 0..3 clicks; a threshold never reached before the stop counts
+    # the cap, a threshold reached before the first click counts 0.
+    r = simulate_view(RowsEngine(sq), emb, alpha, gt, start, target=0.9,
+                      thresholds=(0.3, 0.6, 0.9, 0.95))
+    assert {t: r.reached[t][5] for t in (0.3, 0.6, 0.9, 0.95)} == {0.3: 1, 0.6: 2, 0.9: 3, 0.95: 3}
+    assert r.reached[0.3][3] == 0
+    r = simulate_view(RowsEngine(sq), emb, alpha, gt, start, target=0.9, cap=2, thresholds=(0.6, 0.9))
+    assert r.reached[0.6][5] == 2 and r.reached[0.9][5] == 2 and r.capped == [5]

@@ -1,0 +1,456 @@
+"""Annotation effort: simulated clicks to label synthetic humans, per-view tool vs propagation.
+
+    PYTHONPATH=. .venv/bin/python bench/bench_label_effort.py [--scans 6] [--seed 11]
+        [--engines classical,sam] [--encoder E.onnx --decoder D.onnx] [--work DIR]
+
+Scans: ``hcdata synth`` humans (seed 11: the tests use 0, 4 and 7), rendered at 128² with the
+36-view rig; the 8 views ``annotate`` picks by default (session.select_views). Ground truth: the
+``gt_labels`` pass when the render has it, else drawn here from synth's ``gt_parts.npy`` with the
+renderer's own face-id draw and the ``parts`` pass's nearest-corner rule (:func:`render_gt`).
+
+The annotator is annotate/simulate.py (RITM/SimpleClick protocol, 20 clicks per class per view).
+Views are labelled in the order select_views gives; in each, every ground-truth class, largest
+first. Modes (start map and automatic prompts of a view, from the views finished before it):
+  a  per view: nothing is carried between views (what a per-image tool gives);
+  b  3D click propagation as annotate does today: each click lifted through depth and added to
+     the views not yet labelled that see its surface point (session.propagate_point rule);
+  c  mask propagation: each finished view's labels warped into the next view through depth
+     (consistency.warp_labels); each warped class becomes that class's prompt there (interior
+     points of its parts + the warped mask as mask_input) and the engine's mask its start;
+  d  c over a pre-label map (classes the warp does not bring start from the pre-labels);
+  e  d with fusion: the warped labels of all finished views are the start labels themselves
+     (over the pre-labels); clicks refine them, prompted with their mask.
+NoC@t: clicks per scan with every class stopping at IoU t (a capped class counts 20).
+mIoU@B: the scan's 8 label maps after its B-th click in the t = 0.90 run (views not reached yet
+hold their start map; a run that ends before B clicks counts its final maps).
+mIoU: per scan, classes present in its ground truth, pixels pooled over the 8 views, scan
+pixels only (background outside the scan mask is given), then averaged over scans.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+os.environ.setdefault("PYGLET_HEADLESS", "1")
+
+from annotate import consistency  # noqa: E402
+from annotate.engine import make_engine  # noqa: E402
+from annotate.session import _view_cos, select_views  # noqa: E402
+from annotate.simulate import CAP, ClassPrompt, Click, interior_points, simulate_view  # noqa: E402
+from hcdata.classes import CLASS_NAMES, IGNORE, NUM_CLASSES, body_prior_labels  # noqa: E402
+from hcdata.renders import load_scan  # noqa: E402
+
+MODES = ("a", "b", "c", "d", "e")
+IMPL = {
+    "a": "per view, no propagation",
+    "b": "clicks lifted through depth (session.propagate_point)",
+    "c": "masks warped through depth (consistency.warp_labels; hcdata.labels not on this branch)",
+    "d": "c + pre-labels",
+    "e": "d + fusion = warped labels of all finished views as start labels (warp_labels)",
+}
+
+
+# ---------------------------------------------------------------- data
+def prepare(work: Path, n: int, seed: int, size: int) -> list[Path]:
+    """Synth humans + 36-view renders under ``work`` (reused when already there)."""
+    from hcdata.render import RenderOptions, render_all
+    from hcdata.render.rig import RigConfig
+    from hcdata.scans import discover_scans
+    from hcdata.synth import write_samples
+
+    samples, renders = work / "samples", work / "renders"
+    if not samples.is_dir() or len(list(samples.iterdir())) < n:
+        write_samples(samples, n, seed=seed)
+    ids = sorted(p.name for p in samples.iterdir() if p.is_dir())[:n]
+    res = render_all([s for s in discover_scans(samples) if s.scan_id in ids], renders,
+                     RenderOptions(rig=RigConfig(width=size, height=size)))
+    bad = [(r.scan_id, r.reason) for r in res if r.status == "failed"]
+    if bad:
+        raise SystemExit(f"bench: render failed: {bad}")
+    return [renders / i for i in ids]
+
+
+def render_gt(scan, views: list[str]) -> dict[str, np.ndarray]:
+    """Ground-truth class maps from the scan's ``gt_parts.npy`` (one class per mesh vertex),
+    drawn like the ``parts`` pass: the renderer's exact triangle ids, then the label of the
+    triangle corner nearest the hit."""
+    from hcdata.geometry import transform_points
+    from hcdata.render import shading
+    from hcdata.render.raster_gl import FaceIdRenderer
+    from hcdata.scans import load_scan_mesh
+
+    mesh_path = Path(scan.meta["source"]["mesh"])
+    gt_path = mesh_path.parent / "gt_parts.npy"
+    if not gt_path.is_file():
+        raise SystemExit(f"bench: {gt_path}: no ground truth beside the scan's mesh")
+    mesh = load_scan_mesh(mesh_path)
+    gt = np.load(gt_path, allow_pickle=False)
+    if gt.shape != (len(mesh.vertices),) or gt.max() >= NUM_CLASSES:
+        raise SystemExit(f"bench: {gt_path}: {gt.shape} labels (max {gt.max()}) for "
+                         f"{len(mesh.vertices)} mesh vertices")
+    verts = transform_points(scan.normalization.matrix, mesh.vertices)
+    surf = shading.Surface.from_arrays(verts, mesh.faces, vertex_labels=gt.astype(np.uint8))
+    cam0 = scan.camera(views[0])
+    out = {}
+    with FaceIdRenderer(cam0.width, cam0.height) as r:
+        r.set_mesh("scan", verts, mesh.faces, double_sided=bool(scan.meta["stats"]["double_sided"]))
+        for v in views:
+            cam = scan.camera(v)
+            hits = shading.intersect(surf, r.face_ids("scan", cam.K, cam.w2c), cam.K, cam.w2c)
+            out[v] = shading.scatter(hits, shading.labels(surf, hits), 0, np.uint8)
+    return out
+
+
+class ScanData:
+    """One scan's 8 views: pixels, ground truth, pre-labels, and per-engine embeddings."""
+
+    def __init__(self, scan_dir: Path):
+        self.scan = load_scan(scan_dir)
+        self.views = select_views(self.scan)
+        s = self.scan
+        self.px = {v: {"cam": s.camera(v), "rgb": s.read(v, "rgb"), "alpha": s.read(v, "alpha") > 0,
+                       "depth": s.read(v, "depth")} for v in self.views}
+        self.gt_source = "gt_labels pass" if "gt_labels" in s.passes else "drawn from gt_parts.npy"
+        gts = ({v: s.read_stored(v, "gt_labels") for v in self.views} if "gt_labels" in s.passes
+               else render_gt(s, self.views))
+        for v, p in self.px.items():
+            if "gt_labels" not in s.passes and not np.array_equal(gts[v] > 0, p["alpha"]):
+                raise SystemExit(f"bench: {s.path}/{v}: ground-truth draw does not cover the alpha pass")
+            p["gt"] = np.where(p["alpha"], gts[v], IGNORE).astype(np.uint8)
+            p["valid"] = p["alpha"] & (p["gt"] != IGNORE)
+        self.prelabels = {"body": {v: body_prior_labels(self.px[v]["alpha"], s.read(v, "parts"))
+                                   for v in self.views}}
+        if "prior" in s.passes:  # garment-aware prior (branch `prior`), when rendered
+            self.prelabels["garment"] = {v: s.read_stored(v, "prior") for v in self.views}
+        self.embs: dict[str, dict] = {}
+
+    def embed(self, key: str, engine) -> dict:
+        if key not in self.embs:
+            self.embs[key] = {v: engine.encode(self.px[v]["rgb"]) for v in self.views}
+        return self.embs[key]
+
+    def warp(self, u: str, finished: dict[str, np.ndarray]) -> np.ndarray:
+        """Labels of the finished views warped into view u (255 where none reaches)."""
+        p = self.px[u]
+        if not finished:
+            return np.where(p["alpha"], IGNORE, 0).astype(np.uint8)
+        srcs = sorted(finished, key=lambda s: -_view_cos(p["cam"], self.px[s]["cam"]))
+        sources = [(self.px[s]["cam"].K, self.px[s]["cam"].w2c, self.px[s]["depth"], finished[s])
+                   for s in srcs]
+        w = consistency.warp_labels(p["cam"].K, p["cam"].w2c, p["depth"], sources)
+        return np.where(p["alpha"], w, 0).astype(np.uint8)
+
+
+def scan_miou(sd: ScanData, maps: dict[str, np.ndarray]) -> float:
+    """Mean over the scan's ground-truth classes of IoU pooled over its views (scan pixels)."""
+    conf = np.zeros((NUM_CLASSES, 256), np.int64)
+    for v in sd.views:
+        p = sd.px[v]
+        g, m = p["gt"][p["valid"]].astype(np.int64), maps[v][p["valid"]].astype(np.int64)
+        conf += np.bincount(g * 256 + m, minlength=NUM_CLASSES * 256).reshape(NUM_CLASSES, 256)
+    present = np.flatnonzero(conf.sum(1))
+    inter = conf[present, present]
+    union = conf[present].sum(1) + conf[:, present].sum(0) - inter
+    return float(np.mean(inter / union))
+
+
+# ---------------------------------------------------------------- one simulated annotation
+def start_state(sd: ScanData, u: str, mode: str, finished: dict, propagated: dict,
+                prelabel: str | None) -> tuple[np.ndarray, dict[int, ClassPrompt]]:
+    """The view's start map and automatic prompts in a mode (module docstring)."""
+    p = sd.px[u]
+    empty = np.where(p["alpha"], IGNORE, 0).astype(np.uint8)
+    if mode == "a":
+        return empty, {}
+    if mode == "b":
+        return empty, {c: ClassPrompt(points=list(pts), apply=True)
+                       for c, pts in propagated[u].items() if any(q.positive for q in pts)}
+    warped = sd.warp(u, finished)
+    inside = p["alpha"] & (warped != IGNORE)
+    classes = [int(c) for c in np.unique(warped[inside])]
+    prompts = {c: ClassPrompt(interior_points(warped == c), warped == c, apply=True) for c in classes}
+    if mode == "c":
+        return empty, prompts
+    pre = sd.prelabels[prelabel][u].copy()
+    pre[~p["alpha"]] = 0
+    if mode == "e":
+        pre[inside] = warped[inside]
+        prompts = {}
+    for c in np.unique(pre[p["alpha"] & (pre != IGNORE)]):
+        c = int(c)
+        if c not in prompts:  # clicked later: prompted with its start mask
+            prompts[c] = ClassPrompt(interior_points(pre == c), pre == c, apply=False)
+    return pre, prompts
+
+
+def run_scan(sd: ScanData, engine, embs: dict, mode: str, budgets: tuple[int, ...] = (),
+             prelabel: str | None = None, target: float = 0.90,
+             thresholds: tuple[float, ...] = (0.85, 0.90)) -> dict:
+    """One simulated annotation of a scan; NoC at every threshold from its one click sequence."""
+    finished: dict[str, np.ndarray] = {}
+    propagated = {v: {} for v in sd.views}
+    snaps: dict[int, float] = {}
+    state = {"clicks": 0, "view": None}
+    noc = {t: 0 for t in thresholds}
+    capped = 0
+
+    def current_maps(lab_now):
+        maps = dict(finished)
+        if state["view"] is not None:
+            maps[state["view"]] = lab_now
+        for u in sd.views:
+            if u not in maps:  # not reached yet: its start map as of now
+                start, prompts = start_state(sd, u, mode, finished, propagated, prelabel)
+                maps[u] = simulate_view(engine, embs[u], sd.px[u]["alpha"], sd.px[u]["gt"], start,
+                                        prompts, target=0.0).labels
+        return maps
+
+    def on_click(c, click, lab):
+        state["clicks"] += 1
+        v = state["view"]
+        if mode == "b":
+            pv = sd.px[v]
+            X = consistency.lift(pv["cam"].K, pv["cam"].w2c, pv["depth"], click.x, click.y)
+            for u in sd.views:
+                if X is None or u in finished or u == v:
+                    continue
+                pu = sd.px[u]
+                hit = consistency.visible_at(pu["cam"].K, pu["cam"].w2c, pu["depth"], X)
+                if hit is not None:
+                    propagated[u].setdefault(c, []).append(Click(hit[0], hit[1], click.positive))
+        if state["clicks"] in budgets:
+            snaps[state["clicks"]] = scan_miou(sd, current_maps(lab))
+
+    if 0 in budgets:
+        snaps[0] = scan_miou(sd, current_maps(None))
+    for v in sd.views:
+        state["view"] = v
+        start, prompts = start_state(sd, v, mode, finished, propagated, prelabel)
+        r = simulate_view(engine, embs[v], sd.px[v]["alpha"], sd.px[v]["gt"], start, prompts,
+                          target=target, cap=CAP, on_click=on_click, thresholds=thresholds)
+        finished[v] = r.labels
+        capped += len(r.capped)
+        for t in thresholds:
+            noc[t] += sum(r.reached[t].values())
+    for b in budgets:
+        snaps.setdefault(b, scan_miou(sd, finished))
+    return {"noc": noc, "clicks": state["clicks"], "miou": scan_miou(sd, finished),
+            "snapshots": snaps, "capped": capped, "maps": finished}
+
+
+# ---------------------------------------------------------------- one scan, all runs (a worker)
+def export_tiny_sam(out_dir: Path) -> tuple[Path, Path]:
+    """The tests' tiny SAM-format pair (tests/_annot_fixtures.py: official I/O names, masks are
+    discs around the positive points minus discs around the negative ones, in SAM's 1024 frame),
+    with the same logits computed cheaper (the tests' graph costs 60 ms a call on one core):
+    the nearest positive and nearest negative point per cell once instead of per radius
+    (max_p (r - d_p) = r - min_p d_p; identical whenever a positive point is given, which the
+    simulator always does), and the full-size ``masks`` output resized straight from the 256²
+    logits instead of through 1024² (annotate's engine rebuilds masks from ``low_res_masks``)."""
+    import torch
+    import torch.nn.functional as Fn
+
+    import _annot_fixtures as F
+
+    enc_p, _ = F.export_tiny_sam(out_dir)
+
+    class Dec(torch.nn.Module):
+        def forward(self, image_embeddings, point_coords, point_labels, mask_input,
+                    has_mask_input, orig_im_size):
+            g = torch.arange(256, dtype=torch.float32) * 4.0 + 2.0  # cell centres, 1024 frame
+            pc, lab = point_coords[0] + 0.5, point_labels[0]
+            d2 = (g[None, None, :] - pc[:, 0, None, None]) ** 2 + (g[None, :, None] - pc[:, 1, None, None]) ** 2
+            big = 1e12
+            dpos = torch.sqrt((d2 + big * (lab != 1).float()[:, None, None]).min(0).values)
+            dneg = torch.sqrt((d2 + big * (lab != 0).float()[:, None, None]).min(0).values)
+            cut = torch.clamp(dneg - F.NEG_RADIUS, max=1e4)  # no negative point: no cut
+            low = torch.stack([torch.minimum(r - dpos, cut) / 4.0 for r in F.RADII])[None]
+            low = low + 1e-6 * (image_embeddings.mean() + has_mask_input * mask_input.mean())
+            iou = torch.tensor(F.IOUS)[None] + F.FEEDBACK_IOU * has_mask_input
+            hw = orig_im_size.to(torch.int64)
+            return Fn.interpolate(low, size=(hw[0], hw[1]), mode="bilinear"), iou, low
+
+    dec_p = Path(out_dir) / "tiny_decoder_lowres.onnx"
+    args = (torch.randn(1, 256, 64, 64), torch.rand(1, 3, 2) * 500, torch.tensor([[1.0, 0.0, -1.0]]),
+            torch.zeros(1, 1, 256, 256), torch.zeros(1), torch.tensor([480.0, 640.0]))
+    torch.onnx.export(Dec(), args, str(dec_p), dynamo=False, opset_version=17,
+                      input_names=["image_embeddings", "point_coords", "point_labels",
+                                   "mask_input", "has_mask_input", "orig_im_size"],
+                      output_names=["masks", "iou_predictions", "low_res_masks"],
+                      dynamic_axes={"point_coords": {1: "n"}, "point_labels": {1: "n"}})
+    return enc_p, dec_p
+
+
+def make_engines(specs: list[tuple[str, str | None, str | None]]):
+    # one thread each: the scans run in parallel processes
+    return [(name, make_engine(Path(e) if e else None, Path(d) if d else None, threads=1))
+            for name, e, d in specs]
+
+
+def confusion(sd: ScanData, maps: dict[str, np.ndarray]) -> np.ndarray:
+    conf = np.zeros((NUM_CLASSES, 256), np.int64)
+    for v in sd.views:
+        p = sd.px[v]
+        g, m = p["gt"][p["valid"]].astype(np.int64), maps[v][p["valid"]].astype(np.int64)
+        conf += np.bincount(g * 256 + m, minlength=NUM_CLASSES * 256).reshape(NUM_CLASSES, 256)
+    return conf
+
+
+def bench_scan(job) -> dict:
+    scan_dir, specs, modes, budgets = job
+    sd = ScanData(Path(scan_dir))
+    out = {"scan": sd.scan.scan_id, "views": sd.views, "gt_source": sd.gt_source,
+           "prelabels": {k: {"miou": scan_miou(sd, m), "conf": confusion(sd, m),
+                             "coverage": float(np.mean([(m[v] != IGNORE)[sd.px[v]["valid"]].mean()
+                                                        for v in sd.views]))}
+                         for k, m in sd.prelabels.items()},
+           "runs": {}}
+    for ename, engine in make_engines(specs):
+        embs = {v: engine.encode(sd.px[v]["rgb"]) for v in sd.views}
+        for mode in modes:
+            for pre in (sd.prelabels if mode in ("d", "e") else [None]):
+                t0 = time.perf_counter()
+                r = run_scan(sd, engine, embs, mode, budgets + (0,), pre)
+                r["conf"] = confusion(sd, r.pop("maps"))
+                r["seconds"] = time.perf_counter() - t0
+                out["runs"][(ename, mode, pre)] = r
+    return out
+
+
+# ---------------------------------------------------------------- the table
+def engine_specs(names: list[str], args, tmp: Path) -> list[tuple[str, str | None, str | None]]:
+    out = []
+    for name in names:
+        if name == "classical":
+            out.append(("classical (GrabCut)", None, None))
+        elif name == "sam":
+            if args.encoder:
+                out.append((f"SAM ONNX ({Path(args.encoder).name})", str(args.encoder), str(args.decoder)))
+            else:
+                enc, dec = export_tiny_sam(tmp / "tiny_sam")
+                out.append(("tiny SAM-format ONNX (tests' disc model)", str(enc), str(dec)))
+        else:
+            raise SystemExit(f"bench: unknown engine {name!r} (classical, sam)")
+    return out
+
+
+def miou_of(conf: np.ndarray) -> dict[str, float]:
+    out = {}
+    for c in np.flatnonzero(conf.sum(1)):
+        union = conf[c].sum() + conf[:, c].sum() - conf[c, c]
+        out[CLASS_NAMES[c]] = round(float(conf[c, c] / union), 3)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scans", type=int, default=6)
+    ap.add_argument("--seed", type=int, default=11, help="hcdata synth seed (tests use 0, 4, 7)")
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--engines", default="classical,sam")
+    ap.add_argument("--encoder", type=Path, help="a real SAM encoder .onnx (else the tiny model)")
+    ap.add_argument("--decoder", type=Path)
+    ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--budgets", default="5,10,20")
+    ap.add_argument("--workers", type=int, default=2, help="scans in parallel (processes)")
+    ap.add_argument("--work", type=Path, help="keep scans and renders here (default: a temp dir)")
+    ap.add_argument("--json", type=Path, help="write all numbers here")
+    args = ap.parse_args()
+    if bool(args.encoder) != bool(args.decoder):
+        raise SystemExit("bench: --encoder and --decoder go together")
+    for p in (args.encoder, args.decoder):
+        if p is not None and not p.is_file():
+            raise SystemExit(f"bench: {p}: no such file")
+    modes = [m for m in args.modes.split(",") if m]
+    if set(modes) - set(MODES):
+        raise SystemExit(f"bench: modes are {MODES}")
+    budgets = tuple(int(b) for b in args.budgets.split(","))
+    t_all = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmpd:
+        tmp = Path(tmpd)
+        work = args.work or tmp / "work"
+        t0 = time.perf_counter()
+        dirs = prepare(work, args.scans, args.seed, args.size)
+        specs = engine_specs(args.engines.split(","), args, tmp)
+        print(f"{len(dirs)} scans rendered at {args.size}² in {time.perf_counter() - t0:.1f} s", flush=True)
+        jobs = [(str(d), specs, modes, budgets) for d in dirs]
+        if args.workers > 1:
+            import multiprocessing as mp
+
+            with mp.get_context("spawn").Pool(min(args.workers, len(jobs))) as pool:
+                scans = pool.map(bench_scan, jobs)
+        else:
+            scans = [bench_scan(j) for j in jobs]
+    report(scans, specs, modes, budgets, args)
+    print(f"\ntotal {time.perf_counter() - t_all:.0f} s wall on {platform.node()} "
+          f"({os.cpu_count()} cores, {platform.machine()}), --workers {args.workers}")
+
+
+def report(scans: list[dict], specs, modes, budgets, args) -> None:
+    print(f"views per scan: {scans[0]['views']}; ground truth: {scans[0]['gt_source']}")
+    print("\npre-label sources against ground truth (8 views per scan, scan pixels):")
+    sources = [k for k in scans[0]["prelabels"] if all(k in s["prelabels"] for s in scans)]
+    for src in sources:
+        mi = [s["prelabels"][src]["miou"] for s in scans]
+        cov = np.mean([s["prelabels"][src]["coverage"] for s in scans])
+        print(f"  {src}: mIoU {np.mean(mi):.3f} (per scan {', '.join(f'{m:.2f}' for m in mi)}), "
+              f"coverage {cov:.2f}")
+        print("    pooled per class:", miou_of(sum(s["prelabels"][src]["conf"] for s in scans)))
+    table = {}
+    for ename, _e, _d in specs:
+        rows = []
+        for mode in modes:
+            for pre in (sources if mode in ("d", "e") else [None]):
+                runs = [s["runs"][(ename, mode, pre)] for s in scans]
+                rows.append({
+                    "mode": mode, "prelabel": pre, "implementation": IMPL[mode],
+                    "noc85": float(np.mean([r["noc"][0.85] for r in runs])),
+                    "noc90": float(np.mean([r["noc"][0.90] for r in runs])),
+                    "clicks": float(np.mean([r["clicks"] for r in runs])),
+                    "miou_end": float(np.mean([r["miou"] for r in runs])),
+                    "capped": int(sum(r["capped"] for r in runs)),
+                    "miou_at": {b: float(np.mean([r["snapshots"][b] for r in runs]))
+                                for b in (0,) + budgets},
+                    "noc85_per_scan": [r["noc"][0.85] for r in runs],
+                    "seconds": round(sum(r["seconds"] for r in runs), 1)})
+        table[ename] = rows
+        print_table(ename, rows, budgets)
+    if args.json:
+        from hcdata.format import atomic_write_json
+
+        atomic_write_json(args.json, {"scans": [s["scan"] for s in scans], "table": table})
+
+
+def print_table(ename: str, rows: list[dict], budgets) -> None:
+    base = next((r for r in rows if r["mode"] == "a"), None)
+    print(f"\nengine: {ename}")
+    head = ["mode", "NoC@85", "NoC@90", "NoC@85 / a", "mIoU end", "capped classes"]
+    head += [f"mIoU@{b}" for b in (0,) + tuple(budgets)] + ["CPU s"]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for r in rows:
+        ratio = f"{r['noc85'] / base['noc85']:.2f}" if base and base["noc85"] else "-"
+        name = r["mode"] + (f" ({r['prelabel']} pre-labels)" if r["prelabel"] else "")
+        cells = [name, f"{r['noc85']:.0f}", f"{r['noc90']:.0f}", ratio, f"{r['miou_end']:.3f}",
+                 str(r["capped"])] + [f"{r['miou_at'][b]:.3f}" for b in (0,) + tuple(budgets)]
+        print("| " + " | ".join(cells + [f"{r['seconds']:.0f}"]) + " |")
+    c = next((r for r in rows if r["mode"] == "c"), None)
+    for r in rows:
+        if r["prelabel"] and c:
+            print(f"  {r['mode']}: pre-labels '{r['prelabel']}' save {c['noc85'] - r['noc85']:.0f} "
+                  f"clicks per scan at NoC@85 against c")
+
+
+if __name__ == "__main__":
+    main()
