@@ -167,3 +167,83 @@ def test_noc_at_lower_thresholds_from_one_click_sequence():
     assert r.reached[0.3][3] == 0
     r = simulate_view(RowsEngine(sq), emb, alpha, gt, start, target=0.9, cap=2, thresholds=(0.6, 0.9))
     assert r.reached[0.6][5] == 2 and r.reached[0.9][5] == 2 and r.capped == [5]
+
+
+def _brute_force_click(pred, gt):
+    """Independent reference: components by flood fill, exact Euclidean distance from each pixel
+    centre to the nearest pixel outside the region (the one-pixel ring around the image
+    included), first maximum in row-major order."""
+    h, w = gt.shape
+    best = None
+    for positive, err in ((True, gt & ~pred), (False, pred & ~gt)):
+        seen = np.zeros_like(err)
+        for y0, x0 in zip(*np.nonzero(err)):
+            if seen[y0, x0]:
+                continue
+            comp, stack = [], [(y0, x0)]
+            seen[y0, x0] = True
+            while stack:
+                y, x = stack.pop()
+                comp.append((y, x))
+                for dy in (-1, 0, 1):
+                    for dx in (-1, 0, 1):
+                        yy, xx = y + dy, x + dx
+                        if 0 <= yy < h and 0 <= xx < w and err[yy, xx] and not seen[yy, xx]:
+                            seen[yy, xx] = True
+                            stack.append((yy, xx))
+            if best is None or len(comp) > len(best[0]):
+                best = (comp, positive)
+    comp, positive = best
+    region = np.zeros((h + 2, w + 2), bool)
+    for y, x in comp:
+        region[y + 1, x + 1] = True
+    oy, ox = np.nonzero(~region)
+    dist = {(y, x): np.sqrt(((oy - y - 1) ** 2 + (ox - x - 1) ** 2).min()) for y, x in comp}
+    top = max(dist.values())
+    y, x = min(p for p, d in dist.items() if d == top)
+    return x + 0.5, y + 0.5, positive
+
+
+def test_next_click_matches_brute_force_on_random_blobs():
+    import cv2
+
+    rng = np.random.default_rng(3)
+    for _ in range(25):
+        # smooth random blobs: irregular outlines where Euclidean and city-block maxima differ
+        a = cv2.GaussianBlur(rng.random((24, 28)).astype(np.float32), (0, 0), 2.5)
+        b = cv2.GaussianBlur(rng.random((24, 28)).astype(np.float32), (0, 0), 2.5)
+        gt, pred = a > np.quantile(a, 0.55), b > np.quantile(b, 0.6)
+        c = next_click(pred, gt)
+        assert (c.x, c.y, c.positive) == _brute_force_click(pred, gt)
+
+
+class RegionEngine:
+    """Fake engine: the mask is the union of the regions that contain a positive point."""
+
+    family = "classical"
+
+    def __init__(self, regions: list[tuple[np.ndarray, np.ndarray]]):
+        self.regions = regions  # (where a point lands, the mask it gives)
+
+    def predict(self, emb, coords, labels, mask_input=None, region=None):
+        m = np.zeros(self.regions[0][0].shape, bool)
+        for (x, y), lb in zip(coords, labels):
+            for where, mask in self.regions:
+                if lb > 0 and where[int(y), int(x)]:
+                    m |= mask
+        return Prediction(m[None], np.zeros(1), np.zeros((1, 256, 256), np.float32), 0)
+
+
+def test_the_class_just_clicked_is_on_top():
+    shape = (20, 20)
+    sq, extra = square(shape, 2, 2, 8), square(shape, 14, 14, 4)
+    gt = np.where(sq, 5, np.where(extra, 7, 3)).astype(np.uint8)
+    start = np.where(sq | extra, 255, 3).astype(np.uint8)
+    # Both classes come with propagated prompts; class 7's (applied later, so above) leaks over
+    # class 5's square; class 5's click must bring its mask back on top.
+    eng = RegionEngine([(sq, sq), (extra, sq | extra)])
+    prompts = {5: ClassPrompt(points=[Click(5.5, 5.5, True)], apply=True),
+               7: ClassPrompt(points=[Click(15.5, 15.5, True)], apply=True)}
+    r = simulate_view(eng, Embedding({}, shape, shape), np.ones(shape, bool), gt, start, prompts,
+                      target=0.9)
+    assert r.clicks == {3: 0, 5: 1, 7: 0} and r.iou[5] == 1.0 and r.iou[7] == 1.0
