@@ -14,12 +14,20 @@ first. Modes (start map and automatic prompts of a view, from the views finished
   a  per view: nothing is carried between views (what a per-image tool gives);
   b  3D click propagation as annotate does today: each click lifted through depth and added to
      the views not yet labelled that see its surface point (session.propagate_point rule);
-  c  mask propagation: each finished view's labels warped into the next view through depth
-     (consistency.warp_labels); each warped class becomes that class's prompt there (interior
-     points of its parts + the warped mask as mask_input) and the engine's mask its start;
-  d  c over a pre-label map (classes the warp does not bring start from the pre-labels);
-  e  d with fusion: the warped labels of all finished views are the start labels themselves
-     (over the pre-labels); clicks refine them, prompted with their mask.
+  c  mask propagation: the finished views' labels carried into the next view - through the
+     scan's triangles when hcdata.labels and the face_id pass are there (per-triangle vote of
+     the finished views, 2 rings of fill for triangles too small to hold a pixel, as
+     propagate_mask), else warped through depth (consistency.warp_labels); each carried class
+     becomes that class's prompt there (interior points of its parts + the carried mask as
+     mask_input) and the engine's answer its start;
+  d  c over a pre-label map (classes nothing carries start from the pre-labels); pre-labels:
+     the body prior (``parts`` pass) and, when rendered, the garment-aware ``prior`` pass;
+  e  d with fusion: the fused labels of the finished views (hcdata.labels.fuse_maps: every
+     triangle no finished view saw filled from its neighbours; fallback warp_labels) are the
+     start labels themselves, over the pre-labels; clicks refine them, prompted with their mask.
+A clicked class's mask is the engine's answer to its prompt and replaces the start's pixels of
+that class; the classical engine takes no mask prompt, so its first click re-segments the class
+from points alone.
 NoC@t: clicks per scan with every class stopping at IoU t (a capped class counts 20).
 mIoU@B: the scan's 8 label maps after its B-th click in the t = 0.90 run (views not reached yet
 hold their start map; a run that ends before B clicks counts its final maps).
@@ -52,12 +60,19 @@ from hcdata.classes import CLASS_NAMES, IGNORE, NUM_CLASSES, body_prior_labels  
 from hcdata.renders import load_scan  # noqa: E402
 
 MODES = ("a", "b", "c", "d", "e")
-IMPL = {
+IMPL = {  # which code each mode runs; (c)-(e) depend on whether hcdata.labels is there
     "a": "per view, no propagation",
     "b": "clicks lifted through depth (session.propagate_point)",
-    "c": "masks warped through depth (consistency.warp_labels; hcdata.labels not on this branch)",
-    "d": "c + pre-labels",
-    "e": "d + fusion = warped labels of all finished views as start labels (warp_labels)",
+    "surface": {
+        "c": "masks lifted to the scan's triangles (hcdata.labels vote, 2 rings of fill) and drawn",
+        "d": "c + pre-labels",
+        "e": "d + fusion: hcdata.labels.fuse_maps of the finished views as start labels",
+    },
+    "warp": {
+        "c": "masks warped through depth (annotate.consistency.warp_labels)",
+        "d": "c + pre-labels",
+        "e": "d + warped labels of all finished views as start labels (warp_labels)",
+    },
 }
 
 
@@ -134,17 +149,48 @@ class ScanData:
         if "prior" in s.passes:  # garment-aware prior (branch `prior`), when rendered
             self.prelabels["garment"] = {v: s.read_stored(v, "prior") for v in self.views}
         self.embs: dict[str, dict] = {}
+        self.surf = None  # hcdata.labels' view of the scan's triangles, when rendered with face_id
+        try:
+            from hcdata.labels.surface import open_surface
+        except ImportError:
+            open_surface = None
+        if open_surface is not None and "face_id" in s.passes:
+            self.surf = open_surface(s)
+        self.impl = "surface" if self.surf is not None else "warp"
+        self._lifted: dict = {}
 
     def embed(self, key: str, engine) -> dict:
         if key not in self.embs:
             self.embs[key] = {v: engine.encode(self.px[v]["rgb"]) for v in self.views}
         return self.embs[key]
 
-    def warp(self, u: str, finished: dict[str, np.ndarray]) -> np.ndarray:
-        """Labels of the finished views warped into view u (255 where none reaches)."""
+    def carried(self, u: str, finished: dict[str, np.ndarray], fuse: bool) -> np.ndarray:
+        """Labels of the finished views in view u (255 where none applies): through the scan
+        surface when hcdata.labels is there (``fuse``: fuse_maps, every unseen triangle filled
+        from its neighbours; else the vote with 2 rings of fill, the reach of propagate_mask),
+        else warped through depth. Cached per set of finished views (reset by run_scan)."""
         p = self.px[u]
         if not finished:
             return np.where(p["alpha"], IGNORE, 0).astype(np.uint8)
+        if self.surf is None:
+            return self.warp(u, finished)
+        from hcdata.labels.fuse import fuse_maps
+        from hcdata.labels.surface import face_labels, fill_unseen, render_labels, seen_faces, vote
+
+        key = (tuple(finished), fuse)
+        if key not in self._lifted:
+            if fuse:
+                self._lifted[key] = fuse_maps(self.surf, finished)[0]
+            else:
+                unseen = ~seen_faces(self.surf, finished)
+                self._lifted[key] = fill_unseen(self.surf, face_labels(vote(self.surf, finished)),
+                                                max_rounds=2, fillable=unseen)[0]
+        lab = render_labels(self.surf, self._lifted[key], u)
+        return np.where(p["alpha"], lab, 0).astype(np.uint8)
+
+    def warp(self, u: str, finished: dict[str, np.ndarray]) -> np.ndarray:
+        """Labels of the finished views warped into view u (255 where none reaches)."""
+        p = self.px[u]
         srcs = sorted(finished, key=lambda s: -_view_cos(p["cam"], self.px[s]["cam"]))
         sources = [(self.px[s]["cam"].K, self.px[s]["cam"].w2c, self.px[s]["depth"], finished[s])
                    for s in srcs]
@@ -176,7 +222,7 @@ def start_state(sd: ScanData, u: str, mode: str, finished: dict, propagated: dic
     if mode == "b":
         return empty, {c: ClassPrompt(points=list(pts), apply=True)
                        for c, pts in propagated[u].items() if any(q.positive for q in pts)}
-    warped = sd.warp(u, finished)
+    warped = sd.carried(u, finished, fuse=mode == "e")
     inside = p["alpha"] & (warped != IGNORE)
     classes = [int(c) for c in np.unique(warped[inside])]
     prompts = {c: ClassPrompt(interior_points(warped == c), warped == c, apply=True) for c in classes}
@@ -199,6 +245,7 @@ def run_scan(sd: ScanData, engine, embs: dict, mode: str, budgets: tuple[int, ..
              thresholds: tuple[float, ...] = (0.85, 0.90)) -> dict:
     """One simulated annotation of a scan; NoC at every threshold from its one click sequence."""
     finished: dict[str, np.ndarray] = {}
+    sd._lifted.clear()
     propagated = {v: {} for v in sd.views}
     snaps: dict[int, float] = {}
     state = {"clicks": 0, "view": None}
@@ -310,7 +357,7 @@ def confusion(sd: ScanData, maps: dict[str, np.ndarray]) -> np.ndarray:
 def bench_scan(job) -> dict:
     scan_dir, specs, modes, budgets = job
     sd = ScanData(Path(scan_dir))
-    out = {"scan": sd.scan.scan_id, "views": sd.views, "gt_source": sd.gt_source,
+    out = {"scan": sd.scan.scan_id, "views": sd.views, "gt_source": sd.gt_source, "impl": sd.impl,
            "prelabels": {k: {"miou": scan_miou(sd, m), "conf": confusion(sd, m),
                              "coverage": float(np.mean([(m[v] != IGNORE)[sd.px[v]["valid"]].mean()
                                                         for v in sd.views]))}
@@ -398,7 +445,8 @@ def main() -> None:
 
 
 def report(scans: list[dict], specs, modes, budgets, args) -> None:
-    print(f"views per scan: {scans[0]['views']}; ground truth: {scans[0]['gt_source']}")
+    print(f"views per scan: {scans[0]['views']}; ground truth: {scans[0]['gt_source']}; "
+          f"propagation (c-e): {scans[0]['impl']}")
     print("\npre-label sources against ground truth (8 views per scan, scan pixels):")
     sources = [k for k in scans[0]["prelabels"] if all(k in s["prelabels"] for s in scans)]
     for src in sources:
@@ -413,8 +461,9 @@ def report(scans: list[dict], specs, modes, budgets, args) -> None:
         for mode in modes:
             for pre in (sources if mode in ("d", "e") else [None]):
                 runs = [s["runs"][(ename, mode, pre)] for s in scans]
+                impl = IMPL.get(mode) or IMPL[scans[0]["impl"]][mode]
                 rows.append({
-                    "mode": mode, "prelabel": pre, "implementation": IMPL[mode],
+                    "mode": mode, "prelabel": pre, "implementation": impl,
                     "noc85": float(np.mean([r["noc"][0.85] for r in runs])),
                     "noc90": float(np.mean([r["noc"][0.90] for r in runs])),
                     "clicks": float(np.mean([r["clicks"] for r in runs])),
@@ -445,6 +494,9 @@ def print_table(ename: str, rows: list[dict], budgets) -> None:
         cells = [name, f"{r['noc85']:.0f}", f"{r['noc90']:.0f}", ratio, f"{r['miou_end']:.3f}",
                  str(r["capped"])] + [f"{r['miou_at'][b]:.3f}" for b in (0,) + tuple(budgets)]
         print("| " + " | ".join(cells + [f"{r['seconds']:.0f}"]) + " |")
+    for r in rows:
+        if not r["prelabel"] or r["mode"] == "e":
+            print(f"  {r['mode']}: {r['implementation']}")
     c = next((r for r in rows if r["mode"] == "c"), None)
     for r in rows:
         if r["prelabel"] and c:
