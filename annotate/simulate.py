@@ -58,6 +58,7 @@ class ViewResult:
     # per threshold, per class: clicks until its IoU first reached the threshold (the cap if it
     # never did): NoC at lower thresholds from the same click sequence, as RITM counts them
     reached: dict[float, dict[int, int]] = field(default_factory=dict)
+    engine_failures: int = 0  # predict calls the engine raised on
 
 
 def iou(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> float:
@@ -134,6 +135,7 @@ class _Object:
         self.clicks: list[Click] = []
         self.low: np.ndarray | None = None
         self.mask: np.ndarray | None = None
+        self.failures = 0  # clicks the engine raised on (the mask stays as it was)
 
     def predict(self, engine: Engine, emb: Embedding, region: np.ndarray) -> None:
         pts = self.prompt.points + self.clicks
@@ -145,8 +147,16 @@ class _Object:
         mask_input = self.low
         if mask_input is None and self.prompt.mask is not None and engine.family in ("sam", "sam2"):
             mask_input = mask_to_low_res(self.prompt.mask, emb, engine.family)
-        pred = engine.predict(emb, coords, labels, mask_input if engine.family != "classical" else None,
-                              region)
+        try:
+            pred = engine.predict(emb, coords, labels,
+                                  mask_input if engine.family != "classical" else None, region)
+        except cv2.error:
+            # GrabCut asserts when a negative seed disc covers every positive seed (no
+            # foreground samples left): the tool shows no new mask, the click still counted.
+            self.failures += 1
+            if self.mask is None:
+                self.mask = np.zeros(region.shape, bool)
+            return
         self.mask = pred.mask(pred.best) & region
         if engine.family != "classical":
             self.low = pred.low_res[pred.best]
@@ -216,4 +226,5 @@ def simulate_view(engine: Engine, emb: Embedding, alpha: np.ndarray, gt: np.ndar
         for t in thresholds:
             reached[t].setdefault(c, cap)  # stopped (cap or target) before reaching t
     ious = {c: iou(lab == c, gt == c, valid) for c in order}
-    return ViewResult(lab, clicks, ious, capped, reached)
+    failures = sum(ob.failures for ob in objects.values())
+    return ViewResult(lab, clicks, ious, capped, reached, failures)

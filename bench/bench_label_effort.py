@@ -250,7 +250,7 @@ def run_scan(sd: ScanData, engine, embs: dict, mode: str, budgets: tuple[int, ..
     snaps: dict[int, float] = {}
     state = {"clicks": 0, "view": None}
     noc = {t: 0 for t in thresholds}
-    capped = 0
+    capped = failures = 0
 
     def current_maps(lab_now):
         maps = dict(finished)
@@ -288,12 +288,13 @@ def run_scan(sd: ScanData, engine, embs: dict, mode: str, budgets: tuple[int, ..
                           target=target, cap=CAP, on_click=on_click, thresholds=thresholds)
         finished[v] = r.labels
         capped += len(r.capped)
+        failures += r.engine_failures
         for t in thresholds:
             noc[t] += sum(r.reached[t].values())
     for b in budgets:
         snaps.setdefault(b, scan_miou(sd, finished))
     return {"noc": noc, "clicks": state["clicks"], "miou": scan_miou(sd, finished),
-            "snapshots": snaps, "capped": capped, "maps": finished}
+            "snapshots": snaps, "capped": capped, "engine_failures": failures, "maps": finished}
 
 
 # ---------------------------------------------------------------- one scan, all runs (a worker)
@@ -469,6 +470,7 @@ def report(scans: list[dict], specs, modes, budgets, args) -> None:
                     "clicks": float(np.mean([r["clicks"] for r in runs])),
                     "miou_end": float(np.mean([r["miou"] for r in runs])),
                     "capped": int(sum(r["capped"] for r in runs)),
+                    "engine_failures": int(sum(r["engine_failures"] for r in runs)),
                     "miou_at": {b: float(np.mean([r["snapshots"][b] for r in runs]))
                                 for b in (0,) + budgets},
                     "noc85_per_scan": [r["noc"][0.85] for r in runs],
@@ -494,6 +496,10 @@ def print_table(ename: str, rows: list[dict], budgets) -> None:
         cells = [name, f"{r['noc85']:.0f}", f"{r['noc90']:.0f}", ratio, f"{r['miou_end']:.3f}",
                  str(r["capped"])] + [f"{r['miou_at'][b]:.3f}" for b in (0,) + tuple(budgets)]
         print("| " + " | ".join(cells + [f"{r['seconds']:.0f}"]) + " |")
+    for r in rows:
+        if r["engine_failures"]:
+            print(f"  {r['mode']}{'/' + r['prelabel'] if r['prelabel'] else ''}: the engine raised "
+                  f"on {r['engine_failures']} clicks (mask kept, click counted)")
     for r in rows:
         if not r["prelabel"] or r["mode"] == "e":
             print(f"  {r['mode']}: {r['implementation']}")
