@@ -247,3 +247,19 @@ def test_the_class_just_clicked_is_on_top():
     r = simulate_view(eng, Embedding({}, shape, shape), np.ones(shape, bool), gt, start, prompts,
                       target=0.9)
     assert r.clicks == {3: 0, 5: 1, 7: 0} and r.iou[5] == 1.0 and r.iou[7] == 1.0
+
+
+def test_engine_failure_keeps_mask_and_counts_the_click():
+    import cv2
+
+    gt, sq, alpha, start, emb = _view()
+
+    class Failing(RowsEngine):
+        def predict(self, emb, coords, labels, mask_input=None, region=None):
+            if len(coords) == 2:  # GrabCut's "no foreground samples" assertion
+                raise cv2.error("initGMMs")
+            return super().predict(emb, coords, labels, mask_input, region)
+
+    r = simulate_view(Failing(sq), emb, alpha, gt, start, target=0.9)
+    # click 1: 3 rows (IoU 1/3); click 2 raises (still 3 rows); click 3: all 9 rows
+    assert r.engine_failures == 1 and r.clicks[5] == 3 and r.iou[5] == 1.0
