@@ -78,7 +78,7 @@ def next_click(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None
     for positive, err in ((True, gt & ~pred), (False, pred & ~gt)):
         if not err.any():
             continue
-        n, comp, stats, _ = cv2.connectedComponentsWithStats(err.astype(np.uint8), connectivity=8)
+        _n, comp, stats, _ = cv2.connectedComponentsWithStats(err.astype(np.uint8), connectivity=8)
         k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
         area = int(stats[k, cv2.CC_STAT_AREA])
         if best is None or area > best[0]:  # equal areas: the false negative (checked first)
@@ -99,7 +99,7 @@ def interior_points(mask: np.ndarray, n: int = 3, min_area: int = 4) -> list[Cli
     mask = mask.astype(bool)
     if not mask.any():
         return []
-    count, comp, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    _count, comp, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable")[:n] + 1
     out = []
     for k in order:
@@ -121,7 +121,7 @@ def mask_to_low_res(mask: np.ndarray, emb: Embedding, family: str) -> np.ndarray
     if family == "sam2":
         rh = rw = LOW_RES
     else:
-        rh, rw = (max(1, int(round(s * LOW_RES / LONG_SIDE))) for s in emb.resized)
+        rh, rw = (max(1, round(s * LOW_RES / LONG_SIDE)) for s in emb.resized)
     small = cv2.resize(m, (rw, rh), interpolation=cv2.INTER_LINEAR)
     out[:rh, :rw] = np.where(small >= 0.5, MASK_LOGIT, -MASK_LOGIT)
     return out

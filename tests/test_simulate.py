@@ -13,8 +13,15 @@ import numpy as np
 import pytest
 
 from annotate.engine import Embedding, OnnxSamEngine, Prediction
-from annotate.simulate import (ClassPrompt, Click, interior_points, iou, mask_to_low_res,
-                               next_click, simulate_view)
+from annotate.simulate import (
+    ClassPrompt,
+    Click,
+    interior_points,
+    iou,
+    mask_to_low_res,
+    next_click,
+    simulate_view,
+)
 
 
 def square(shape, y0, x0, side):
