@@ -122,7 +122,7 @@ def dense_mask_gb(tokens: int, mode: str) -> float:
 
 def project(rows: list[dict]) -> list[str]:
     pts = [(r["tokens"], r["above_model_mib"]) for r in rows
-           if r.get("attention") == "chunked" and r.get("mode") == "fwdbwd"]
+           if "error" not in r and r.get("attention") == "chunked" and r.get("mode") == "fwdbwd"]
     if len(pts) < 2:
         return ["(projection needs two chunked fwdbwd rows)"]
     n = len(pts)
