@@ -4,7 +4,7 @@
         [--engines classical,sam] [--encoder E.onnx --decoder D.onnx] [--work DIR]
 
 Scans: ``hcdata synth`` humans (seed 11: the tests use 0, 4 and 7), rendered at 128² with the
-36-view rig; the 8 views ``annotate`` picks by default (session.select_views). Ground truth: the
+36-view rig; the 8 views ``annotate`` picks by default (annotate.prompts.select_views). Ground truth: the
 ``gt_labels`` pass when the render has it, else drawn here from synth's ``gt_parts.npy`` with the
 renderer's own face-id draw and the ``parts`` pass's nearest-corner rule (:func:`render_gt`).
 
@@ -54,7 +54,8 @@ os.environ.setdefault("PYGLET_HEADLESS", "1")
 
 from annotate import consistency  # noqa: E402
 from annotate.engine import make_engine  # noqa: E402
-from annotate.session import _view_cos, select_views  # noqa: E402
+from annotate.prompts import select_views  # noqa: E402
+from annotate.propagation import _view_cos  # noqa: E402
 from annotate.simulate import CAP, ClassPrompt, Click, interior_points, simulate_view  # noqa: E402
 from hcdata.classes import CLASS_NAMES, IGNORE, NUM_CLASSES, body_prior_labels  # noqa: E402
 from hcdata.renders import load_scan  # noqa: E402
