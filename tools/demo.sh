@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The whole chain on built-in synthetic humans, exactly as a user would run it:
-#   synth -> render -> auto-labels -> preview -> pack -> verify -> train -> eval -> infer
+#   synth -> render -> pre-labels -> fuse on the surface -> score against ground truth ->
+#   preview -> report -> pack -> verify -> train -> eval -> infer
 # Usage: tools/demo.sh [OUT_DIR]   (make demo runs it with .venv/bin on PATH)
 set -euo pipefail
 OUT=${1:-demo_out}
@@ -9,38 +10,47 @@ SIZE=${DEMO_SIZE:-128}          # render side; the paper's 512 works too, only s
 mkdir -p "$OUT"
 step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
 
-step "1/8 synthetic scans ($N_SCANS)"
+step "1/11 synthetic scans ($N_SCANS)"
 hcdata synth --out "$OUT/samples" --count "$N_SCANS" --seed 0
 
-step "2/8 render 36 views per scan at ${SIZE}²"
+step "2/11 render 36 views per scan at ${SIZE}²"
 hcdata render "$OUT/samples" --out "$OUT/renders" --size "$SIZE" --workers 2 --strict
 
-step "3/8 body-prior labels (hcdata annotate --auto) on 8 views of all three tiers"
+step "3/11 pre-labels (hcdata annotate --auto: the garment-aware prior) on 8 views of all three tiers"
 LABEL_VIEWS=full_000,full_003,full_006,full_009,upper_000,upper_006,face_000,face_006
 ids=$(cd "$OUT/renders" && ls -d */ | tr -d /)
 for id in $ids; do
   hcdata annotate --scan "$id" --renders "$OUT/renders" --auto --views "$LABEL_VIEWS" > /dev/null
 done
 
-step "4/8 contact sheets -> $OUT/pictures/"
+step "4/11 fuse the labelled views on the scan surface: consistent labels for all 36 views"
+hcdata labels fuse "$OUT/renders"
+
+step "5/11 score both label sets against the synthetic humans' ground truth"
+hcdata labels score "$OUT/renders" --against gt_labels | tee "$OUT/label_scores.txt"
+
+step "6/11 contact sheets -> $OUT/pictures/"
 mkdir -p "$OUT/pictures"
 for id in $ids; do
   hcdata preview "$OUT/renders/$id" --out "$OUT/pictures/renders_$id.png" > /dev/null
 done
 
-step "5/8 pack (2 scans held out for validation)"
+step "7/11 dataset report -> $OUT/report/index.html"
+hcdata report "$OUT/renders" --out "$OUT/report"
+
+step "8/11 pack (2 scans held out for validation)"
 printf '%s\n' $ids | tail -n 2 > "$OUT/val_scans.txt"
 hcdata pack "$OUT/renders" --out "$OUT/shards" --val-list "$OUT/val_scans.txt" --quiet
 
-step "6/8 verify"
+step "9/11 verify"
 hcdata verify "$OUT/shards"
 
-step "7/8 train (configs/demo.yaml, tiny model on CPU)"
+step "10/11 train (configs/demo.yaml, tiny model on CPU)"
 hcmodel train "$OUT/shards" --config configs/demo.yaml --out "$OUT/runs/demo"
 
-step "8/8 evaluate + infer on a held-out scan"
+step "11/11 evaluate + infer on a held-out scan"
 hcmodel eval "$OUT/shards" --ckpt "$OUT/runs/demo" --out "$OUT/metrics.json" | tee "$OUT/metrics.txt"
 val=$(tail -n 1 "$OUT/val_scans.txt")
 hcmodel infer --from-renders "$OUT/renders/$val" --views full_000 --ckpt "$OUT/runs/demo" --out "$OUT/infer_$val" > /dev/null
 
-printf '\nDone. Pictures: %s/pictures, %s/infer_%s; metrics: %s/metrics.txt\n' "$OUT" "$OUT" "$val" "$OUT"
+printf '\nDone. Pictures: %s/pictures, %s/infer_%s; report: %s/report/index.html; label scores: %s/label_scores.txt; metrics: %s/metrics.txt\n' "$OUT" "$OUT" "$val" "$OUT" "$OUT" "$OUT"
