@@ -12,7 +12,8 @@ from .cli_labels import labels_app
 from .cli_pack import pack_command, verify_command
 from .cli_report import report_command
 
-app = typer.Typer(help="HumanCrafter data toolkit: render scans, annotate parts, pack shards.",
+app = typer.Typer(help="HumanCrafter data toolkit: render scans, annotate parts, fuse and score labels, "
+                       "report on a dataset, pack shards.",
                   no_args_is_help=True, add_completion=False)
 console = Console(stderr=True)
 
