@@ -9,6 +9,7 @@ and HTML in data fields.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -314,3 +315,28 @@ def test_sheets_and_cli_errors(dataset, tmp_path):
                                    "--exclude-flagged", "misaligned,wobbly"])
     assert run.exit_code == 2 and "flags are misaligned" in run.output
     assert not (dataset.parent / "curation").exists()
+
+
+@pytest.mark.timeout(120, method="thread")  # a hang ends the run loudly instead of stalling CI
+def test_worker_pool_after_an_in_process_render(rendered, tmp_path):
+    """More than 8 scans go to the worker pool. Built in this process after renders (GL context,
+    writer threads), a forked pool hung for good (bench_report, 60 scans); rows must equal the
+    serial path's."""
+    from hcdata.report.collect import collect
+
+    src = sorted(d for d in rendered.iterdir() if (d / fmt.META_FILE).is_file())[0]
+    renders = tmp_path / "renders"
+    renders.mkdir()
+    meta = json.loads((src / fmt.META_FILE).read_text())
+    for i in range(12):
+        d = renders / f"scan_{i:02d}"
+        d.mkdir()
+        for p in src.iterdir():
+            if p.name != fmt.META_FILE:
+                os.symlink(p, d / p.name)
+        (d / fmt.META_FILE).write_text(json.dumps(dict(meta, scan_id=d.name)))
+    pooled, _ = collect(renders, tmp_path / "a", workers=2)
+    serial, _ = collect(renders, tmp_path / "b", workers=1)
+    assert [r["id"] for r in pooled] == [f"scan_{i:02d}" for i in range(12)]
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "thumb"} for r in rows]  # noqa: E731
+    assert strip(pooled) == strip(serial)

@@ -12,6 +12,7 @@ keyed by the size and mtime of every file it reads, and runs in worker processes
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import re
 from concurrent.futures import ProcessPoolExecutor
@@ -263,7 +264,12 @@ def collect(renders: Path, out_dir: Path, workers: int = 2) -> tuple[list[dict],
     failed = _failed_rows(renders)
     done = [d for d in dirs if (d / fmt.META_FILE).is_file()]
     if workers > 1 and len(done) > 8:
-        with ProcessPoolExecutor(workers, initializer=cv2.setNumThreads, initargs=(1,)) as pool:
+        # spawn, not fork: a caller that rendered or trained in this process holds threads
+        # (GL, PNG writers, OpenCV, torch) whose locks a forked child inherits mid-use: the
+        # pool then hangs (seen in bench_report after an in-process render).
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=cv2.setNumThreads,
+                                 initargs=(1,)) as pool:
             rows = list(pool.map(scan_row, done, [out_dir] * len(done), chunksize=16))
     else:
         rows = [scan_row(d, out_dir) for d in done]
