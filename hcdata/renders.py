@@ -7,7 +7,6 @@
 """
 from __future__ import annotations
 
-import re
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from functools import cached_property
@@ -159,8 +158,9 @@ class RenderedScan:
 
 
 # Names read from meta.json become folder and file names (labels/<view>.png) and URL segments:
-# letters, digits, '.', '_', '-', no leading dot, no '..', so no name can be a path.
-SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+# the one pattern of hcdata.format (letters, digits, '.', '_', '-', no leading dot); '..' is
+# refused on top, so no name can be a path.
+SAFE_NAME = fmt.SAFE_NAME
 
 
 def check_names(meta: dict, where: Path) -> None:

@@ -38,7 +38,7 @@ from .writer import DEFAULT_COMPRESSION, ShardWriter, compression_kwargs, is_dis
 DEFAULT_SHARD_MB = 1024.0
 # The curation exclusion list (hcdata report --exclude-flagged writes it): "<id> <reason>" lines.
 EXCLUDE_FILE = Path("curation") / "exclude.txt"
-_EXCLUDE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+_EXCLUDE_ID = fmt.SAFE_NAME  # the one safe-name pattern (hcdata.format)
 # The pack API in one import (tests, benches and the CLI use it): pack, merge, split helpers.
 __all__ = ["DEFAULT_COMPRESSION", "DEFAULT_SEED", "DEFAULT_SHARD_MB", "DEFAULT_VAL_RATIO", "PackReport",
            "ShardWriter", "compression_kwargs", "hash_split", "load_scan_for_pack", "merge", "pack",
@@ -81,7 +81,7 @@ def read_exclude_list(path: str | Path) -> dict[str, str]:
         if not line:
             continue
         sid, _, reason = line.partition(" ")
-        if not _EXCLUDE_ID.match(sid):
+        if not _EXCLUDE_ID.fullmatch(sid):
             raise ValueError(f"{path}:{n}: {sid[:40]!r} is not a scan id")
         out[sid] = reason.strip() or "excluded"
     return out
