@@ -233,6 +233,16 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
                 self.save_prompts()
             self._wake.set()
 
+    def _checked_prompt(self, view: str, x: float, y: float, positive: bool, box):
+        """A point (or a box, which stands for its centre, positive) inside the view, or one error."""
+        w, h = self.size(view)
+        if box is not None:
+            box = box_corners(box, w, h, "box")
+            x, y, positive = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, True
+        if not (0 <= x < w and 0 <= y < h):
+            raise AnnotationError(f"point ({x}, {y}) outside the {w}×{h} view")
+        return x, y, positive, box
+
     def click(self, view: str, x: float, y: float, positive: bool, cls, obj: int = 0,
               propagate: bool = True, box=None, lift: bool = False) -> dict:
         """Add a point (or a box, corners [x0, y0, x1, y1]); with ``propagate`` also to every
@@ -248,12 +258,7 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
             raise AnnotationError(f"object {obj} outside 0..999")
         with self.lock:
             self.check_view(view)
-            w, h = self.size(view)
-            if box is not None:
-                box = box_corners(box, w, h, "box")
-                x, y, positive = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, True
-            if not (0 <= x < w and 0 <= y < h):
-                raise AnnotationError(f"point ({x}, {y}) outside the {w}×{h} view")
+            x, y, positive, box = self._checked_prompt(view, x, y, positive, box)
             self._begin(view, "box" if box else "click")
             pid = self._new_id("p")
             pt = {"id": pid, "x": float(x), "y": float(y), "positive": bool(positive),
@@ -288,12 +293,7 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
         x, y = finite(x, "preview x"), finite(y, "preview y")
         with self.lock:
             self.check_view(view)
-            w, h = self.size(view)
-            if box is not None:
-                box = box_corners(box, w, h, "box")
-                x, y, positive = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, True
-            if not (0 <= x < w and 0 <= y < h):
-                raise AnnotationError(f"point ({x}, {y}) outside the {w}×{h} view")
+            x, y, positive, box = self._checked_prompt(view, x, y, positive, box)
             pts = list(dict(self.objects(view)).get(self.object_key(cls, int(obj)), []))
             pt = {"x": x, "y": y, "positive": bool(positive)}
             if box is not None:
