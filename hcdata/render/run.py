@@ -73,8 +73,11 @@ def _scan_surface(scan_mesh, norm: Normalization) -> tuple[shading.Surface, bool
     return surf, shading.is_closed(surf.welded_faces)
 
 
-def _body_surface(body) -> shading.Surface:
+def body_surface(body) -> shading.Surface:
     return shading.Surface.from_arrays(body.vertices, body.faces, vertex_labels=np.asarray(body.parts, np.uint8))
+
+
+_body_surface = body_surface  # the name bench/bench_render.py imports
 
 
 def _load_body(source, opts: RenderOptions):
@@ -111,12 +114,18 @@ def render_views(renderer, scan: shading.Surface, body: shading.Surface | None,
         for p, per_face in (face_labels or {}).items():
             out[p] = shading.scatter(hits, per_face[hits.face], 0, np.uint8)  # 0: Background
         if body is not None and any(p in passes for p in fmt.BODY_PASSES):
-            bids = renderer.face_ids("body", cam.K, cam.w2c)
-            bh = shading.intersect(body, bids, cam.K, cam.w2c)
-            out["body_depth"] = shading.scatter(bh, bh.depth.astype(np.float32), 0.0)
-            out["body_normal"] = shading.scatter(bh, shading.normals(body, bh).astype(np.float32), 0.0)
-            out["parts"] = shading.scatter(bh, shading.labels(body, bh), 255, np.uint8)
+            out.update(body_images(renderer, body, cam))
         yield cam, {p: out[p] for p in passes}
+
+
+def body_images(renderer, body: shading.Surface, cam: Camera) -> dict[str, np.ndarray]:
+    """The body passes of one view (body_depth, body_normal, parts), decoded; the body must
+    have been uploaded as ``renderer.set_mesh("body", ...)``. Shared with hcdata ingest."""
+    bids = renderer.face_ids("body", cam.K, cam.w2c)
+    bh = shading.intersect(body, bids, cam.K, cam.w2c)
+    return {"body_depth": shading.scatter(bh, bh.depth.astype(np.float32), 0.0),
+            "body_normal": shading.scatter(bh, shading.normals(body, bh).astype(np.float32), 0.0),
+            "parts": shading.scatter(bh, shading.labels(body, bh), 255, np.uint8)}
 
 
 def render_scan(source, out_root: Path, opts: RenderOptions, renderer) -> ScanResult:
@@ -156,7 +165,7 @@ def _render_claimed(source, out_root: Path, opts: RenderOptions, renderer) -> Sc
                      "scan_to_body": {k: float(v) for k, v in dist.items() if k != "misaligned"},
                      "misaligned": bool(dist.get("misaligned", False)),
                      "joints": {k: np.asarray(v).tolist() for k, v in joints.items()}}
-    body_surf = _body_surface(body) if body is not None else None
+    body_surf = body_surface(body) if body is not None else None
     gt_path = find_gt_file(source.mesh_path)
     passes = opts.resolved_passes(body is not None, gt_path is not None)
     face_labels = {}

@@ -1,0 +1,231 @@
+"""Ingest one capture frame into one renders entry (docs/format.md, docs/ingest.md).
+
+The entry is normalized by its body (the body's bounding box into [-1, 1]^3, as a scan's own box
+is for `hcdata render`), every camera with a photo gives up to three views (crop tiers), and the
+body passes are drawn through the project's renderer on exactly the views' cameras. Written
+into ``.tmp-<id>-<pid>`` and renamed into place, like a rendered scan.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from hcdata import __version__, format as fmt
+from hcdata.renders import Camera
+from hcdata.scans import ScanError
+
+from . import cameras as camio
+from .crop import TierFrame, cut, frame_full, frame_joint
+from .sources import CaptureFrame
+
+CAPTURE_PASSES = ("rgb", "alpha", "body_normal", "body_depth", "parts")
+TIERS = (TierFrame("full", None), TierFrame("upper", "chest", 0.28), TierFrame("face", "head", 0.09))
+
+
+@dataclass
+class IngestOptions:
+    size: int = 512
+    tiers: tuple[str, ...] = ("full", "upper", "face")
+    margin: float = 0.05  # full tier: fraction of the person's extent kept free on each side
+    min_person: float = 0.5  # full tier: person's extent in photo pixels >= this × size
+    body_models: Path | None = None
+
+    def to_json(self) -> dict:
+        return {"kind": "capture", "width": self.size, "height": self.size, "margin": self.margin,
+                "min_person": self.min_person,
+                "tiers": [{"name": t.name, "target": t.target or "mask", "half_height": t.half_height or None}
+                          for t in TIERS if t.name in self.tiers]}
+
+
+@dataclass
+class PhotoView:
+    camera: Camera
+    rgb: np.ndarray
+    alpha: np.ndarray
+
+
+@dataclass
+class EntryPlan:
+    views: list[PhotoView] = field(default_factory=list)
+    left_out: list[dict] = field(default_factory=list)
+    crops: dict = field(default_factory=dict)
+
+
+@lru_cache(maxsize=8)
+def _cameras_cached(layout: str, root: str, stamp: tuple) -> dict[str, camio.SourceCamera]:
+    r = Path(root)
+    if layout == "mvhumannet":
+        return camio.read_mvhumannet(r)
+    return camio.read_easymocap(r / "intri.yml", r / "extri.yml")
+
+
+def camera_files(frame: CaptureFrame) -> list[Path]:
+    names = (("camera_intrinsics.json", "camera_extrinsics.json", "camera_scale.pkl")
+             if frame.layout == "mvhumannet" else ("intri.yml", "extri.yml"))
+    return [frame.root / n for n in names]
+
+
+def load_cameras(frame: CaptureFrame) -> dict[str, camio.SourceCamera]:
+    files = camera_files(frame)
+    stamp = tuple((str(p), p.stat().st_mtime_ns, p.stat().st_size) if p.is_file() else (str(p),) for p in files)
+    return _cameras_cached(frame.layout, str(frame.root), stamp)
+
+
+def _read(path: Path, flags: int) -> np.ndarray:
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise ScanError(path, "missing or unreadable image")
+    return img
+
+
+def photo_camera(cam: camio.SourceCamera, width: int, height: int, where: Path) -> camio.SourceCamera:
+    """The camera for the stored photo: the declared size's K scaled to it (MVHumanNet stores
+    half size), or the photo's size when the calibration names none."""
+    if cam.width <= 0 or cam.height <= 0:
+        return camio.SourceCamera(cam.name, cam.K, cam.w2c, width, height, cam.dist)
+    if abs(width / cam.width - height / cam.height) > 2.0 / min(cam.width, cam.height):
+        raise ScanError(where, f"photo is {width}×{height}, camera {cam.name} is calibrated for "
+                               f"{cam.width}×{cam.height} (another aspect ratio)")
+    return cam if (width, height) == (cam.width, cam.height) else cam.resized(width, height)
+
+
+def undistort(img: np.ndarray, cam: camio.SourceCamera, interpolation: int) -> np.ndarray:
+    """The photo as a pinhole camera with the same K would see it (no-op without distortion)."""
+    if not cam.distorted:
+        return img
+    K_cv = cam.K.copy()
+    K_cv[0, 2] -= 0.5
+    K_cv[1, 2] -= 0.5  # back to OpenCV's integer pixel centres
+    h, w = img.shape[:2]
+    mx, my = cv2.initUndistortRectifyMap(K_cv, cam.dist, None, K_cv, (w, h), cv2.CV_32FC1)
+    return cv2.remap(img, mx, my, interpolation)
+
+
+def plan_views(frame: CaptureFrame, cams: dict, norm_center, norm_scale, joints_n, subject_h,
+               opts: IngestOptions) -> EntryPlan:
+    """Crop every camera's photo into its tier views; what is left out and why."""
+    plan = EntryPlan()
+    tiers = [t for t in TIERS if t.name in opts.tiers]
+    for name in sorted(frame.photos):
+        if name not in cams:
+            plan.left_out.append({"camera": name, "tier": "*", "reason": "no calibration for this camera"})
+            continue
+        mpath = frame.masks.get(name)
+        if mpath is None:
+            plan.left_out.append({"camera": name, "tier": "*", "reason": "no mask for this photo"})
+            continue
+        photo = _read(frame.photos[name], cv2.IMREAD_COLOR)
+        h, w = photo.shape[:2]
+        cam = photo_camera(cams[name], w, h, frame.photos[name])
+        mask = _read(mpath, cv2.IMREAD_GRAYSCALE)
+        if mask.shape != (h, w):
+            mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_LINEAR)
+        photo = undistort(photo, cam, cv2.INTER_LINEAR)
+        mask = undistort(mask, cam, cv2.INTER_NEAREST)
+        person = mask > 127
+        w2c_n = camio.normalized_w2c(cam.w2c, norm_center, norm_scale)
+        crops = {}
+        for t in tiers:
+            if t.target is None:
+                crop, why = frame_full(person, opts.size, opts.margin, opts.min_person)
+            else:
+                crop, why = frame_joint(cam.K, w2c_n, joints_n[t.target], subject_h, t.half_height, w, h)
+            if crop is None:
+                plan.left_out.append({"camera": name, "tier": t.name, "reason": why})
+                continue
+            view = fmt.check_name("view name", f"{t.name}_{name}", frame.photos[name])
+            K = crop.K(cam.K, opts.size)
+            rgb = cut(photo, crop, opts.size)[..., ::-1]
+            alpha = np.where(cut(mask, crop, opts.size) > 127, 255, 0).astype(np.uint8)
+            plan.views.append(PhotoView(Camera(view, t.name, K, w2c_n, opts.size, opts.size), rgb, alpha))
+            crops[t.name] = crop.to_json()
+        plan.crops[name] = {"photo": str(frame.photos[name]), "mask": str(mpath), "photo_size": [w, h],
+                            "K_photo": cam.K.tolist(), "crops": crops}
+    order = {t.name: i for i, t in enumerate(TIERS)}
+    plan.views.sort(key=lambda v: (order[v.camera.tier], v.camera.name))  # tier-major, like the rig
+    return plan
+
+
+def load_entry_body(frame: CaptureFrame, opts: IngestOptions):
+    from hcdata import body as body_mod
+
+    return body_mod.load_body(frame.body_path, kind_hint=frame.body_kind, model_dir=opts.body_models)
+
+
+def ingest_entry(frame: CaptureFrame, out_root: Path, opts: IngestOptions, renderer) -> int:
+    """Write ``out_root/<entry id>``; returns the number of views. Raises ScanError on bad input."""
+    from hcdata.render.guard import check_complete, dead_temps, scan_claim
+    from hcdata.render.run import body_images, body_surface, normalization_for
+
+    t0 = time.perf_counter()
+    fmt.check_name("entry id", frame.scan_id, frame.root)
+    frame.check()
+    cams = load_cameras(frame)
+    body_src = load_entry_body(frame, opts)
+    norm = normalization_for(body_src.vertices)
+    body = body_src.transformed(norm.matrix)
+    subject_h = float(np.ptp(body.vertices[:, 1]))
+    plan = plan_views(frame, cams, norm.center, norm.scale, body.joints, subject_h, opts)
+    if not plan.views:
+        why = "; ".join(sorted({f"{x['camera']}: {x['reason']}" for x in plan.left_out})[:3])
+        raise ScanError(frame.root, f"frame {frame.frame}: no usable view ({why})")
+    surf = body_surface(body)
+    out_root = Path(out_root)
+    out_root.mkdir(parents=True, exist_ok=True)
+    with scan_claim(out_root, frame.scan_id):
+        for stale in dead_temps(out_root, frame.scan_id):
+            shutil.rmtree(stale, ignore_errors=True)
+        tmp = out_root / f".tmp-{frame.scan_id}-{os.getpid()}"
+        tmp.mkdir()
+        try:
+            renderer.set_mesh("body", surf.vertices, surf.faces, double_sided=False)
+            with ThreadPoolExecutor(max_workers=2) as writer:
+                pending = []
+                for v in plan.views:
+                    images = {"rgb": v.rgb, "alpha": v.alpha, **body_images(renderer, surf, v.camera)}
+                    for p in CAPTURE_PASSES:
+                        pending.append(writer.submit(fmt.write_png, fmt.pass_path(tmp, p, v.camera.name),
+                                                     fmt.encode(p, images[p])))
+                    while len(pending) > 4 * len(CAPTURE_PASSES):
+                        pending.pop(0).result()
+                for fut in pending:
+                    fut.result()
+            renderer.remove_mesh("body")
+            np.savez(tmp / fmt.BODY_FILE, **body.to_npz_dict())
+            meta = entry_meta(frame, opts, norm, plan, body, body_src, time.perf_counter() - t0)
+            check_complete(tmp, CAPTURE_PASSES, [v.camera.name for v in plan.views])
+            fmt.atomic_write_json(tmp / fmt.META_FILE, meta)
+            fmt.publish_dir(tmp, out_root / frame.scan_id)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    return len(plan.views)
+
+
+def entry_meta(frame: CaptureFrame, opts: IngestOptions, norm, plan: EntryPlan, body, body_src, seconds) -> dict:
+    files = {str(p): fmt.sha256_file(p) for p in camera_files(frame)}
+    return {
+        "format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "scan_id": frame.scan_id,
+        "passes": list(CAPTURE_PASSES), "normalization": norm.to_json(),
+        "cameras": [v.camera.to_json() for v in plan.views], "rig": opts.to_json(),
+        "source": {"layout": frame.layout, "root": str(frame.root), "frame": frame.frame, "mesh": None,
+                   "mesh_sha256": None, "camera_files": files,
+                   "body": {"kind": body.kind, "path": str(frame.body_path),
+                            "sha256": fmt.sha256_file(frame.body_path)},
+                   "gt_labels": None},
+        "capture": {"cameras": plan.crops, "views_left_out": plan.left_out},
+        "body": {"kind": body.kind, "topology": body.topology, "n_vertices": int(len(body.vertices)),
+                 "scan_to_body": None, "misaligned": False,
+                 "joints": {k: np.asarray(v).tolist() for k, v in body.joints.items()}},
+        "stats": {"n_views": len(plan.views), "n_left_out": len(plan.left_out), "render_s": round(seconds, 3),
+                  "body_extent_source_units": float(np.ptp(body_src.vertices, axis=0).max()), "warnings": []},
+        "tool": {"name": "hcdata", "version": __version__},
+    }

@@ -1,0 +1,96 @@
+"""`hcdata ingest`: many capture frames -> renders entries, with workers, --part and resume.
+
+Shares the render stage's machinery: one GL renderer per worker process, a tolerant process
+pool (a killed worker fails its entry only), per-entry claims, failures.json.
+"""
+from __future__ import annotations
+
+import os
+import time
+import traceback
+from pathlib import Path
+
+from hcdata import format as fmt
+from hcdata.render.run import ScanResult, _one_line, _write_failures, is_done, select_part
+
+from .entry import IngestOptions, ingest_entry
+from .sources import CaptureFrame
+
+_RENDERER = None
+
+
+def _init(size: int, gl_threads: int | None = None) -> None:
+    global _RENDERER
+    if gl_threads:
+        os.environ["LP_NUM_THREADS"] = str(gl_threads)
+    from hcdata.render.raster_gl import FaceIdRenderer
+
+    _RENDERER = FaceIdRenderer(size, size)
+
+
+def _guarded(args) -> ScanResult:
+    frame, out_root, opts = args
+    t0 = time.perf_counter()
+    try:
+        n = ingest_entry(frame, out_root, opts, _RENDERER)
+        return ScanResult(frame.scan_id, "rendered", seconds=time.perf_counter() - t0, n_views=n)
+    except Exception as e:  # one bad frame never stops the others
+        if fmt.is_disk_full(e):
+            return ScanResult(frame.scan_id, "failed", f"disk full: {fmt.with_path(e, out_root)}",
+                              time.perf_counter() - t0, fatal=True)
+        return ScanResult(frame.scan_id, "failed", _one_line(e), time.perf_counter() - t0,
+                          warnings=[traceback.format_exc(limit=3)])
+
+
+def _died(args) -> ScanResult:
+    return ScanResult(args[0].scan_id, "failed", "the worker process ingesting it died (killed by the OS)")
+
+
+def ingest_all(frames: list[CaptureFrame], out_root: Path, opts: IngestOptions, workers: int = 1,
+               part: tuple[int, int] | None = None, force: bool = False, on_result=None) -> list[ScanResult]:
+    """Ingest every frame of this part not yet finished (all with ``force``); one result each."""
+    frames = select_part(frames, part)
+    out_root = Path(out_root)
+    out_root.mkdir(parents=True, exist_ok=True)
+    results, todo = [], []
+    for f in frames:
+        if not force and is_done(out_root, f.scan_id):
+            results.append(ScanResult(f.scan_id, "skipped", "already ingested"))
+        else:
+            todo.append(f)
+    total = len(frames)
+    if on_result:
+        for k, r in enumerate(results):
+            on_result(r, k + 1, total)
+    tasks = [(f, out_root, opts) for f in todo]
+    fatal = None
+    if workers <= 1 or len(tasks) <= 1:
+        if tasks:
+            _init(opts.size)
+            try:
+                for t in tasks:
+                    results.append(_guarded(t))
+                    if on_result:
+                        on_result(results[-1], len(results), total)
+                    if results[-1].fatal:
+                        fatal = results[-1]
+                        break
+            finally:
+                _RENDERER.close()
+    else:
+        from hcdata.render.pool import imap_tolerant
+
+        n = min(workers, len(tasks))
+        stream = imap_tolerant(_guarded, tasks, n, _init, (opts.size, max(1, (os.cpu_count() or 1) // n)), _died)
+        for r in stream:
+            results.append(r)
+            if on_result:
+                on_result(r, len(results), total)
+            if r.fatal:
+                fatal = r
+                stream.close()
+                break
+    _write_failures(out_root, frames, results)
+    if fatal is not None:
+        raise OSError(f"{fatal.reason}; stopped (a rerun skips finished entries)")
+    return results
