@@ -143,8 +143,8 @@ def plan_views(frame: CaptureFrame, cams: dict, norm_center, norm_scale, joints_
                 continue
             view = fmt.check_name("view name", f"{t.name}_{name}", frame.photos[name])
             K = crop.K(cam.K, opts.size)
-            rgb = cut(photo, crop, opts.size)[..., ::-1]
             alpha = np.where(cut(mask, crop, opts.size) > 127, 255, 0).astype(np.uint8)
+            rgb = cut(photo, crop, opts.size)[..., ::-1] * (alpha > 0)[..., None]  # background 0, as renders
             plan.views.append(PhotoView(Camera(view, t.name, K, w2c_n, opts.size, opts.size), rgb, alpha))
             crops[t.name] = crop.to_json()
         plan.crops[name] = {"photo": str(frame.photos[name]), "mask": str(mpath), "photo_size": [w, h],
