@@ -148,8 +148,9 @@ def _fs_open(path: Path):
         raise CameraError(path, "missing")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as e:
-        raise CameraError(path, f"not an OpenCV FileStorage YAML ({str(e).strip().splitlines()[-1]})") from None
+    except (cv2.error, SystemError) as e:  # cv2 raises SystemError on some parse errors
+        msg = str(e.__cause__ or e).strip().splitlines() or [type(e).__name__]
+        raise CameraError(path, f"not an OpenCV FileStorage YAML ({msg[-1][:160]})") from None
     if not fs.isOpened():
         raise CameraError(path, "not an OpenCV FileStorage YAML")
     return fs

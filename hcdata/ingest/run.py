@@ -13,6 +13,8 @@ from pathlib import Path
 from hcdata import format as fmt
 from hcdata.render.run import ScanResult, _one_line, _write_failures, is_done, select_part
 
+from hcdata.scans import ScanError
+
 from .entry import IngestOptions, ingest_entry
 from .sources import CaptureFrame
 
@@ -38,7 +40,8 @@ def _guarded(args) -> ScanResult:
         if fmt.is_disk_full(e):
             return ScanResult(frame.scan_id, "failed", f"disk full: {fmt.with_path(e, out_root)}",
                               time.perf_counter() - t0, fatal=True)
-        return ScanResult(frame.scan_id, "failed", _one_line(e), time.perf_counter() - t0,
+        reason = str(e).strip().splitlines()[0] if isinstance(e, ScanError) and str(e).strip() else _one_line(e)
+        return ScanResult(frame.scan_id, "failed", reason, time.perf_counter() - t0,
                           warnings=[traceback.format_exc(limit=3)])
 
 
