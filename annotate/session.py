@@ -122,7 +122,7 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
             cam = self.scan.camera(view)
             d = {"cam": cam, "rgb": self.scan.read(view, "rgb"),
                  "alpha": self.scan.read(view, "alpha") > 0,
-                 "depth": self.scan.read(view, "depth")}
+                 "depth": self.scan.surface_depth(view)}
             d["parts"] = self.scan.read(view, "parts") if "parts" in self.scan.passes else None
             d["prior"] = self.scan.read(view, "prior") if "prior" in self.scan.passes else None
             self._pixels[view] = d

@@ -106,7 +106,7 @@ def propagate_mask(scan, source: str, mask: np.ndarray, targets: list[str] | Non
     mask_input, 'classical' points only); ``depth``: optional ``view -> depth`` (a cache).
     Views that see too little of the mask get an empty prompt (no points).
     """
-    depth = depth or (lambda v: scan.read(v, "depth"))
+    depth = depth or scan.surface_depth
     cam = scan.camera(source)
     mask = np.asarray(mask, bool)
     if mask.shape != (cam.height, cam.width):

@@ -17,9 +17,11 @@ _err = Console(stderr=True)
 
 
 def pack_command(
-    renders_dir: Annotated[Optional[Path], typer.Argument(
-        help="Renders folder written by `hcdata render` (one sub-folder per scan). Not needed with --merge.",
-        show_default=False)] = None,
+    renders_dirs: Annotated[Optional[list[Path]], typer.Argument(
+        help=("Renders folder(s) written by `hcdata render` or `hcdata ingest` (one sub-folder per scan "
+              "or capture entry); several are packed into the same shards, one after the other (ids must "
+              "differ across them). Not needed with --merge."),
+        show_default=False, metavar="RENDERS_DIR...")] = None,
     out: Annotated[Path, typer.Option("--out", "-o", help="Shards folder (created; appended to on later runs).")] = Path("shards"),
     shard_mb: Annotated[float, typer.Option("--shard-mb", help="Close a shard once it reaches this size in MB; a scan is never split.")] = 1024.0,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Threads reading and decoding PNGs (one writer thread).")] = 1,
@@ -58,7 +60,8 @@ def pack_command(
     strict: Annotated[bool, typer.Option("--strict", help="Exit 1 when any scan was skipped as invalid or changed.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
-    """Pack rendered scans into HDF5 shards plus a manifest (shards/index.json).
+    """Pack rendered scans and ingested captures (one or several renders folders) into HDF5
+    shards plus a manifest (shards/index.json) that records each entry's layout.
 
     Resumable and append-only: scans already packed are skipped, new ones go to new shards,
     a killed run leaves no half shard in the manifest. Incomplete or invalid scans are reported
@@ -69,25 +72,34 @@ def pack_command(
 
     try:
         if merge:
-            report = merge_parts(out)
+            reports = [merge_parts(out)]
         else:
-            if renders_dir is None:
+            if not renders_dirs:
                 raise typer.BadParameter("RENDERS_DIR is required (or use --merge)")
-            report = pack(renders_dir, out, target_shard_mb=shard_mb, workers=workers, part=part,
-                          val_ratio=val_ratio, seed=seed, val_list=val_list,
-                          passes=[p.strip() for p in passes.split(",") if p.strip()] if passes else None,
-                          progress=not quiet,
-                          compression=None if compression == "auto" else compression, repack_changed=repack_changed,
-                          exclude=False if no_exclude else exclude, labels=labels)
+            reports = []
+            for renders_dir in renders_dirs:  # each folder keeps its own default exclusion list
+                if len(renders_dirs) > 1:
+                    _err.print(f"{renders_dir}:", markup=False, highlight=False)
+                reports.append(pack(
+                    renders_dir, out, target_shard_mb=shard_mb, workers=workers, part=part,
+                    val_ratio=val_ratio, seed=seed, val_list=val_list,
+                    passes=[p.strip() for p in passes.split(",") if p.strip()] if passes else None,
+                    progress=not quiet,
+                    compression=None if compression == "auto" else compression, repack_changed=repack_changed,
+                    exclude=False if no_exclude else exclude, labels=labels))
+                for line in reports[-1].lines():
+                    style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:", "excluded")) else None
+                    _err.print(line, style=style, markup=False, highlight=False)
     except (ValueError, OSError, RuntimeError) as e:
         if isinstance(e, typer.BadParameter):
             raise
         _err.print(f"[red]error:[/red] {' '.join(str(e).split())}", soft_wrap=True)
         raise typer.Exit(2) from None
-    for line in report.lines():
-        style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:", "excluded")) else None
-        _err.print(line, style=style, markup=False, highlight=False)
-    if strict and (report.invalid or report.changed):
+    if merge:
+        for line in reports[0].lines():
+            style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:", "excluded")) else None
+            _err.print(line, style=style, markup=False, highlight=False)
+    if strict and any(r.invalid or r.changed for r in reports):
         raise typer.Exit(1)
 
 

@@ -123,6 +123,25 @@ class RenderedScan:
     def read(self, view: str, pass_name: str) -> np.ndarray:
         return fmt.decode(pass_name, self.read_stored(view, pass_name))
 
+    # ---- the subject's surface: the scan's, or the body inside the mask for captures
+    @property
+    def has_scan_passes(self) -> bool:
+        """False for ingested captures (docs/format.md: depth, normal, face_id are optional)."""
+        return "depth" in self.passes
+
+    def surface_depth(self, view: str) -> np.ndarray:
+        """Camera z of the subject per pixel (0 = none): the scan's ``depth`` pass, or, for an
+        entry without one (a capture), ``body_depth`` where the mask (alpha) covers it: 3D
+        reasoning (propagation, consistency) then goes through the body inside the mask."""
+        if "depth" in self.passes:
+            return self.read(view, "depth")
+        if "body_depth" not in self.passes:
+            raise KeyError(f"{self.path}: neither a depth nor a body_depth pass (have {self.passes})")
+        d = self.read(view, "body_depth")
+        if "alpha" in self.passes:
+            d[self.read(view, "alpha") == 0] = 0.0
+        return d
+
     # ---- labels written by the annotator
     def labelled_views(self) -> list[str]:
         d = self.path / fmt.LABELS_DIR

@@ -189,8 +189,12 @@ def ingest_entry(frame: CaptureFrame, out_root: Path, opts: IngestOptions, rende
             renderer.set_mesh("body", surf.vertices, surf.faces, double_sided=False)
             with ThreadPoolExecutor(max_workers=2) as writer:
                 pending = []
+                on_mask = []
                 for v in plan.views:
                     images = {"rgb": v.rgb, "alpha": v.alpha, **body_images(renderer, surf, v.camera)}
+                    if v.camera.tier == "full":
+                        on = images["body_depth"] > 0
+                        on_mask.append(float((on & (v.alpha > 0)).sum() / max(1, on.sum())))
                     for p in CAPTURE_PASSES:
                         pending.append(writer.submit(fmt.write_png, fmt.pass_path(tmp, p, v.camera.name),
                                                      fmt.encode(p, images[p])))
@@ -200,7 +204,7 @@ def ingest_entry(frame: CaptureFrame, out_root: Path, opts: IngestOptions, rende
                     fut.result()
             renderer.remove_mesh("body")
             np.savez(tmp / fmt.BODY_FILE, **body.to_npz_dict())
-            meta = entry_meta(frame, opts, norm, plan, body, body_src, time.perf_counter() - t0)
+            meta = entry_meta(frame, opts, norm, plan, body, body_src, time.perf_counter() - t0, on_mask)
             check_complete(tmp, CAPTURE_PASSES, [v.camera.name for v in plan.views])
             fmt.atomic_write_json(tmp / fmt.META_FILE, meta)
             fmt.publish_dir(tmp, out_root / frame.scan_id)
@@ -210,20 +214,28 @@ def ingest_entry(frame: CaptureFrame, out_root: Path, opts: IngestOptions, rende
     return len(plan.views)
 
 
-def entry_meta(frame: CaptureFrame, opts: IngestOptions, norm, plan: EntryPlan, body, body_src, seconds) -> dict:
+# A fit is flagged misaligned when, in the median full view, less than this share of the body's
+# pixels falls inside the person's mask (the capture's counterpart of the scan-to-body distance).
+MISALIGNED_ON_MASK = 0.85
+
+
+def entry_meta(frame: CaptureFrame, opts: IngestOptions, norm, plan: EntryPlan, body, body_src, seconds,
+               on_mask: list[float]) -> dict:
     files = {str(p): fmt.sha256_file(p) for p in camera_files(frame)}
+    med = float(np.median(on_mask)) if on_mask else None
     return {
         "format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "scan_id": frame.scan_id,
         "passes": list(CAPTURE_PASSES), "normalization": norm.to_json(),
         "cameras": [v.camera.to_json() for v in plan.views], "rig": opts.to_json(),
-        "source": {"layout": frame.layout, "root": str(frame.root), "frame": frame.frame, "mesh": None,
-                   "mesh_sha256": None, "camera_files": files,
+        "source": {"layout": frame.layout, "root": str(frame.root), "frame": frame.frame,
+                   "camera_files": files,
                    "body": {"kind": body.kind, "path": str(frame.body_path),
                             "sha256": fmt.sha256_file(frame.body_path)},
                    "gt_labels": None},
         "capture": {"cameras": plan.crops, "views_left_out": plan.left_out},
         "body": {"kind": body.kind, "topology": body.topology, "n_vertices": int(len(body.vertices)),
-                 "scan_to_body": None, "misaligned": False,
+                 "scan_to_body": None, "misaligned": bool(med is not None and med < MISALIGNED_ON_MASK),
+                 "body_on_mask": None if med is None else {"median": med, "min": float(min(on_mask))},
                  "joints": {k: np.asarray(v).tolist() for k, v in body.joints.items()}},
         "stats": {"n_views": len(plan.views), "n_left_out": len(plan.left_out), "render_s": round(seconds, 3),
                   "body_extent_source_units": float(np.ptp(body_src.vertices, axis=0).max()), "warnings": []},

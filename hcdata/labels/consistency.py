@@ -45,7 +45,7 @@ def consistency_counts(scan: RenderedScan, maps: dict[str, np.ndarray], tol: flo
     for v in views:
         if not np.allclose(scan.camera(v).K[2], (0, 0, 1)):
             raise ValueError(f"{scan.path}: view {v}: K's last row is not (0, 0, 1)")
-    depth = {v: scan.read(v, "depth") for v in views}
+    depth = {v: scan.surface_depth(v) for v in views}
     inner = {v: interior(maps[v], depth[v]) for v in views}
     same = compared = 0
     for a in views:

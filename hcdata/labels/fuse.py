@@ -45,6 +45,10 @@ FUSION_FILE = "fusion.json"
 OUTLIER_MARGIN = 0.05
 
 
+class FusionSkipped(LabelsError):
+    """An entry without scan triangles (an ingested capture, docs/ingest.md): nothing to fuse on."""
+
+
 def outliers(kept: dict[str, float]) -> list[str]:
     if len(kept) < 3:
         return []
@@ -82,6 +86,9 @@ def fuse_scan(scan_dir: Path, input_set: str = "labels", consistency: bool = Tru
     the final vote unless ``keep_outliers``: what only they saw is filled from the neighbours."""
     t0 = time.perf_counter()
     scan = load_scan(scan_dir)
+    if not scan.has_scan_passes:
+        raise FusionSkipped(f"{scan.scan_id}: a capture ({scan.meta.get('source', {}).get('layout')}: no scan "
+                            "triangles to fuse on): skipped, its labels/ are packed as they are")
     surf = open_surface(scan)
     maps = read_set(scan, input_set)
     if not maps:

@@ -69,10 +69,16 @@ def rig_id(rig) -> str:
     return hashlib.sha256(json.dumps(rig, sort_keys=True).encode()).hexdigest()[:12]
 
 
+def entry_layout(meta: dict) -> str:
+    """Where an entry came from: meta.json's source.layout (thuman, 2k2k, generic, synthetic for
+    rendered scans; mvhumannet, multiview for ingested captures)."""
+    return str((meta.get("source") or {}).get("layout") or "")
+
+
 def scan_entry(s: LoadedScan, shard: str) -> dict:
     return {"shard": shard, "split": None, "views": s.views, "tiers": s.tiers, "n_views": len(s.views),
             "height": s.height, "width": s.width, "passes": s.passes, "labelled_views": s.labelled,
-            "label_source": s.label_source,
+            "label_source": s.label_source, "layout": entry_layout(s.meta),
             "rig": rig_id(s.meta.get("rig")), "source_digest": source_digest(s.sources),
             "packed_at": fmt.utc_now()}
 

@@ -29,7 +29,7 @@ from hcdata import format as fmt
 from hcdata.format import sha256_file
 
 from .manifest import (DEFAULT_SEED, DEFAULT_VAL_RATIO, PackReport, flock, hash_split, load_manifest, new_manifest,
-                       part_of, read_val_list, rig_id, scan_entry, split_settings, supersede, write_manifest)
+                       entry_layout, part_of, read_val_list, rig_id, scan_entry, split_settings, supersede, write_manifest)
 from .merge import merge, merge_locked, part_manifests
 from .schema import INDEX_FILE, META_JSON, SCANS_GROUP, ShardError
 from .source import LABEL_CHOICES, LoadedScan, ScanInvalid, load_scan_for_pack, scan_sources, source_digest
@@ -106,7 +106,8 @@ def _adopt_orphans(out_dir: Path, prefix: str, m: dict, known: dict, report: Pac
                         "tiers": list(a["tiers"]), "n_views": len(a["view_names"]),
                         "height": int(a["height"]), "width": int(a["width"]), "passes": list(a["passes"]),
                         "labelled_views": list(a["labelled_views"]),
-                        "label_source": str(a.get("label_source", "")) or None, "rig": rig_id(meta.get("rig")),
+                        "label_source": str(a.get("label_source", "")) or None, "layout": entry_layout(meta),
+                        "rig": rig_id(meta.get("rig")),
                         "source_digest": str(a["source_digest"]), "packed_at": str(f.attrs["created"])}
                     m["rigs"][rig_id(meta.get("rig"))] = meta.get("rig")
                 comp = str(f.attrs["compression"])
