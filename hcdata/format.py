@@ -72,6 +72,10 @@ BODY_PASSES = ("body_normal", "body_depth", "parts")
 # Per-triangle class passes: a lookup of one id per scan triangle on the triangle-id draw.
 # "prior" needs a body; "gt_labels" is added whenever the scan brings its own labels.
 FACE_LABEL_PASSES = ("gt_labels", "prior")
+# Every entry has these; the rest are optional (docs/format.md, "Which passes an entry has"):
+# ingested captures have no scan, hence none of SCAN_PASSES (nor surface.npz).
+CORE_PASSES = ("rgb", "alpha")
+SCAN_PASSES = ("depth", "normal", "face_id", "prior", "gt_labels", "rgb_lit")
 DEFAULT_PASSES = ("rgb", "alpha", "depth", "normal", "body_normal", "body_depth", "parts", "face_id", "prior")
 SURFACE_FILE = "surface.npz"  # welded scan triangles, for label fusion (docs/format.md)
 FACE_ID_MAX = (1 << 24) - 1  # face_id holds triangle index + 1 in 24 bits

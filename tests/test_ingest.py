@@ -234,3 +234,25 @@ def test_mvhumannet_camera_names_and_full_size():
 
     assert mvh_camera_name("1_CC32871A059.png") == "CC32871A059"
     assert mvhumannet_full_size(120 / 65) == (4096, 3000) and mvhumannet_full_size(100 / 65) == (2448, 2048)
+
+
+def test_misaligned_body_is_flagged(tmp_path):
+    """A body fit 25 cm off the person: most body pixels fall outside the mask, meta.json says
+    misaligned, and the report flags it."""
+    from hcdata.ingest import IngestOptions, discover, ingest_all
+    from hcdata.ingest.synthetic import write_capture
+    from hcdata.report.build import build_report
+
+    for name, shift in (("good", 0.0), ("off", 0.25)):
+        write_capture(tmp_path / "caps" / name, "multiview", n_cameras=3, photo_size=(160, 120), seed=6)
+        obj = tmp_path / "caps" / name / "smplx" / "000000.obj"
+        lines = [(f"v {float(p[1]) + shift} {p[2]} {p[3]}" if p[0] == "v" else ln)
+                 for ln in obj.read_text().splitlines() for p in [ln.split()]]
+        obj.write_text("\n".join(lines) + "\n")
+    res = ingest_all(discover(tmp_path / "caps", "multiview"), tmp_path / "r", IngestOptions(size=48))
+    assert [r.status for r in res] == ["rendered"] * 2, [r.reason for r in res]
+    good, off = (json.loads((tmp_path / "r" / f"{n}_000000" / "meta.json").read_text())["body"] for n in ("good", "off"))
+    assert good["body_on_mask"]["median"] > 0.95 and not good["misaligned"]
+    assert off["body_on_mask"]["median"] < 0.85 and off["misaligned"]
+    rows = {r["id"]: [f for f, _ in r["flags"]] for r in build_report(tmp_path / "r", tmp_path / "rep", workers=1).rows}
+    assert "misaligned" in rows["off_000000"] and "misaligned" not in rows["good_000000"]

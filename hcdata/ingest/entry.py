@@ -26,7 +26,7 @@ from . import cameras as camio
 from .crop import TierFrame, cut, frame_full, frame_joint
 from .sources import CaptureFrame
 
-CAPTURE_PASSES = ("rgb", "alpha", "body_normal", "body_depth", "parts")
+CAPTURE_PASSES = fmt.CORE_PASSES + fmt.BODY_PASSES  # rgb, alpha, body_normal, body_depth, parts
 TIERS = (TierFrame("full", None), TierFrame("upper", "chest", 0.28), TierFrame("face", "head", 0.09))
 
 
