@@ -52,7 +52,7 @@ def fuse_command(
     """Fuse each scan's labelled views on its triangles and write labels_fused/ for all views
     plus annotation/fusion.json (per-view kept share, consistency, outlier views)."""
     from .format import FormatError
-    from .labels.fuse import FusionSkipped, fuse_scan
+    from .labels.fuse import fuse_scan
     from .labels.surface import LabelsError
 
     table = Table("scan", "labelled", "agreement", "consistency", "filled", "outliers", "s", title="fusion")
@@ -60,9 +60,6 @@ def fuse_command(
     for d in _scans(renders, scan):
         try:
             r = fuse_scan(d, input_set, max_pixels=max_pixels or None)
-        except FusionSkipped as e:
-            _err.print(f"[yellow]skipped[/] {e}")
-            continue
         except (LabelsError, FormatError) as e:
             _err.print(f"[red]FAILED[/] {d.name}: {e}")
             failed += 1

@@ -1,6 +1,6 @@
 """Every consumer on an ingested capture (no scan passes: depth, normal, face_id): load_scan,
-annotate's 3D propagation (through the body inside the mask), labels fuse (a clear per-entry
-skip) and score, report, pack of several renders folders (scans and captures), verify, and the
+annotate's 3D propagation (through the body inside the mask), labels fuse (through the body's
+vertices) and score, report, pack of several renders folders (scans and captures), verify, and the
 trainer's data loader mixing both."""
 from __future__ import annotations
 
@@ -69,26 +69,49 @@ def test_annotate_propagates_through_the_body(folders, tmp_path):
     assert any((ann.labels(v) == CLASS_ID["Upper_Clothing"]).any() for v in got)
 
 
-def test_fuse_skips_captures_and_score_works(folders, tmp_path):
+def test_fuse_through_the_body_and_score(folders, tmp_path):
+    """Labels of two full views fused on the body's vertices reach every view: on the body they
+    match the parts pass (what those labels were made from), 0 off the mask, 255 in the mask
+    off the body except in the labelled views, which keep their own there."""
     import shutil
 
     from hcdata.cli import app
-    from hcdata.labels.fuse import FusionSkipped, fuse_scan
+    from hcdata.classes import IGNORE
     from hcmodel.data import auto_labels
 
     r = tmp_path / "r"
     shutil.copytree(folders["captures"], r)
     d = r / "studio_000000"
-    assert auto_labels(d, load_scan(d).view_names[:4])
-    with pytest.raises(FusionSkipped, match="capture"):
-        fuse_scan(d)
+    scan = load_scan(d)
+    full = [v for v in scan.view_names if v.startswith("full_")]
+    assert auto_labels(d, full[:2]) == full[:2]
     res = CliRunner().invoke(app, ["labels", "fuse", str(r)])
-    assert res.exit_code == 0 and "skipped" in res.output and not (d / "labels_fused").exists(), res.output
+    assert res.exit_code == 0, res.output
+    fusion = json.loads((d / "annotation" / "fusion.json").read_text())
+    assert fusion["surface"] == "body" and fusion["agreement"] > 0.97, fusion
+    agree = []
+    for v in scan.view_names:
+        f = fmt_read(d / "labels_fused" / f"{v}.png")
+        a, parts = scan.read(v, "alpha") > 0, scan.read(v, "parts")
+        body = scan.surface_depth(v) > 0
+        assert (f[~a] == 0).all()
+        if v not in full[:2]:
+            assert (f[a & ~body] == IGNORE).all()
+        sel = body & (f != IGNORE)
+        if v not in full[:2] and sel.sum() > 50:
+            agree.append((f[sel] == parts[sel]).mean())
+    assert len(agree) >= 6 and np.median(agree) > 0.85, agree
     res = CliRunner().invoke(app, ["labels", "score", str(r)])
     assert res.exit_code == 0, res.output
     scores = json.loads((d / "annotation" / "scores.json").read_text())
-    c = scores["sets"]["labels"]["consistency"]
-    assert c is not None and c > 0.8  # body-prior labels agree across views through the body
+    c = scores["sets"]["labels_fused"]["consistency"]
+    assert c is not None and c > 0.8  # fused labels agree across views through the body
+
+
+def fmt_read(path):
+    from hcdata import format as fmt
+
+    return fmt.read_png(path)
 
 
 def test_report_on_captures(folders, tmp_path):

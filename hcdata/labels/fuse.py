@@ -24,6 +24,7 @@ from hcdata import format as fmt
 from hcdata.classes import IGNORE
 from hcdata.renders import load_scan
 
+from .body_surface import open_body_surface
 from .consistency import cross_view_consistency
 from .labelsets import FUSED_DIR, json_safe, read_set
 from .surface import (
@@ -43,10 +44,6 @@ FUSION_FILE = "fusion.json"
 # (or 3 robust standard deviations, whichever is larger): one leaked mask costs a view a few
 # percent of its pixels; views that agree differ by well under one percent.
 OUTLIER_MARGIN = 0.05
-
-
-class FusionSkipped(LabelsError):
-    """An entry without scan triangles (an ingested capture, docs/ingest.md): nothing to fuse on."""
 
 
 def outliers(kept: dict[str, float]) -> list[str]:
@@ -86,10 +83,8 @@ def fuse_scan(scan_dir: Path, input_set: str = "labels", consistency: bool = Tru
     the final vote unless ``keep_outliers``: what only they saw is filled from the neighbours."""
     t0 = time.perf_counter()
     scan = load_scan(scan_dir)
-    if not scan.has_scan_passes:
-        raise FusionSkipped(f"{scan.scan_id}: a capture ({scan.meta.get('source', {}).get('layout')}: no scan "
-                            "triangles to fuse on): skipped, its labels/ are packed as they are")
-    surf = open_surface(scan)
+    # an entry without scan triangles (an ingested capture) fuses on its body's vertices
+    surf = open_surface(scan) if scan.has_scan_passes else open_body_surface(scan)
     maps = read_set(scan, input_set)
     if not maps:
         raise LabelsError(f"{scan.path / input_set}: no label maps to fuse")
@@ -100,6 +95,8 @@ def fuse_scan(scan_dir: Path, input_set: str = "labels", consistency: bool = Tru
         per_face, n_filled = fuse_maps(surf, {v: m for v, m in maps.items() if v not in bad})
         views = _kept(surf, maps, per_face)
     fused = {v: render_labels(surf, per_face, v) for v in scan.view_names}
+    if not scan.has_scan_passes:
+        fused = {v: surf.finish(v, m, maps.get(v)) for v, m in fused.items()}
 
     total = sum(x["labelled_pixels"] for x in views.values())
     kept_px = sum(x["kept"] * x["labelled_pixels"] for x in views.values() if x["labelled_pixels"])
@@ -112,6 +109,7 @@ def fuse_scan(scan_dir: Path, input_set: str = "labels", consistency: bool = Tru
         "unseen_faces_filled": n_filled,
         "unlabelled_faces": int((per_face == IGNORE).sum()),
         "outliers": bad, "outliers_voted": bool(keep_outliers or not bad),
+        "surface": "scan" if scan.has_scan_passes else "body",
         "seconds": round(time.perf_counter() - t0, 3),
     }
     _publish(scan.path, fused)
