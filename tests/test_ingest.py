@@ -256,3 +256,26 @@ def test_misaligned_body_is_flagged(tmp_path):
     assert off["body_on_mask"]["median"] < 0.85 and off["misaligned"]
     rows = {r["id"]: [f for f, _ in r["flags"]] for r in build_report(tmp_path / "r", tmp_path / "rep", workers=1).rows}
     assert "misaligned" in rows["off_000000"] and "misaligned" not in rows["good_000000"]
+
+
+def test_crop_without_the_person_is_left_out(tmp_path):
+    """The mask blanked above the shoulders in one photo: its face view is left out with the
+    reason, its full view stays (the person is still in the photo)."""
+    from hcdata.ingest import IngestOptions, discover, ingest_all
+    from hcdata.ingest.synthetic import write_capture
+
+    gt = write_capture(tmp_path / "caps" / "s", "multiview", n_cameras=3, photo_size=(160, 120), seed=7)
+    cam = gt["cameras"][0]
+    uv, _z = geometry.project(cam.K, cam.w2c, gt["frames"][0]["body_vertices"])
+    mpath = tmp_path / "caps" / "s" / "masks" / cam.name / "000000.png"
+    m = cv2.imread(str(mpath), cv2.IMREAD_GRAYSCALE)
+    top = int(uv[:, 1].min() + 0.22 * (uv[:, 1].max() - uv[:, 1].min()))  # above the shoulders
+    m[:top] = 0
+    cv2.imwrite(str(mpath), m)
+    res = ingest_all(discover(tmp_path / "caps", "multiview"), tmp_path / "r", IngestOptions(size=48))
+    assert [r.status for r in res] == ["rendered"], [r.reason for r in res]
+    meta = json.loads((tmp_path / "r" / "s_000000" / "meta.json").read_text())
+    out = {(x["camera"], x["tier"]): x["reason"] for x in meta["capture"]["views_left_out"]}
+    assert "mask covers under" in out[(cam.name, "face")], out
+    names = [c["name"] for c in meta["cameras"]]
+    assert f"full_{cam.name}" in names and f"face_{cam.name}" not in names

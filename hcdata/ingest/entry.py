@@ -27,6 +27,7 @@ from .crop import TierFrame, cut, frame_full, frame_joint
 from .sources import CaptureFrame
 
 CAPTURE_PASSES = fmt.CORE_PASSES + fmt.BODY_PASSES  # rgb, alpha, body_normal, body_depth, parts
+MIN_MASK_SHARE = 0.05  # a view whose crop the mask covers less than this is left out
 TIERS = (TierFrame("full", None), TierFrame("upper", "chest", 0.28), TierFrame("face", "head", 0.09))
 
 
@@ -144,6 +145,10 @@ def plan_views(frame: CaptureFrame, cams: dict, norm_center, norm_scale, joints_
             view = fmt.check_name("view name", f"{t.name}_{name}", frame.photos[name])
             K = crop.K(cam.K, opts.size)
             alpha = np.where(cut(mask, crop, opts.size) > 127, 255, 0).astype(np.uint8)
+            if (alpha > 0).mean() < MIN_MASK_SHARE:
+                plan.left_out.append({"camera": name, "tier": t.name, "reason": f"the mask covers under "
+                                      f"{MIN_MASK_SHARE:.0%} of the crop (person not there, or the body fit off)"})
+                continue
             rgb = cut(photo, crop, opts.size)[..., ::-1] * (alpha > 0)[..., None]  # background 0, as renders
             plan.views.append(PhotoView(Camera(view, t.name, K, w2c_n, opts.size, opts.size), rgb, alpha))
             crops[t.name] = crop.to_json()
