@@ -1,6 +1,6 @@
 """The renders format: folder layout, pass encodings, atomic writes.
 
-This module and docs/format.md are the one contract between the writers (render, annotate)
+This module and docs/format.md are the one contract between the writers (render, ingest, annotate)
 and the readers (renders, pack, shards, the trainer). Change the format here and there only.
 
 Layout of one scan (``renders/<scan_id>/``)::

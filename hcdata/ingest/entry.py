@@ -27,6 +27,9 @@ from .crop import TierFrame, cut, frame_full, frame_joint
 from .sources import CaptureFrame
 
 CAPTURE_PASSES = fmt.CORE_PASSES + fmt.BODY_PASSES  # rgb, alpha, body_normal, body_depth, parts
+# PNG writer threads per process (encoding releases the GIL): two beside a lone process, one per
+# worker in a pool of one process per core (hcdata render measured the same; run.py sets it).
+WRITER_THREADS = 2
 MIN_MASK_SHARE = 0.05  # a view whose crop the mask covers less than this is left out
 TIERS = (TierFrame("full", None), TierFrame("upper", "chest", 0.28), TierFrame("face", "head", 0.09))
 
@@ -192,7 +195,7 @@ def ingest_entry(frame: CaptureFrame, out_root: Path, opts: IngestOptions, rende
         tmp.mkdir()
         try:
             renderer.set_mesh("body", surf.vertices, surf.faces, double_sided=False)
-            with ThreadPoolExecutor(max_workers=2) as writer:
+            with ThreadPoolExecutor(max_workers=WRITER_THREADS) as writer:
                 pending = []
                 on_mask = []
                 for v in plan.views:

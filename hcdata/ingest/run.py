@@ -23,8 +23,11 @@ _RENDERER = None
 
 def _init(size: int, gl_threads: int | None = None) -> None:
     global _RENDERER
-    if gl_threads:
+    if gl_threads:  # a pool worker: keep to its share of the cores (GL raster and PNG threads)
         os.environ["LP_NUM_THREADS"] = str(gl_threads)
+        from . import entry
+
+        entry.WRITER_THREADS = 1
     from hcdata.render.raster_gl import FaceIdRenderer
 
     _RENDERER = FaceIdRenderer(size, size)
