@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import tempfile
 import time
@@ -47,6 +48,11 @@ def baseline_entry(args) -> int:
     return n
 
 
+def _child_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=int, default=512)
@@ -76,15 +82,15 @@ def main() -> None:
               f"{a.workers} workers, {os.cpu_count()} CPUs")
 
         out_b = tmp / "baseline"
-        t = time.perf_counter()
+        c0, t = _child_cpu(), time.perf_counter()
         with ProcessPoolExecutor(a.workers) as ex:
             n_base = sum(ex.map(baseline_entry, [(f, out_b, a.size) for f in frames]))
-        t_base = time.perf_counter() - t
+        t_base, cpu_base = time.perf_counter() - t, _child_cpu() - c0
 
         out = tmp / "renders"
-        t = time.perf_counter()
+        c0, t = _child_cpu(), time.perf_counter()
         res = ingest_all(frames, out, IngestOptions(size=a.size), workers=a.workers)
-        t_ing = time.perf_counter() - t
+        t_ing, cpu_ing = time.perf_counter() - t, _child_cpu() - c0
         bad = [(r.scan_id, r.reason) for r in res if r.status != "rendered"]
         if bad:
             raise SystemExit(f"ingest failed: {bad}")
@@ -95,6 +101,10 @@ def main() -> None:
               f"= {60 * len(frames) / t_ing:.1f} entries/min, {1000 * t_ing * a.workers / max(1, views):.0f} "
               f"ms/view/worker")
         print(f"ratio ingest / baseline time: {t_ing / t_base:.2f}x  (goal: >= 10 entries/min)")
+        # CPU seconds of the worker processes: what the run costs whatever else the machine runs
+        print(f"CPU: baseline {cpu_base:.1f} s, ingest {cpu_ing:.1f} s ({cpu_ing / cpu_base:.2f}x); on "
+              f"{a.workers} otherwise idle cores that is {60 * len(frames) * a.workers / cpu_ing:.1f} entries/min "
+              f"(baseline {60 * len(frames) * a.workers / cpu_base:.1f})")
     finally:
         if a.keep:
             print(f"kept {tmp}")

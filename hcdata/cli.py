@@ -1,4 +1,4 @@
-"""The `hcdata` command line: render, preview, synth, annotate, labels, pack, verify, report."""
+"""The `hcdata` command line: render, ingest, preview, synth, annotate, labels, pack, verify, report."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -13,8 +13,8 @@ from .cli_ingest import ingest_app
 from .cli_pack import pack_command, verify_command
 from .cli_report import report_command
 
-app = typer.Typer(help="HumanCrafter data toolkit: render scans, annotate parts, fuse and score labels, "
-                       "report on a dataset, pack shards.",
+app = typer.Typer(help="HumanCrafter data toolkit: render scans, ingest captures, annotate parts, fuse and score "
+                       "labels, report on a dataset, pack shards.",
                   no_args_is_help=True, add_completion=False)
 console = Console(stderr=True)
 

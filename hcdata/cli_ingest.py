@@ -19,7 +19,8 @@ Frames = Annotated[Optional[str], typer.Option("--frames", help=(
     "(photo 5·(k+1)); multiview: the frame number (or position when frames are not numbers)."))]
 Size = Annotated[int, typer.Option("--size", min=16, help="Side of every view in pixels.")]
 Workers = Annotated[int, typer.Option("--workers", "-j", min=1, help="Worker processes, one renderer each.")]
-Part = Annotated[Optional[str], typer.Option("--part", metavar="I/N", help="Only share I/N of the entries (0-based), for job arrays.")]
+Part = Annotated[Optional[str], typer.Option("--part", metavar="I/N", help=(
+    "Only share I/N of the entries (0-based), for job arrays."))]
 BodyModels = Annotated[Optional[Path], typer.Option("--body-models", exists=True, file_okay=False, help=(
     "SMPL/SMPL-X model files: use fitted params where no body mesh is stored."))]
 Tiers = Annotated[str, typer.Option("--tiers", help="Comma-separated crop tiers: full, upper, face.")]

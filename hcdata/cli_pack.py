@@ -87,20 +87,22 @@ def pack_command(
                     progress=not quiet,
                     compression=None if compression == "auto" else compression, repack_changed=repack_changed,
                     exclude=False if no_exclude else exclude, labels=labels))
-                for line in reports[-1].lines():
-                    style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:", "excluded")) else None
-                    _err.print(line, style=style, markup=False, highlight=False)
+                _print_report(reports[-1])
     except (ValueError, OSError, RuntimeError) as e:
         if isinstance(e, typer.BadParameter):
             raise
         _err.print(f"[red]error:[/red] {' '.join(str(e).split())}", soft_wrap=True)
         raise typer.Exit(2) from None
     if merge:
-        for line in reports[0].lines():
-            style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:", "excluded")) else None
-            _err.print(line, style=style, markup=False, highlight=False)
+        _print_report(reports[0])
     if strict and any(r.invalid or r.changed for r in reports):
         raise typer.Exit(1)
+
+
+def _print_report(report) -> None:
+    for line in report.lines():
+        style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:", "excluded")) else None
+        _err.print(line, style=style, markup=False, highlight=False)
 
 
 def verify_command(

@@ -251,7 +251,8 @@ def test_misaligned_body_is_flagged(tmp_path):
         obj.write_text("\n".join(lines) + "\n")
     res = ingest_all(discover(tmp_path / "caps", "multiview"), tmp_path / "r", IngestOptions(size=48))
     assert [r.status for r in res] == ["rendered"] * 2, [r.reason for r in res]
-    good, off = (json.loads((tmp_path / "r" / f"{n}_000000" / "meta.json").read_text())["body"] for n in ("good", "off"))
+    good, off = (json.loads((tmp_path / "r" / f"{n}_000000" / "meta.json").read_text())["body"]
+                 for n in ("good", "off"))
     assert good["body_on_mask"]["median"] > 0.95 and not good["misaligned"]
     assert off["body_on_mask"]["median"] < 0.85 and off["misaligned"]
     rows = {r["id"]: [f for f, _ in r["flags"]] for r in build_report(tmp_path / "r", tmp_path / "rep", workers=1).rows}
@@ -279,3 +280,17 @@ def test_crop_without_the_person_is_left_out(tmp_path):
     assert "mask covers under" in out[(cam.name, "face")], out
     names = [c["name"] for c in meta["cameras"]]
     assert f"full_{cam.name}" in names and f"face_{cam.name}" not in names
+
+
+def test_subject_height_in_any_world():
+    """Upper/face framing uses the body's height along its own up axis, whatever the world's axes."""
+    from hcdata.body import load_body_mesh
+    from hcdata.ingest.entry import subject_height
+    from hcdata.ingest.synthetic import _random_rotation
+
+    body = load_body_mesh(Path(__file__).parent / "data" / "body" / "human_neutral.obj")
+    h = float(np.ptp(body.vertices[:, 1]))  # the test mesh is +Y up
+    T = np.eye(4)
+    T[:3, :3] = _random_rotation(np.random.default_rng(3))
+    assert subject_height(body) == pytest.approx(h, rel=0.02)
+    assert subject_height(body.transformed(T)) == pytest.approx(subject_height(body), rel=1e-9)

@@ -162,6 +162,13 @@ def plan_views(frame: CaptureFrame, cams: dict, norm_center, norm_scale, joints_
     return plan
 
 
+def subject_height(body) -> float:
+    """The body's extent along its own up axis (pelvis -> head): captures' worlds need not be +Y up."""
+    up = np.asarray(body.joints["head"], np.float64) - np.asarray(body.joints["pelvis"], np.float64)
+    up /= max(float(np.linalg.norm(up)), 1e-12)
+    return float(np.ptp(body.vertices @ up))
+
+
 def load_entry_body(frame: CaptureFrame, opts: IngestOptions):
     from hcdata import body as body_mod
 
@@ -180,7 +187,7 @@ def ingest_entry(frame: CaptureFrame, out_root: Path, opts: IngestOptions, rende
     body_src = load_entry_body(frame, opts)
     norm = normalization_for(body_src.vertices)
     body = body_src.transformed(norm.matrix)
-    subject_h = float(np.ptp(body.vertices[:, 1]))
+    subject_h = subject_height(body)
     plan = plan_views(frame, cams, norm.center, norm.scale, body.joints, subject_h, opts)
     if not plan.views:
         why = "; ".join(sorted({f"{x['camera']}: {x['reason']}" for x in plan.left_out})[:3])
