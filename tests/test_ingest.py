@@ -294,3 +294,26 @@ def test_subject_height_in_any_world():
     T[:3, :3] = _random_rotation(np.random.default_rng(3))
     assert subject_height(body) == pytest.approx(h, rel=0.02)
     assert subject_height(body.transformed(T)) == pytest.approx(subject_height(body), rel=1e-9)
+
+
+def test_frames_find_params_only_with_body_models(tmp_path):
+    """No body mesh: MVHumanNet params under smplx/<any>/<k>.json are used with --body-models,
+    else the frame fails with one line saying so; --frames picks body indices."""
+    from hcdata.ingest import discover, parse_frames
+    from hcdata.scans import ScanError
+
+    root = tmp_path / "100002"
+    for k in (0, 1, 2):
+        p = root / "images_lr" / "CC1" / f"{5 * (k + 1):04d}_img.jpg"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"")
+        (root / "smplx" / "smpl_params").mkdir(parents=True, exist_ok=True)
+        (root / "smplx" / "smpl_params" / f"{k:06d}.json").write_text("{}")
+    (root / "camera_extrinsics.json").write_text("{}")
+    frames = discover(root, "mvhumannet", parse_frames("1:3"), body_models=tmp_path)
+    assert [f.scan_id for f in frames] == ["100002_000001", "100002_000002"]
+    assert frames[0].body_path == root / "smplx" / "smpl_params" / "000001.json" and frames[0].body_kind is None
+    bare = discover(root, "mvhumannet", parse_frames("0"))
+    with pytest.raises(ScanError, match="--body-models"):
+        bare[0].check()
+    assert [f.frame for f in discover(root, "mvhumannet", parse_frames("0,2"), tmp_path)] == ["000000", "000002"]
