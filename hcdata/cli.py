@@ -1,4 +1,4 @@
-"""The `hcdata` command line: render, preview, synth, annotate, labels, pack, verify, report."""
+"""The `hcdata` command line: render, ingest, preview, synth, annotate, labels, pack, verify, report."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,11 +9,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from annotate.cli import annotate_command
 from .cli_labels import labels_app
+from .cli_ingest import ingest_app
 from .cli_pack import pack_command, verify_command
 from .cli_report import report_command
 
-app = typer.Typer(help="HumanCrafter data toolkit: render scans, annotate parts, fuse and score labels, "
-                       "report on a dataset, pack shards.",
+app = typer.Typer(help="HumanCrafter data toolkit: render scans, ingest captures, annotate parts, fuse and score "
+                       "labels, report on a dataset, pack shards.",
                   no_args_is_help=True, add_completion=False)
 console = Console(stderr=True)
 
@@ -131,6 +132,7 @@ app.command("pack")(pack_command)
 app.command("verify")(verify_command)
 app.command("report")(report_command)
 app.add_typer(labels_app, name="labels")
+app.add_typer(ingest_app, name="ingest")
 
 
 if __name__ == "__main__":  # pragma: no cover
