@@ -61,7 +61,7 @@ def fuse_command(
         try:
             r = fuse_scan(d, input_set, max_pixels=max_pixels or None)
         except (LabelsError, FormatError) as e:
-            _err.print(f"[red]FAILED[/] {d.name}: {e}")
+            _err.print(f"FAILED {d.name}: {e}", style="red", markup=False, highlight=False, soft_wrap=True)
             failed += 1
             continue
         table.add_row(d.name, str(len(r["labelled_views"])), _f(r["agreement"]), _f(r["consistency"]),
@@ -105,7 +105,7 @@ def score_command(
         try:
             r = score_scan(d, sets, refs, max_pixels=max_pixels or None)
         except (LabelsError, FormatError) as e:
-            _err.print(f"[red]FAILED[/] {d.name}: {e}")
+            _err.print(f"FAILED {d.name}: {e}", style="red", markup=False, highlight=False, soft_wrap=True)
             failed += 1
             continue
         for name, e in r["sets"].items():

@@ -238,8 +238,14 @@ def read_checked_json(path: Path, name: str, version: int, error=None, missing: 
         obj = json.loads(Path(path).read_text())
     except FileNotFoundError:
         raise error(f"{path}: {missing}") from None
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise error(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise error(f"{path}: not valid JSON (nested too deeply)") from None
+    except OSError as e:
+        raise error(f"{path}: unreadable ({e.strerror})") from None
+    if not isinstance(obj, dict):
+        raise error(f"{path}: expected a JSON object, found {type(obj).__name__}")
     if obj.get("format") != name:
         raise error(f"{path}: format is {obj.get('format')!r}, expected {name!r}")
     if obj.get("version") != version:
@@ -252,12 +258,52 @@ def read_meta(scan_dir: Path) -> dict:
                              missing="missing (scan not rendered, or rendering did not finish)")
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two existing paths in one step (Linux renameat2 RENAME_EXCHANGE); False where the
+    system or file system cannot (the caller falls back to two renames)."""
+    global _RENAMEAT2
+    if _RENAMEAT2 is None:
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            _RENAMEAT2 = libc.renameat2
+            _RENAMEAT2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+        except (OSError, AttributeError):
+            _RENAMEAT2 = False
+    if not _RENAMEAT2:
+        return False
+    import ctypes
+
+    at_fdcwd, rename_exchange = -100, 2
+    if _RENAMEAT2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+_RENAMEAT2 = None
+# Test hook: called between the two renames of the fallback swap (a kill there is what
+# hcdata.publish.sweep repairs).
+SWAP_HOOK = None
+
+
 def publish_dir(tmp_dir: Path, final_dir: Path) -> None:
-    """Move a finished temp folder into place; an existing folder is replaced whole."""
-    final_dir = Path(final_dir)
+    """Move a finished temp folder into place; an existing folder is replaced whole, in one
+    atomic exchange where the file system allows it (``final_dir`` is never missing), else by
+    two renames through a unique ``.old-<name>-<pid>-<random>`` that hcdata.publish.sweep puts
+    back if a kill falls between them."""
+    tmp_dir, final_dir = Path(tmp_dir), Path(final_dir)
+    if os.path.lexists(final_dir) and _exchange(tmp_dir, final_dir):
+        shutil.rmtree(tmp_dir, ignore_errors=True)  # tmp_dir now holds the previous folder
+        return
     if final_dir.exists():
-        old = final_dir.with_name(f".old-{final_dir.name}-{os.getpid()}")
-        os.replace(final_dir, old)
+        old = Path(tempfile.mkdtemp(prefix=f".old-{final_dir.name}-{os.getpid()}-", dir=final_dir.parent))
+        os.replace(final_dir, old)  # onto the empty placeholder
+        if SWAP_HOOK is not None:
+            SWAP_HOOK(old)
         os.replace(tmp_dir, final_dir)
         shutil.rmtree(old, ignore_errors=True)
     else:

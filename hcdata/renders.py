@@ -118,7 +118,9 @@ class RenderedScan:
         self.camera(view)
         if pass_name not in self.passes:
             raise KeyError(f"{self.path}: pass {pass_name!r} was not rendered (have {self.passes})")
-        return fmt.read_png(fmt.pass_path(self.path, pass_name, view))
+        cam = self.camera(view)
+        path = fmt.pass_path(self.path, pass_name, view)
+        return check_stored(path, fmt.read_png(path), pass_name, (cam.height, cam.width))
 
     def read(self, view: str, pass_name: str) -> np.ndarray:
         return fmt.decode(pass_name, self.read_stored(view, pass_name))
@@ -150,8 +152,7 @@ class RenderedScan:
         p = self.path / fmt.SURFACE_FILE
         if not p.is_file():
             return None
-        with np.load(p, allow_pickle=False) as z:
-            return z["faces"]
+        return read_surface(p)
 
     def __repr__(self) -> str:
         return f"RenderedScan({self.scan_id!r}, {len(self.cameras)} views, passes={self.passes})"
@@ -181,7 +182,92 @@ def load_scan(path: str | Path) -> RenderedScan:
     path = Path(path)
     meta = fmt.read_meta(path)
     check_names(meta, path / fmt.META_FILE)
+    check_meta(meta, path / fmt.META_FILE)
     return RenderedScan(path, meta)
+
+
+# ---------------------------------------------------------------- validators every reader uses
+def _finite_array(x, shape: tuple, what: str, where) -> None:
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise fmt.FormatError(f"{where}: {what} is not an array of numbers") from None
+    if a.shape != shape or not np.isfinite(a).all():
+        raise fmt.FormatError(f"{where}: {what} must be {'×'.join(map(str, shape))} finite numbers, "
+                              f"is shape {list(a.shape)}")
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def check_meta(meta: dict, where) -> None:
+    """The meta.json fields readers use have their documented types and shapes (docs/format.md):
+    passes (known names), cameras (name, tier, width, height, K 3×3, w2c 4×4), normalization;
+    FormatError naming the file and the first field that does not."""
+    passes = meta.get("passes")
+    if not isinstance(passes, list) or not all(isinstance(p, str) and p in fmt.PASSES for p in passes):
+        raise fmt.FormatError(f"{where}: passes must be a list of known pass names "
+                              f"({', '.join(fmt.PASSES)}), is {str(passes)[:80]}")
+    cams = meta.get("cameras")
+    if not isinstance(cams, list) or not cams:
+        raise fmt.FormatError(f"{where}: cameras must be a non-empty list")
+    for i, c in enumerate(cams):
+        if not isinstance(c, dict):
+            raise fmt.FormatError(f"{where}: cameras[{i}] is not an object")
+        if not isinstance(c.get("tier"), str):
+            raise fmt.FormatError(f"{where}: cameras[{i}].tier must be a string")
+        for k in ("width", "height"):
+            if not _is_int(c.get(k)) or not 0 < c[k] <= 16384:
+                raise fmt.FormatError(f"{where}: cameras[{i}].{k} must be an integer in 1..16384, "
+                                      f"is {str(c.get(k))[:40]}")
+        for k in ("azimuth_deg", "elevation_deg"):
+            if k in c and (not isinstance(c[k], (int, float)) or isinstance(c[k], bool) or not np.isfinite(c[k])):
+                raise fmt.FormatError(f"{where}: cameras[{i}].{k} must be a finite number")
+        _finite_array(c.get("K"), (3, 3), f"cameras[{i}].K", where)
+        _finite_array(c.get("w2c"), (4, 4), f"cameras[{i}].w2c", where)
+    norm = meta.get("normalization")
+    if not isinstance(norm, dict):
+        raise fmt.FormatError(f"{where}: normalization must be an object")
+    _finite_array(norm.get("center"), (3,), "normalization.center", where)
+    sc = norm.get("scale")
+    if not isinstance(sc, (int, float)) or isinstance(sc, bool) or not (np.isfinite(sc) and sc > 0):
+        raise fmt.FormatError(f"{where}: normalization.scale must be a positive number")
+
+
+def check_stored(path, img: np.ndarray, pass_name: str, size: tuple[int, int]) -> np.ndarray:
+    """A pass PNG as read has the pass's dtype, channel count and the view's H×W."""
+    spec = fmt.PASSES[pass_name]
+    shape = size if spec.channels == 1 else size + (spec.channels,)
+    if img.shape != shape or img.dtype != np.dtype(spec.dtype):
+        raise fmt.FormatError(f"{path}: {img.dtype}{list(img.shape)}, expected {spec.dtype}{list(shape)} "
+                              f"for the {pass_name} pass")
+    return img
+
+
+def read_surface(path: Path) -> np.ndarray:
+    """surface.npz's ``faces``: F×3 non-negative integer triangle corners; FormatError naming the
+    file otherwise (empty, truncated, not a zip, no ``faces``, object or float arrays)."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not hasattr(z, "files"):
+                raise fmt.FormatError(f"{path}: not an .npz archive")
+            if "faces" not in z.files:
+                raise fmt.FormatError(f"{path}: no 'faces' array (has {z.files[:5]})")
+            faces = z["faces"]
+    except fmt.FormatError:
+        raise
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile, KeyError) as e:
+        why = str(e).splitlines()[0][:120] if str(e) else type(e).__name__
+        raise fmt.FormatError(f"{path}: unreadable ({type(e).__name__}: {why})") from None
+    if faces.dtype.kind not in "iu" or faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+        raise fmt.FormatError(f"{path}: faces must be a non-empty F×3 integer array, is "
+                              f"{faces.dtype}{list(faces.shape)}")
+    if faces.min() < 0:
+        raise fmt.FormatError(f"{path}: faces hold negative vertex ids")
+    return faces
 
 
 def list_scans(renders_dir: str | Path) -> list[Path]:

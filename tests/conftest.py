@@ -65,3 +65,20 @@ def body_as_scan(body_mesh_dir, tmp_path_factory) -> list[Path]:
     results = render_all(discover_scans(scans), out, RenderOptions(rig=small_rig()))
     assert all(r.status == "rendered" for r in results), [r.reason for r in results]
     return [out / "human_man", out / "human_neutral"]
+
+
+@pytest.fixture(scope="session")
+def rendered64(sample_scans, tmp_path_factory) -> Path:
+    """The three synthetic samples at 64² (36 views, no lit pass), six views of each labelled
+    from its gt_labels pass: the renders of the fault reproductions (tests/test_faults_*.py)."""
+    from hcdata.render import RenderOptions, render_all
+    from hcdata.scans import discover_scans
+
+    out = tmp_path_factory.mktemp("renders64")
+    results = render_all(discover_scans(sample_scans), out, RenderOptions(rig=small_rig(64)))
+    assert all(r.status == "rendered" for r in results), [(r.scan_id, r.reason) for r in results]
+    for d in sorted(p for p in out.iterdir() if p.is_dir()):
+        (d / "labels").mkdir()
+        for v in ("full_000", "full_003", "full_006", "full_009", "upper_000", "upper_006"):
+            shutil.copy(d / "gt_labels" / f"{v}.png", d / "labels" / f"{v}.png")
+    return out

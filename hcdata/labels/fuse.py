@@ -14,18 +14,18 @@ the final vote (docs/labels.md).
 """
 from __future__ import annotations
 
-import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
 from hcdata import format as fmt
+from hcdata import publish
 from hcdata.classes import IGNORE
 from hcdata.renders import load_scan
 
 from .consistency import cross_view_consistency
-from .labelsets import FUSED_DIR, json_safe, read_set
+from .labelsets import FUSED_DIR, check_complete, json_safe, read_set
 from .surface import (
     LabelsError,
     face_labels,
@@ -80,6 +80,14 @@ def fuse_scan(scan_dir: Path, input_set: str = "labels", consistency: bool = Tru
 
     Outlier views (kept far below the others in a first fusion of all views) are left out of
     the final vote unless ``keep_outliers``: what only they saw is filled from the neighbours."""
+    # One fusion of a scan at a time: concurrent runs take turns on the scan's lock (each
+    # publishes a whole set; docs/labels.md), a kill leaves the previous set in place.
+    with publish.scan_lock(scan_dir, "labels fuse"):
+        return _fuse_locked(scan_dir, input_set, consistency, max_pixels, keep_outliers)
+
+
+def _fuse_locked(scan_dir: Path, input_set: str, consistency: bool, max_pixels: int | None,
+                 keep_outliers: bool) -> dict:
     t0 = time.perf_counter()
     scan = load_scan(scan_dir)
     surf = open_surface(scan)
@@ -107,19 +115,16 @@ def fuse_scan(scan_dir: Path, input_set: str = "labels", consistency: bool = Tru
         "outliers": bad, "outliers_voted": bool(keep_outliers or not bad),
         "seconds": round(time.perf_counter() - t0, 3),
     }
-    _publish(scan.path, fused)
-    fmt.atomic_write_json(scan.path / "annotation" / FUSION_FILE, json_safe(record))
+    fusion_path = publish.inside(scan.path, scan.path / "annotation" / FUSION_FILE)
+    _publish(scan, fused)
+    fmt.atomic_write_json(fusion_path, json_safe(record))
     return record
 
 
-def _publish(scan_dir: Path, fused: dict[str, np.ndarray]) -> None:
-    """Write all maps into a temp folder, then swap it in: readers never see a half set."""
-    tmp = scan_dir / f".tmp-{FUSED_DIR}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+def _publish(scan, fused: dict[str, np.ndarray]) -> None:
+    """Write all maps into a unique temp folder, check the set is complete, then swap it in:
+    readers never see a half set (hcdata.publish)."""
+    with publish.publishing(scan.path, FUSED_DIR) as tmp:
         for v, img in fused.items():
             fmt.write_png(tmp / f"{v}.png", img)
-        fmt.publish_dir(tmp, scan_dir / FUSED_DIR)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        check_complete(scan, FUSED_DIR, folder=tmp)

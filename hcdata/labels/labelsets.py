@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 
 from hcdata import format as fmt
+from hcdata import publish
 from hcdata.renders import RenderedScan
 
 from .surface import LabelsError, check_label_map
@@ -53,6 +55,7 @@ def read_set(scan: RenderedScan, name: str) -> dict[str, np.ndarray]:
         return {v: check_label_map(fmt.pass_path(scan.path, name, v), scan.read(v, name),
                                    (scan.camera(v).height, scan.camera(v).width)) for v in views}
     out = {}
+    publish.recover(scan.path, name)  # a fusion killed mid-swap (hcdata.publish)
     for v in scan.view_names:
         p = scan.path / name / f"{v}.png"
         if p.is_file():
@@ -63,3 +66,22 @@ def read_set(scan: RenderedScan, name: str) -> dict[str, np.ndarray]:
                 raise LabelsError(str(e)) from None
             out[v] = check_label_map(p, img, (cam.height, cam.width))
     return out
+
+
+def check_complete(scan: RenderedScan, name: str = FUSED_DIR, folder: Path | None = None) -> None:
+    """The label-set contract of ``labels_fused``: one valid map (uint8, the view's size, ids in
+    0..27 or 255) for every camera of the scan. LabelsError naming the first gap otherwise.
+    ``folder``: check that folder instead of ``<scan>/<name>`` (a set about to be published)."""
+    d = Path(folder) if folder is not None else scan.path / name
+    missing = [v for v in scan.view_names if not (d / f"{v}.png").is_file()]
+    if missing:
+        raise LabelsError(f"{scan.path / name}: incomplete label set: {len(missing)} of "
+                          f"{len(scan.view_names)} views have no map ({', '.join(missing[:3])}"
+                          f"{', ...' if len(missing) > 3 else ''}); run hcdata labels fuse again")
+    for v in scan.view_names:
+        cam = scan.camera(v)
+        try:
+            img = fmt.read_png(d / f"{v}.png")
+        except fmt.FormatError as e:
+            raise LabelsError(str(e)) from None
+        check_label_map(scan.path / name / f"{v}.png", img, (cam.height, cam.width))

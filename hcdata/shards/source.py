@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from hcdata import format as fmt
+from hcdata import publish
 from hcdata.classes import IGNORE, NUM_CLASSES
 from hcdata.format import sha256_file
 from hcdata.geometry import is_rotation
@@ -132,9 +133,16 @@ def resolve_labels(scan_dir: Path, views: list[str], choice: str = "default") ->
     present, else labels/ whatever it holds."""
     if choice not in LABEL_CHOICES:
         raise ValueError(f"--labels {choice!r}: expected one of {', '.join(LABEL_CHOICES)}")
+    publish.recover(scan_dir, fmt.FUSED_LABELS_DIR)  # a fusion killed mid-swap (hcdata.publish)
     if choice == "fused" or (choice == "default" and _has_maps(scan_dir / fmt.FUSED_LABELS_DIR, views)):
         if not _has_maps(scan_dir / fmt.FUSED_LABELS_DIR, views):
             raise ScanInvalid(f"{fmt.FUSED_LABELS_DIR}/: no fused labels (run hcdata labels fuse)")
+        # the label-set contract: a fused set has one map per camera, or it is not packed
+        missing = [v for v in views if not (scan_dir / fmt.FUSED_LABELS_DIR / f"{v}.png").is_file()]
+        if missing:
+            raise ScanInvalid(f"{fmt.FUSED_LABELS_DIR}/: incomplete label set: {len(missing)} of {len(views)} "
+                              f"views have no map ({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}); "
+                              "run hcdata labels fuse again")
         return fmt.FUSED_LABELS_DIR, "fused"
     if choice == "default":
         try:

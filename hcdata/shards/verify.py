@@ -52,6 +52,8 @@ def _check_scan(g: h5py.Group, entry: dict, where: str, out: list[Problem]) -> N
     except KeyError as e:
         return bad(f"missing attribute {e}")
     V = len(views)
+    if str(a.get("label_source", "")) == "fused" and labelled != views:
+        bad(f"label_source fused but {len(labelled)} of {V} views labelled (a fused set has every view)")
     for k, v in (("views", views), ("passes", passes), ("labelled_views", labelled),
                  ("height", H), ("width", W)):
         if entry.get(k) != v:
