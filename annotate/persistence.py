@@ -1,14 +1,82 @@
-"""Writing a session: prompts.json, record.json, labels/<view>.png (all atomic), autosave thread."""
+"""Writing a session: prompts.json, record.json, labels/<view>.png (all atomic), autosave thread,
+and the journal that makes an edit durable before the server acknowledges it.
+
+Durability (docs/annotate.md): ``annotation/prompts.journal`` is append-only JSON lines, one
+per :meth:`Persistence.make_durable`: ``{"seq", "head", "views": {view: its whole state}}`` for
+the views changed since the previous line, written and fsynced before the reply goes out (edits
+that arrive together share one line and one fsync). prompts.json carries ``journal_seq``, the
+last edit it holds; a session opening the scan first folds every journal line with a larger
+``seq`` into prompts.json (a torn last line was never acknowledged and is dropped), then
+empties the journal. So kill -9 after a 200 loses nothing.
+"""
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from pathlib import Path
 
 from hcdata import format as fmt
+from hcdata import publish
 
-from .prompts import dumps_strict
+from .prompts import AnnotationError, dumps_strict, loads_strict
+
+JOURNAL_FILE = "prompts.journal"
+
+
+def _durable_write(path: Path, data: bytes) -> None:
+    """Atomic write whose content is on disk before it replaces ``path`` (fsync, then rename)."""
+    import tempfile
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        fmt.honour_umask(fd)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def replay_journal(prompts_path: Path) -> int:
+    """Fold ``prompts.journal`` into prompts.json (beside it) and empty the journal; the number
+    of journal lines applied. A line that does not parse ends the replay (a torn last write)."""
+    journal = prompts_path.with_name(JOURNAL_FILE)
+    try:
+        raw = journal.read_bytes()
+    except FileNotFoundError:
+        return 0
+    base = loads_strict(prompts_path.read_bytes(), str(prompts_path)) if prompts_path.is_file() else {}
+    if not isinstance(base, dict):
+        raise AnnotationError(f"{prompts_path}: not a JSON object")
+    seq = base.get("journal_seq", 0) if isinstance(base.get("journal_seq"), int) else 0
+    applied = 0
+    for line in raw.split(b"\n"):
+        try:
+            ent = json.loads(line)
+            ok = isinstance(ent, dict) and isinstance(ent.get("seq"), int) and isinstance(ent.get("views"), dict) \
+                and isinstance(ent.get("head"), dict)
+        except (ValueError, RecursionError):
+            ok = False
+        if not ok:
+            break  # a torn (never acknowledged) last line, or the end
+        if ent["seq"] <= seq:
+            continue
+        views = base.get("views") if isinstance(base.get("views"), dict) else {}
+        base.update(ent["head"])
+        views.update(ent["views"])
+        base["views"], base["journal_seq"], seq = views, ent["seq"], ent["seq"]
+        applied += 1
+    if applied:
+        _durable_write(prompts_path, (dumps_strict(base) + "\n").encode())
+    os.truncate(journal, 0)
+    return applied
 
 
 class Persistence:
@@ -18,11 +86,59 @@ class Persistence:
         self._prompts_dirty = False
         self._view_json: dict[str, str] = {}  # each view's part of prompts.json, serialized
         self._item_json: dict[tuple, str] = {}  # (view, list, id) -> a point's / stroke's JSON
+        # writes never follow a symlink (annotation/ -> elsewhere) out of the scan folder
+        for d in (self.ann_dir, self.scan_dir / fmt.LABELS_DIR):
+            try:
+                publish.inside(self.scan_dir, d)
+            except fmt.FormatError as e:
+                raise AnnotationError(str(e)) from None
+        self.journal_path = self.ann_dir / JOURNAL_FILE
+        self._journal_lock = threading.Lock()
+        self._journal_fd: int | None = None
+        self._unjournaled: set[str] = set()
+        replay_journal(self.prompts_path)  # edits acknowledged before a crash
+        try:
+            saved = json.loads(self.prompts_path.read_bytes()) if self.prompts_path.is_file() else {}
+            seq = saved.get("journal_seq", 0) if isinstance(saved, dict) else 0
+        except (ValueError, RecursionError):
+            seq = 0  # reported by the session when it parses the file
+        self._edit_seq = self._durable_seq = seq if isinstance(seq, int) and seq > 0 else 0
 
     def _prompts_changed(self, views) -> None:
         for v in views:
             self._view_json.pop(v, None)
+        self._unjournaled.update(views)
+        self._edit_seq += 1
         self._prompts_dirty = True
+
+    def make_durable(self) -> None:
+        """Return once every edit made so far is on disk (journal line written and fsynced);
+        the server calls it before acknowledging a POST. Concurrent callers share one line."""
+        with self.lock:
+            want = self._edit_seq
+        if want <= self._durable_seq:
+            return
+        with self._journal_lock:
+            if want <= self._durable_seq:
+                return  # another request's line covered this edit
+            with self.lock:
+                seq = self._edit_seq
+                views = [v for v in self.views if v in self._unjournaled]
+                self._unjournaled.clear()
+                parts = []
+                for v in views:
+                    if v not in self._view_json:
+                        self._view_json[v] = self._serialize_view(v)
+                    parts.append(f"{dumps_strict(v)}:{self._view_json[v]}")
+                head = dumps_strict({k: val for k, val in self.state.items() if k != "views"})
+            line = f'{{"seq":{seq},"head":{head},"views":{{{",".join(parts)}}}}}\n'.encode()
+            if self._journal_fd is None:
+                self.ann_dir.mkdir(parents=True, exist_ok=True)
+                self._journal_fd = os.open(self.journal_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT
+                                           | os.O_CLOEXEC | os.O_NOFOLLOW, 0o666 & ~fmt.UMASK)
+            os.write(self._journal_fd, line)
+            os.fsync(self._journal_fd)
+            self._durable_seq = seq
 
     def prompts_json(self) -> str:
         """prompts.json's text. Incremental: only views changed since the last save are
@@ -58,8 +174,14 @@ class Persistence:
         with self._io_lock:
             with self.lock:
                 self._prompts_dirty = False
+                seq = self._edit_seq
+                self.state["journal_seq"] = seq  # the journal lines this file already holds
                 data = self.prompts_json()
-            fmt.atomic_write_bytes(self.prompts_path, data.encode())
+            _durable_write(self.prompts_path, data.encode())
+            with self._journal_lock:
+                self._durable_seq = max(self._durable_seq, seq)
+                if self._journal_fd is not None and self._edit_seq == seq:
+                    os.ftruncate(self._journal_fd, 0)  # every line is in prompts.json now
 
     def save_pending(self) -> None:
         """Write prompts.json if an edit is not on disk yet (the server calls it right after
@@ -165,3 +287,7 @@ class Persistence:
         if self._writer is not None:
             self._writer.join(timeout=10)
         self.flush()
+        with self._journal_lock:
+            if self._journal_fd is not None:
+                os.close(self._journal_fd)
+                self._journal_fd = None

@@ -56,6 +56,31 @@ def _no_constant(name: str):
     raise ValueError(f"{name} is not a JSON number")
 
 
+def _finite_float(text: str) -> float:
+    v = float(text)
+    if v in (float("inf"), float("-inf")):
+        raise ValueError(f"{text[:40]} is out of range")
+    return v
+
+
+def _flag(body: dict, key: str, default: bool) -> bool:
+    """A JSON boolean field ("done": "false" is not false, and not true either)."""
+    v = body.get(key, default)
+    if not isinstance(v, bool):
+        raise HttpError(400, f"{key}: expected true or false, got {json.dumps(v)[:40]}")
+    return v
+
+
+def _int_field(body: dict, key: str, default: int, lo: int, hi: int) -> int:
+    """An integer field within lo..hi (2.0 is 2; 2.5, "2", true and 1e309 are refused)."""
+    v = body.get(key, default)
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
+    if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+        raise HttpError(400, f"{key}: expected an integer in {lo}..{hi}, got {json.dumps(v)[:40]}")
+    return v
+
+
 class HttpError(Exception):
     def __init__(self, status: int, message: str):
         super().__init__(message)
@@ -75,6 +100,14 @@ class Handler(BaseHTTPRequestHandler):
 
     # ------------------------------------------------------------ plumbing
     def _send(self, status: int, body: bytes, ctype: str) -> None:
+        ann = getattr(self, "_ann", None)
+        if self.command == "POST" and status < 400 and ann is not None:
+            # acknowledge an edit only once it is durable (journal fsynced; persistence.py)
+            try:
+                ann.make_durable()
+            except OSError as e:
+                status, ctype = 500, "application/json"
+                body = json.dumps({"error": f"edit not saved: {fmt.with_path(e, ann.journal_path)}"}).encode()
         self.send_response(status)
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
@@ -134,9 +167,11 @@ class Handler(BaseHTTPRequestHandler):
         if (self.headers.get("Content-Type") or "").split(";")[0].strip() != "application/json":
             raise HttpError(415, "POST bodies are application/json")
         try:
-            data = json.loads(raw or b"{}", parse_constant=_no_constant)
-        except ValueError as e:  # JSONDecodeError, and NaN / Infinity, which JSON does not have
+            data = json.loads(raw or b"{}", parse_constant=_no_constant, parse_float=_finite_float)
+        except ValueError as e:  # JSONDecodeError, NaN / Infinity, and 1e309 (a float overflow)
             raise HttpError(400, f"bad JSON: {e}") from None
+        except RecursionError:
+            raise HttpError(400, "bad JSON: nested too deeply") from None
         if not isinstance(data, dict):
             raise HttpError(400, "expected a JSON object")
         return data
@@ -151,7 +186,7 @@ class Handler(BaseHTTPRequestHandler):
             segs = self._segments()
             self._route(method, segs, self._json_body(raw) if method == "POST" else {})
             if self._ann is not None:
-                self._ann.save_pending()  # after the reply is out: durable without adding latency
+                self._ann.save_pending()  # prompts.json after the reply (the journal made it durable)
         except HttpError as e:
             self._json({"error": str(e)}, e.status)
         except AnnotationError as e:
@@ -207,7 +242,7 @@ class Handler(BaseHTTPRequestHandler):
             step = getattr(ann, "last_step", None) if touched else None
             return self._json(dict(out, touched=touched, step=step))
         if method == "POST" and rest == ["save"]:
-            paths = ann.flush(all_views=bool(body.get("all", True)))
+            paths = ann.flush(all_views=_flag(body, "all", True))
             return self._json({"written": [str(p.relative_to(ann.scan_dir)) for p in paths]})
         if len(rest) == 3 and rest[0] == "view":
             view, action = rest[1], rest[2]
@@ -230,25 +265,25 @@ class Handler(BaseHTTPRequestHandler):
         try:
             extra = {}
             if action == "click":
-                extra = ann.click(view, body.get("x", 0), body.get("y", 0), bool(body.get("positive", True)),
-                                  body["class"], body.get("object", 0),
-                                  propagate=bool(body.get("propagate", True)), box=body.get("box"),
-                                  lift=bool(body.get("lift", False)))
+                extra = ann.click(view, body.get("x", 0), body.get("y", 0), _flag(body, "positive", True),
+                                  body["class"], _int_field(body, "object", 0, 0, 999),
+                                  propagate=_flag(body, "propagate", True), box=body.get("box"),
+                                  lift=_flag(body, "lift", False))
             elif action == "preview":
                 mask = ann.preview(view, body.get("x", 0), body.get("y", 0),
-                                   bool(body.get("positive", True)), body["class"],
-                                   body.get("object", 0), box=body.get("box"))
+                                   _flag(body, "positive", True), body["class"],
+                                   _int_field(body, "object", 0, 0, 999), box=body.get("box"))
                 return self._json({"view": view, "mask": None if mask is None else pack(mask)})
             elif action == "delete":
                 extra = {"touched": ann.delete_point(view, str(body["id"]))}
             elif action == "cycle":
-                extra = {"choice": ann.cycle_mask(view, body["class"], int(body.get("object", 0)),
-                                                  int(body.get("step", 1)))}
+                extra = {"choice": ann.cycle_mask(view, body["class"], _int_field(body, "object", 0, 0, 999),
+                                                  _int_field(body, "step", 1, -1000, 1000))}
             elif action == "stroke":
                 extra = {"id": ann.stroke(view, body.get("class"), body.get("radius", 5),
-                                          body["points"], lift=bool(body.get("lift", False)))}
+                                          body["points"], lift=_flag(body, "lift", False))}
             elif action == "done":
-                ann.set_done(view, bool(body.get("done", True)))
+                ann.set_done(view, _flag(body, "done", True))
             elif action == "prior":
                 extra = {"prior_from": ann.set_prior_from(view, body.get("sources"))}
             else:
