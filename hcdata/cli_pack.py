@@ -49,8 +49,8 @@ def pack_command(
     exclude: Annotated[Optional[Path], typer.Option("--exclude", help=(
         "Exclusion list: one scan id and a reason per line (# comments), e.g. written by "
         "`hcdata report --exclude-flagged`. Listed scans are not packed (a packed one is dropped "
-        "from the manifest); the list is recorded in index.json. Default: curation/exclude.txt "
-        "beside RENDERS_DIR when it exists."))] = None,
+        "from the manifest); the list is recorded in index.json. Default: RENDERS_DIR/exclude.txt "
+        "when it exists."))] = None,
     no_exclude: Annotated[bool, typer.Option("--no-exclude", help="Ignore any exclusion list.")] = False,
     merge: Annotated[bool, typer.Option("--merge", help=(
         "Only fold the part manifests (index.p*of*.json) into index.json, then exit. "

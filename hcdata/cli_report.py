@@ -19,7 +19,7 @@ def report_command(
     shards: Annotated[Optional[Path], typer.Option("--shards", help="Shards folder (index.json): split and shard per scan.")] = None,
     exclude: Annotated[Optional[Path], typer.Option("--exclude", help=(
         "Exclusion list to show and to write with --exclude-flagged (one scan id and a reason per line). "
-        "Default: curation/exclude.txt beside RENDERS_DIR, the file `hcdata pack` reads by default."))] = None,
+        "Default: RENDERS_DIR/exclude.txt, the file `hcdata pack` reads by default."))] = None,
     exclude_flagged: Annotated[Optional[str], typer.Option("--exclude-flagged", metavar="FLAGS", help=(
         "Comma-separated flags (misaligned, failed, unlabelled, inconsistent, untextured, duplicate): append "
         "every scan carrying one to the exclusion list, with its reason; lines already there are kept."))] = None,
@@ -37,15 +37,15 @@ def report_command(
 
     try:
         flags = parse_flags(exclude_flagged) if exclude_flagged is not None else None
-        exclude = exclude or default_exclude_path(renders_dir)
         result = build_report(renders_dir, out, shards=shards, workers=workers, sheets=sheets, exclude=exclude)
+        exclude = exclude or default_exclude_path(renders_dir)
         if flags:
             added = write_exclusions(exclude, result.rows, flags)
             _err.print(f"{exclude}: {len(added)} scans added ({', '.join(flags)})", markup=False, highlight=False)
             if added:  # show the new list on the page too
                 result = build_report(renders_dir, out, shards=shards, workers=workers, sheets=sheets, exclude=exclude)
     except (ValueError, OSError, RuntimeError) as e:
-        _err.print(f"[red]error:[/red] {e}")
+        _err.print(f"error: {e}", style="red", markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     for p in result.problems:
         _err.print(f"problem: {p}", style="yellow", markup=False, highlight=False)

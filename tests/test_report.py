@@ -145,7 +145,7 @@ def test_every_scan_has_a_row_with_its_flags(report):
     assert _flags(rows["broken_01"]) == {"failed"} and "no faces" in dict(rows["broken_01"]["flags"])["failed"]
     assert _flags(rows["half_done"]) == {"failed"}
     assert _flags(rows["odd_meta"]) == {"failed"} and rows["odd_meta"]["status"] == "invalid"
-    assert "odd_meta/meta.json: unexpected content (AttributeError" in dict(rows["odd_meta"]["flags"])["failed"]
+    assert "odd_meta/meta.json: passes must be a list" in dict(rows["odd_meta"]["flags"])["failed"]
     assert any("bad name" in p and "not a valid scan id" in p for p in res.problems)
     assert res.flag_counts()["failed"] == 3
 
@@ -209,7 +209,7 @@ def test_exclude_flagged_then_pack_leaves_them_out(dataset, tmp_path):
     from hcdata.shards.verify import excluded_scans, verify
 
     excl = default_exclude_path(dataset)
-    assert excl == dataset.parent / "curation" / "exclude.txt"
+    assert excl == dataset / "exclude.txt"  # the renders folder owns its list (issue 21)
     run = CliRunner().invoke(app, ["report", str(dataset), "--out", str(tmp_path / "rep"),
                                    "--exclude-flagged", "misaligned,failed", "-j", "1"])
     assert run.exit_code == 0, run.output
@@ -244,7 +244,7 @@ def test_exclude_flagged_then_pack_leaves_them_out(dataset, tmp_path):
         assert [str(p) for p in verify(shards, data=False)] == [
             "index.json scans/moved_15cm: on the exclusion list but still listed"]
     finally:
-        shutil.rmtree(excl.parent)
+        excl.unlink(missing_ok=True)
 
 
 def test_bad_exclusion_line_names_file_and_line(tmp_path):
@@ -314,7 +314,7 @@ def test_sheets_and_cli_errors(dataset, tmp_path):
     run = CliRunner().invoke(app, ["report", str(dataset), "--out", str(tmp_path / "r2"),
                                    "--exclude-flagged", "misaligned,wobbly"])
     assert run.exit_code == 2 and "flags are misaligned" in run.output
-    assert not (dataset.parent / "curation").exists()
+    assert not (dataset / "exclude.txt").exists()
 
 
 @pytest.mark.timeout(120, method="thread")  # a hang ends the run loudly instead of stalling CI

@@ -15,8 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hcdata import format as fmt
+from hcdata import publish
 from hcdata.shards.manifest import DEFAULT_SEED, DEFAULT_VAL_RATIO, hash_split
-from hcdata.shards.pack import default_exclude_path, read_exclude_list
+from hcdata.shards.pack import default_exclude_path, legacy_exclude_note, read_exclude_list
 
 from . import plots
 from .collect import collect, shard_info
@@ -64,7 +65,14 @@ def build_report(renders: str | Path, out_dir: str | Path, shards: str | Path | 
     if not renders.is_dir():
         raise FileNotFoundError(f"{renders}: no such renders folder")
     out_dir.mkdir(parents=True, exist_ok=True)
+    with publish.scan_lock(out_dir, "report"):  # two reports into one folder take turns
+        return _build(t0, renders, out_dir, shards, workers, sheets, exclude)
+
+
+def _build(t0, renders: Path, out_dir: Path, shards, workers: int, sheets: bool, exclude) -> ReportResult:
     rows, problems = collect(renders, out_dir, workers)
+    if exclude is None and (note := legacy_exclude_note(renders)):
+        problems.append(note)
     split_of, shard_excl, split = shard_info(Path(shards) if shards else None)
     split = split or {"method": "hash", "val_ratio": DEFAULT_VAL_RATIO, "seed": DEFAULT_SEED}
     val_ids = set(split.get("val_ids", ()))

@@ -63,6 +63,11 @@ def _json(path: Path) -> dict | None:
     return obj
 
 
+def _obj(x) -> dict:
+    """A JSON object field, or {} when absent or of another type."""
+    return x if isinstance(x, dict) else {}
+
+
 def _num(x) -> float | None:
     return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) else None
 
@@ -138,23 +143,47 @@ def scan_row(scan_dir: Path, out_dir: Path) -> dict:
             return row
     except (FileNotFoundError, ValueError, KeyError, TypeError):
         pass
-    row = _read_row(scan_dir, out_dir, label_files)
+    try:
+        row = _read_row(scan_dir, out_dir, label_files)
+    except Exception as e:  # noqa: BLE001 - one bad scan is a flagged row, never the end of the run
+        why = f"{scan_dir}: {type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}"
+        row = {"id": scan_dir.name, "status": "invalid", "problems": [why], "failure": why}
     fmt.atomic_write_json(cache, {"sig": sig, "row": row})
     return row
 
 
 def _read_row(scan_dir: Path, out_dir: Path, label_files: dict) -> dict:
-    """A bad meta.json makes an ``invalid`` row naming the file, never a failed report."""
+    """A bad meta.json makes an ``invalid`` row naming the file, never a failed report: the
+    same checks as every reader (hcdata.renders: safe camera names, field types and shapes)."""
+    from hcdata.renders import check_meta, check_names
+
+    where = scan_dir / fmt.META_FILE
     try:
         meta = fmt.read_meta(scan_dir)
         if meta.get("scan_id") != scan_dir.name:
-            raise fmt.FormatError(f"{scan_dir / fmt.META_FILE}: scan_id {meta.get('scan_id')!r} != folder")
+            raise fmt.FormatError(f"{where}: scan_id {str(meta.get('scan_id'))[:80]!r} != folder")
+        check_names(meta, where)
+        check_meta(meta, where)
         return _meta_row(scan_dir, out_dir, label_files, meta)
     except fmt.FormatError as e:
         why = str(e).splitlines()[0]
-    except (KeyError, TypeError, AttributeError, ValueError, IndexError) as e:
-        why = f"{scan_dir / fmt.META_FILE}: unexpected content ({type(e).__name__}: {str(e)[:120]})"
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError, OverflowError, RecursionError) as e:
+        why = f"{where}: unexpected content ({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})"
     return {"id": scan_dir.name, "status": "invalid", "problems": [why], "failure": why}
+
+
+def _int(x) -> int | None:
+    return x if isinstance(x, int) and not isinstance(x, bool) and 0 <= x < 1 << 62 else None
+
+
+def _typed(stats: dict, key: str, check, problems: list, where: Path):
+    """stats[key] when ``check`` accepts it; else None, and a problem naming the file and field."""
+    if key not in stats or stats[key] is None:
+        return None
+    v = check(stats[key])
+    if v is None:
+        problems.append(f"{where}: stats.{key} {json.dumps(stats[key])[:40]} has the wrong type, shown as —")
+    return v
 
 
 def _meta_row(scan_dir: Path, out_dir: Path, label_files: dict, meta: dict) -> dict:
@@ -162,18 +191,20 @@ def _meta_row(scan_dir: Path, out_dir: Path, label_files: dict, meta: dict) -> d
     row: dict = {"id": sid, "status": "rendered", "problems": []}
     cams = meta["cameras"]
     views = [str(c["name"]) for c in cams]
-    src, stats = meta.get("source") or {}, meta.get("stats") or {}
-    body = meta.get("body") or {}
-    s2b = body.get("scan_to_body") or {}
+    src, stats = _obj(meta.get("source")), _obj(meta.get("stats"))
+    body = _obj(meta.get("body"))
+    s2b = _obj(body.get("scan_to_body"))
     scale = _num((meta.get("normalization") or {}).get("scale"))
+    where, probs = scan_dir / fmt.META_FILE, row["problems"]
     row.update(
         layout=str(src.get("layout", "")), mesh=os.path.basename(str(src.get("mesh", ""))),
-        mesh_sha256=str(src.get("mesh_sha256", "")), n_faces=stats.get("n_faces"),
-        n_vertices=stats.get("n_vertices"), textured=stats.get("textured"),
+        mesh_sha256=str(src.get("mesh_sha256", "")), n_faces=_typed(stats, "n_faces", _int, probs, where),
+        n_vertices=_typed(stats, "n_vertices", _int, probs, where),
+        textured=_typed(stats, "textured", lambda x: x if isinstance(x, bool) else None, probs, where),
         extent=2.0 / scale if scale else None,  # longest side in source units
-        body_kind=str(body.get("kind") or (src.get("body") or {}).get("kind") or "none"),
+        body_kind=str(body.get("kind") or _obj(src.get("body")).get("kind") or "none")[:64],
         s2b_median=_num(s2b.get("median")), s2b_p95=_num(s2b.get("p95")),
-        misaligned_stored=body.get("misaligned"), n_views=len(views),
+        misaligned_stored=body.get("misaligned") is True, n_views=len(views),
         width=cams[0].get("width") if cams else None, height=cams[0].get("height") if cams else None,
         thumb_view=views[0] if views else None)
     row["body_size"] = _body_size(scan_dir / fmt.BODY_FILE, row["problems"]) if body else None
@@ -223,8 +254,8 @@ def _failed_rows(renders: Path) -> dict[str, dict]:
         items = json.loads(path.read_text())
     except FileNotFoundError:
         return {}
-    except ValueError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    except (ValueError, RecursionError) as e:  # UnicodeDecodeError is a ValueError
+        raise ValueError(f"{path}: not valid JSON ({str(e)[:120] or 'nested too deeply'})") from None
     if not isinstance(items, list):
         raise ValueError(f"{path}: expected a list of {{scan_id, source, reason}}")
     out = {}
@@ -261,7 +292,11 @@ def collect(renders: Path, out_dir: Path, workers: int = 2) -> tuple[list[dict],
             problems.append(f"{renders}/{e.name[:60]!r}: folder name is not a valid scan id, left out")
             continue
         dirs.append(Path(e.path))
-    failed = _failed_rows(renders)
+    try:
+        failed = _failed_rows(renders)
+    except (ValueError, OSError) as e:  # the scans still get their rows
+        failed = {}
+        problems.append(f"{str(e).splitlines()[0]} (failed renders not shown)")
     done = [d for d in dirs if (d / fmt.META_FILE).is_file()]
     if workers > 1 and len(done) > 8:
         # spawn, not fork: a caller that rendered or trained in this process holds threads

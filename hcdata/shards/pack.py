@@ -36,8 +36,10 @@ from .source import LABEL_CHOICES, LoadedScan, ScanInvalid, load_scan_for_pack, 
 from .writer import DEFAULT_COMPRESSION, ShardWriter, compression_kwargs, is_disk_full
 
 DEFAULT_SHARD_MB = 1024.0
-# The curation exclusion list (hcdata report --exclude-flagged writes it): "<id> <reason>" lines.
-EXCLUDE_FILE = Path("curation") / "exclude.txt"
+# The curation exclusion list (hcdata report --exclude-flagged writes it): "<id> <reason>" lines,
+# inside the renders folder it curates (two renders folders never share one list).
+EXCLUDE_FILE = Path("exclude.txt")
+LEGACY_EXCLUDE_FILE = Path("curation") / "exclude.txt"  # beside the renders folder, before issue 21
 _EXCLUDE_ID = fmt.SAFE_NAME  # the one safe-name pattern (hcdata.format)
 # The pack API in one import (tests, benches and the CLI use it): pack, merge, split helpers.
 __all__ = ["DEFAULT_COMPRESSION", "DEFAULT_SEED", "DEFAULT_SHARD_MB", "DEFAULT_VAL_RATIO", "PackReport",
@@ -68,22 +70,56 @@ def _parse_part(part) -> tuple[int, int] | None:
 
 
 def default_exclude_path(renders_dir: str | Path) -> Path:
-    """``curation/exclude.txt`` beside the renders folder (``data/renders`` -> ``data/curation/exclude.txt``)."""
-    return Path(renders_dir).resolve().parent / EXCLUDE_FILE
+    """``<renders>/exclude.txt``: the list belongs to the renders folder it curates."""
+    return Path(renders_dir) / EXCLUDE_FILE
+
+
+def legacy_exclude_note(renders_dir: str | Path) -> str | None:
+    """A note when the old shared list (``curation/exclude.txt`` beside the renders folder) is
+    there but the renders folder has none: it is no longer read."""
+    old = Path(renders_dir).resolve().parent / LEGACY_EXCLUDE_FILE
+    if old.is_file() and not default_exclude_path(renders_dir).is_file():
+        return (f"{old}: no longer read (an exclusion list now lives in its renders folder); "
+                f"move it to {default_exclude_path(renders_dir)}")
+    return None
+
+
+def exclude_line(sid: str, reason: str) -> str:
+    """One exclusion-list line: the id, then the reason as a JSON string of printable ASCII
+    (every control character, line or paragraph separator and '#' escaped), so no reason can
+    split the line or start a comment."""
+    if not _EXCLUDE_ID.fullmatch(sid):
+        raise ValueError(f"{sid[:40]!r} is not a scan id")
+    return f"{sid} " + json.dumps(str(reason), ensure_ascii=True).replace("#", "\\u0023").replace("\x7f", "\\u007f")
 
 
 def read_exclude_list(path: str | Path) -> dict[str, str]:
-    """Scan id -> reason from an exclusion list: one id and a free-text reason per line,
-    blank lines and '#' comments ignored. A malformed id is an error naming the file and line."""
+    """Scan id -> reason from an exclusion list (UTF-8): one id and a reason per line, lines
+    ending at '\\n' only (a CR, U+2028 or any other separator inside a line splits nothing),
+    blank lines and '#' comments ignored; a reason written as a JSON string (what
+    :func:`exclude_line` writes) is decoded. A malformed id or file is an error naming it."""
     out: dict[str, str] = {}
-    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not UTF-8 text (byte {e.start}); an exclusion list is UTF-8") from None
+    except OSError as e:
+        raise ValueError(f"{path}: unreadable ({e.strerror})") from None
+    for n, line in enumerate(text.split("\n"), 1):
+        line = line.removesuffix("\r").split("#", 1)[0].strip(" \t")
         if not line:
             continue
         sid, _, reason = line.partition(" ")
         if not _EXCLUDE_ID.fullmatch(sid):
             raise ValueError(f"{path}:{n}: {sid[:40]!r} is not a scan id")
-        out[sid] = reason.strip() or "excluded"
+        reason = reason.strip(" \t")
+        if reason.startswith('"'):
+            try:
+                dec = json.loads(reason)
+                reason = dec if isinstance(dec, str) else reason
+            except ValueError:
+                pass  # a hand-written reason that happens to start with a quote
+        out[sid] = reason or "excluded"
     return out
 
 
@@ -140,8 +176,8 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
     - ``compression``: codec name (:func:`compression_kwargs`); None = DEFAULT_COMPRESSION.
     - ``repack_changed``: scans whose sources changed since packing get a new copy in a new
       shard (the manifest points at it); by default they are only reported.
-    - ``exclude``: exclusion list (:func:`read_exclude_list`); None = ``curation/exclude.txt``
-      beside ``renders_dir`` when it exists, False = none. Listed scans are not packed, an
+    - ``exclude``: exclusion list (:func:`read_exclude_list`); None = ``<renders_dir>/exclude.txt``
+      when it exists, False = none. Listed scans are not packed, an
       already packed one is dropped from the manifest (its shard keeps the bytes, listed as
       ``superseded``), and the list is recorded in the manifest under ``excluded``.
     - ``labels``: default (labels_fused/ when present, else labels/) | fused | manual | auto;
@@ -163,11 +199,14 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
     prt = _parse_part(part)
     if exclude is None and default_exclude_path(renders_dir).is_file():
         exclude = default_exclude_path(renders_dir)
+    legacy = legacy_exclude_note(renders_dir) if exclude is None else None
     excluded = read_exclude_list(exclude) if exclude else {}
     out_dir.mkdir(parents=True, exist_ok=True)
     prefix = "shard" if prt is None else f"p{prt[0]:03d}of{prt[1]:03d}"
     mpath = out_dir / (INDEX_FILE if prt is None else f"index.{prefix}.json")
     report = PackReport(out_dir=out_dir, manifest=mpath)
+    if legacy:
+        report.notes.append(legacy)
     lock = out_dir / (".lock-index" if prt is None else f".lock-{prefix}")
     with flock(lock):
         m, known_other = _open_manifests(out_dir, mpath, prt, report)
