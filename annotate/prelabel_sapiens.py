@@ -19,6 +19,7 @@ render's own background) and the logits are cut back out of the bars and resized
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -114,7 +115,13 @@ class SapiensSegmenter:
     def logits(self, rgb: np.ndarray) -> tuple[np.ndarray, Letterbox]:
         """28×h×w float32 logits over the model frame, and the letterbox used."""
         box = Letterbox.fit(rgb.shape[:2])
-        out = self._run(preprocess(rgb, box))
+        x = preprocess(rgb, box)
+        try:
+            with _quiet_torch():
+                out = self._run(x)
+        except Exception as e:  # the runtimes raise many kinds (AssertionError, ORT errors, ...)
+            raise PrelabelError(f"{self.path}: the model failed on a 1×3×{INPUT_HW[0]}×{INPUT_HW[1]} float32 "
+                                f"input ({_why(e)})") from None
         if out.ndim != 4 or out.shape[0] != 1 or out.shape[1] != NUM_CLASSES:
             raise PrelabelError(f"{self.path}: output {list(out.shape)}, expected [1, {NUM_CLASSES}, h, w] "
                                 f"(a Sapiens 28-class segmentation model)")
@@ -128,6 +135,48 @@ class SapiensSegmenter:
         return box.invert(np.ascontiguousarray(lg.transpose(1, 2, 0))).argmax(-1).astype(np.uint8)
 
 
+def _why(e: BaseException) -> str:
+    """One line for an exception from a runtime: its type and first non-empty message line."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    line = lines[0] if lines else ""
+    if len(lines) > 1 and ("TorchScript interpreter" in line or line.endswith(":")):
+        line = lines[-1]  # TorchScript puts the model's own message last, after its traceback
+    return f"{type(e).__name__}: {line[:200]}" if line else type(e).__name__
+
+
+@contextmanager
+def _quiet_torch():
+    """No warnings and no torch logging while a model loads or runs: a failure is one line."""
+    import logging
+    import warnings
+
+    loggers = [logging.getLogger(n) for n in ("torch", "torch.export", "torch._export", "torch.fx",
+                                              "torch._dynamo", "torch.jit", "onnxruntime")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.CRITICAL + 1)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        for lg, lv in zip(loggers, levels):
+            lg.setLevel(lv)
+
+
+def check_input(path: Path, shape, dtype: str) -> None:
+    """The model's declared input is Sapiens': N×3×1024×768 (each dimension fixed to that or
+    dynamic), floating point; PrelabelError naming the file otherwise."""
+    want = (1, 3) + INPUT_HW
+    dims = list(shape)
+    fixed = [d if isinstance(d, int) else None for d in dims]
+    bad = len(dims) != 4 or any(f is not None and f != w for f, w in zip(fixed, want))
+    if bad or "float" not in dtype:
+        shown = "×".join(str(d) if isinstance(d, int) else "?" for d in dims)
+        raise PrelabelError(f"{path}: model input {shown} {dtype}, expected N×3×{INPUT_HW[0]}×{INPUT_HW[1]} "
+                            "float (RGB, Sapiens-normalized; docs/prelabel.md)")
+
+
 def _onnx_runner(path: Path, threads):
     import onnxruntime as ort
 
@@ -138,9 +187,11 @@ def _onnx_runner(path: Path, threads):
         sess = ort.InferenceSession(str(path), so, providers=ort.get_available_providers())
     except Exception as e:  # onnxruntime raises its own exception types
         raise PrelabelError(f"{path}: not a loadable ONNX model ({type(e).__name__}: {str(e)[:200]})") from None
-    inp = sess.get_inputs()[0]
-    if len(inp.shape) != 4 or inp.shape[1] not in (3, "3"):
-        raise PrelabelError(f"{path}: input {inp.name}{inp.shape}, expected N×3×1024×768")
+    inputs = sess.get_inputs()
+    if len(inputs) != 1:
+        raise PrelabelError(f"{path}: model has {len(inputs)} inputs, expected one N×3×1024×768 image")
+    inp = inputs[0]
+    check_input(path, inp.shape, "float32" if inp.type == "tensor(float)" else inp.type)
     return lambda x: np.asarray(sess.run(None, {inp.name: x})[0], np.float32)
 
 
@@ -150,14 +201,19 @@ def _torch_runner(path: Path, threads):
     if threads:
         torch.set_num_threads(threads)
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    try:
-        model, kind = torch.jit.load(str(path), map_location=device), "torchscript"
-    except Exception as e_jit:  # not TorchScript: maybe a torch.export archive (Meta's bfloat16)
+    with _quiet_torch():
         try:
-            model, kind = torch.export.load(str(path)).module().to(device), "export"
-        except Exception:
-            raise PrelabelError(f"{path}: neither TorchScript nor torch.export "
-                                f"({type(e_jit).__name__}: {str(e_jit).splitlines()[0][:200]})") from None
+            model, kind = torch.jit.load(str(path), map_location=device), "torchscript"
+        except Exception as e_jit:  # not TorchScript: maybe a torch.export archive (Meta's bfloat16)
+            try:
+                ep = torch.export.load(str(path))
+            except Exception:
+                raise PrelabelError(f"{path}: neither TorchScript nor torch.export ({_why(e_jit)})") from None
+            _check_export_input(path, ep)
+            try:
+                model, kind = ep.module().to(device), "export"
+            except Exception as e:
+                raise PrelabelError(f"{path}: torch.export archive does not load ({_why(e)})") from None
     dtype = next((p.dtype for p in model.parameters()), torch.float32) if hasattr(model, "parameters") else torch.float32
 
     def run(x: np.ndarray) -> np.ndarray:
@@ -167,6 +223,21 @@ def _torch_runner(path: Path, threads):
         return y.float().cpu().numpy()
 
     return kind, run
+
+
+def _check_export_input(path: Path, ep) -> None:
+    """A torch.export program records its input's shape and dtype: check them at load."""
+    from torch.export.graph_signature import InputKind
+
+    names = [s.arg.name for s in ep.graph_signature.input_specs if s.kind == InputKind.USER_INPUT]
+    if len(names) != 1:
+        raise PrelabelError(f"{path}: model has {len(names)} inputs, expected one N×3×1024×768 image")
+    node = next((n for n in ep.graph.nodes if n.op == "placeholder" and n.name == names[0]), None)
+    val = node.meta.get("val") if node is not None else None
+    if val is None or not hasattr(val, "shape"):
+        return  # no recorded shape: checked when it runs
+    shape = [int(d) if str(d).lstrip("-").isdigit() else None for d in val.shape]
+    check_input(path, shape, str(val.dtype).removeprefix("torch."))
 
 
 def prelabel_layer(classes: np.ndarray, alpha: np.ndarray) -> np.ndarray:
