@@ -2,7 +2,11 @@
 input contract (N×3×1024×768 float) is checked at load, and no torch warnings are printed."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -63,22 +67,29 @@ def test_a_failure_while_running_is_one_line(tmp_path):
     assert "the model failed on a 1×3×1024×768 float32 input" in msg and "wrong input size" in msg
 
 
-def test_a_damaged_torchscript_says_what_is_wrong(tmp_path, capfd):
+def test_a_damaged_torchscript_says_what_is_wrong(tmp_path):
+    """data.pkl replaced by a pickle of an unknown class: main said "(RuntimeError: )"."""
     good = tmp_path / "good_torchscript.pt2"
     torch.jit.script(Seg().eval()).save(str(good))
     bad = tmp_path / "bad_torchscript.pt2"
     with zipfile.ZipFile(good) as zin, zipfile.ZipFile(bad, "w") as zout:
         for item in zin.infolist():
             data = zin.read(item.filename)
-            zout.writestr(item, b"\x80\x04garbage" if item.filename.endswith("data.pkl") else data)
-    capfd.readouterr()
+            zout.writestr(item, b"\x80\x02c__torch__\nMissing\n)\x81}b." if item.filename.endswith("data.pkl") else data)
     with pytest.raises(PrelabelError) as e:
         SapiensSegmenter.load(bad)
     msg = _one_line(e, bad)
-    assert "(RuntimeError: )" not in msg and not msg.endswith(": )")
+    assert "(RuntimeError: )" not in msg and "__torch__.Missing" in msg
+
+
+def test_torch_file_failures_print_nothing_else(tmp_path):
+    """A file torch cannot read: one line on stderr, not torch.export's 24-32 lines of warnings
+    first (a subprocess: pytest's own log capture would hide them)."""
     junk = tmp_path / "junk.pt2"
     junk.write_bytes(b"\x00" * 5000)
-    with pytest.raises(PrelabelError) as e:
-        SapiensSegmenter.load(junk)
-    _one_line(e, junk)
-    assert capfd.readouterr().err == ""  # torch.export's 24-32 lines of warnings: silenced
+    code = ("import sys\nfrom annotate.prelabel_sapiens import SapiensSegmenter, PrelabelError\n"
+            "try:\n    SapiensSegmenter.load(sys.argv[1])\nexcept PrelabelError as e:\n    print(e, file=sys.stderr)\n")
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]), OMP_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-c", code, str(junk)], env=env, capture_output=True, text=True, timeout=120)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and str(junk) in lines[0], r.stderr[-3000:]
