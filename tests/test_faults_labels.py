@@ -251,3 +251,16 @@ def test_kill_9_at_random_moments_of_fuse(R):
     fuse_scan(R / SID, consistency=False)
     _fused_ok(R / SID)
     assert _leftovers(R / SID) == []
+
+
+# ---------------------------------------------------------------- 11. symlinked annotation/
+def test_fuse_and_score_do_not_write_through_a_symlinked_annotation_folder(R, tmp_path):
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (R / SID / "annotation").symlink_to(outside)
+    for cmd in (["labels", "fuse", str(R), "--scan", SID], ["labels", "score", str(R), "--scan", SID]):
+        res = CliRunner().invoke(app, cmd)
+        assert res.exit_code == 1, res.output
+        _one_line_failure(res, "annotation", "a symlink out of")
+    assert list(outside.iterdir()) == []
+    assert not (R / SID / fmt.FUSED_LABELS_DIR).exists()

@@ -104,5 +104,7 @@ def score_scan(scan_dir, sets: list[str], against: list[str], max_pixels: int | 
             entry["against"][r] = s
         out[name] = entry
     record = {"format": SCORES_FORMAT, "version": SCORES_VERSION, "created": fmt.utc_now(), "sets": out}
-    fmt.atomic_write_json(Path(scan.path) / "annotation" / SCORES_FILE, json_safe(record))
+    from hcdata.publish import inside
+
+    fmt.atomic_write_json(inside(scan.path, Path(scan.path) / "annotation" / SCORES_FILE), json_safe(record))
     return {"scan_id": scan.scan_id, "sets": out, "confusion": confs}
