@@ -26,6 +26,7 @@ import fcntl
 import os
 import shutil
 import tempfile
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -51,21 +52,40 @@ def _holder(path: Path) -> str:
     return f" (pid {pid})" if pid.isdigit() else ""
 
 
+_held = threading.local()  # folders whose lock this thread holds (a holder may read its own folder)
+
+
 @contextmanager
-def scan_lock(folder: str | Path, what: str = "hcdata", timeout: float | None = DEFAULT_TIMEOUT_S) -> Iterator[Path]:
-    """Hold ``<folder>/.hcdata.lock`` for the block. Waits up to ``timeout`` seconds for another
-    writer (None: for ever, 0: not at all), then raises BusyError."""
+def scan_lock(folder: str | Path, what: str = "hcdata", timeout: float | None = DEFAULT_TIMEOUT_S,
+              shared: bool = False) -> Iterator[Path]:
+    """Hold ``<folder>/.hcdata.lock`` for the block: exclusive for a writer, ``shared`` for a
+    reader that must not see a set half swapped (readers share; a writer waits for them and they
+    for it). Waits up to ``timeout`` seconds (None: for ever, 0: not at all), then raises
+    BusyError. Re-entrant within a thread. A reader that cannot create the lock file (a
+    read-only folder) reads without it."""
     folder = Path(folder)
     path = folder / LOCK_FILE
+    key = os.path.realpath(folder)
+    held = _held.__dict__.setdefault("folders", {})
+    if key in held:
+        held[key] += 1
+        try:
+            yield path
+        finally:
+            held[key] -= 1
+        return
     try:
         fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666 & ~fmt.UMASK)
     except OSError as e:
+        if shared:
+            yield path
+            return
         raise fmt.FormatError(f"{path}: cannot open the lock file ({e.strerror})") from None
     try:
         t0 = time.monotonic()
         while True:
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
                 break
             except OSError as e:
                 if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
@@ -74,9 +94,14 @@ def scan_lock(folder: str | Path, what: str = "hcdata", timeout: float | None = 
                 raise BusyError(f"{folder}: busy: another writer{_holder(path)} holds {LOCK_FILE} "
                                 f"(waited {timeout:.0f} s for {what}); try again when it has finished")
             time.sleep(0.05)
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        yield path
+        if not shared:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        held[key] = 1
+        try:
+            yield path
+        finally:
+            del held[key]
     finally:
         os.close(fd)  # closing the only descriptor releases the flock
 

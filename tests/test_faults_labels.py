@@ -4,6 +4,7 @@ scans at 64² (conftest.rendered64)."""
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -93,13 +94,39 @@ def test_concurrent_fuse_runs_take_turns_and_publish_whole_sets(R, monkeypatch):
     assert _leftovers(R / SID) == []
 
 
+def _in_thread(fn):
+    out = []
+
+    def run():
+        try:
+            out.append(fn())
+        except BaseException as e:  # noqa: BLE001 - returned to the test
+            out.append(e)
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join(30)
+    return out[0]
+
+
+def _try_lock(folder, shared=False):
+    from hcdata import publish
+
+    def take():
+        with publish.scan_lock(folder, "labels fuse", timeout=0, shared=shared):
+            return "locked"
+    return _in_thread(take)
+
+
 def test_a_busy_scan_is_said_in_one_line(R):
     from hcdata import publish
 
     with publish.scan_lock(R / SID, "test"):
-        with pytest.raises(publish.BusyError, match=r"busy: another writer \(pid \d+\) holds \.hcdata\.lock"):
-            with publish.scan_lock(R / SID, "labels fuse", timeout=0):
-                pass
+        e = _try_lock(R / SID)
+        assert isinstance(e, publish.BusyError)
+        assert re.search(r"busy: another writer \(pid \d+\) holds \.hcdata\.lock", str(e)) and "\n" not in str(e)
+        assert isinstance(_try_lock(R / SID, shared=True), publish.BusyError)  # readers wait too
+    assert _try_lock(R / SID) == "locked"
 
 
 # ---------------------------------------------------------------- 2. partial fused set
@@ -264,3 +291,31 @@ def test_fuse_and_score_do_not_write_through_a_symlinked_annotation_folder(R, tm
         _one_line_failure(res, "annotation", "a symlink out of")
     assert list(outside.iterdir()) == []
     assert not (R / SID / fmt.FUSED_LABELS_DIR).exists()
+
+
+def test_readers_wait_for_a_writer_and_never_read_half_a_swap(R):
+    """pack and hcdata labels read a label folder under the shared lock: while a writer holds
+    the scan (a fusion being published) they wait, then read the whole new set."""
+    from hcdata import publish
+    from hcdata.labels.fuse import fuse_scan
+    from hcdata.labels.labelsets import read_set
+    from hcdata.renders import load_scan
+
+    fuse_scan(R / SID, consistency=False)
+    scan = load_scan(R / SID)
+    done = threading.Event()
+    got = {}
+
+    def reader():
+        got.update(read_set(scan, fmt.FUSED_LABELS_DIR))
+        done.set()
+
+    with publish.scan_lock(R / SID, "test writer"):
+        t = threading.Thread(target=reader)
+        t.start()
+        assert not done.wait(0.4)  # blocked by the writer
+    t.join(30)
+    assert done.is_set() and sorted(got) == sorted(_views(R / SID))
+    with publish.scan_lock(R / SID, "reader", shared=True):  # readers share; a writer waits
+        assert _try_lock(R / SID, shared=True) == "locked"
+        assert isinstance(_try_lock(R / SID), publish.BusyError)

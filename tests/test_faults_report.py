@@ -172,8 +172,19 @@ def test_concurrent_reports_into_one_folder_take_turns(R, tmp_path):
 
     out = tmp_path / "rep"
     out.mkdir()
-    with publish.scan_lock(out, "test"):
-        with pytest.raises(publish.BusyError, match="busy"):
+    import threading
+
+    def second():
+        try:
             with publish.scan_lock(out, "report", timeout=0):
-                pass
+                got.append("locked")
+        except publish.BusyError as e:
+            got.append(e)
+
+    got = []
+    with publish.scan_lock(out, "test"):
+        t = threading.Thread(target=second)
+        t.start()
+        t.join(30)
+    assert isinstance(got[0], publish.BusyError) and "busy" in str(got[0])
     assert build_report(R, out, workers=1).page.is_file()

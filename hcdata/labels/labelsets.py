@@ -56,15 +56,16 @@ def read_set(scan: RenderedScan, name: str) -> dict[str, np.ndarray]:
                                    (scan.camera(v).height, scan.camera(v).width)) for v in views}
     out = {}
     publish.recover(scan.path, name)  # a fusion killed mid-swap (hcdata.publish)
-    for v in scan.view_names:
-        p = scan.path / name / f"{v}.png"
-        if p.is_file():
-            cam = scan.camera(v)
-            try:
-                img = fmt.read_png(p)
-            except fmt.FormatError as e:
-                raise LabelsError(str(e)) from None
-            out[v] = check_label_map(p, img, (cam.height, cam.width))
+    with publish.scan_lock(scan.path, f"reading {name}", shared=True):  # never half of a swap
+        for v in scan.view_names:
+            p = scan.path / name / f"{v}.png"
+            if p.is_file():
+                cam = scan.camera(v)
+                try:
+                    img = fmt.read_png(p)
+                except fmt.FormatError as e:
+                    raise LabelsError(str(e)) from None
+                out[v] = check_label_map(p, img, (cam.height, cam.width))
     return out
 
 

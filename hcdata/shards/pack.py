@@ -26,6 +26,7 @@ from pathlib import Path
 import h5py
 
 from hcdata import format as fmt
+from hcdata import publish
 from hcdata.format import sha256_file
 
 from .manifest import (DEFAULT_SEED, DEFAULT_VAL_RATIO, PackReport, flock, hash_split, load_manifest, new_manifest,
@@ -279,8 +280,9 @@ def _plan(renders_dir: Path, prt, m: dict, known_other: dict, passes, repack_cha
         entry = m["scans"].get(sid) or known_other["scans"].get(sid)
         if entry is not None:
             try:
-                digest = source_digest(scan_sources(d, entry["passes"] if passes is None else passes, labels))
-            except ScanInvalid as e:
+                with publish.scan_lock(d, "pack", shared=True):  # not while labels_fused/ is swapped
+                    digest = source_digest(scan_sources(d, entry["passes"] if passes is None else passes, labels))
+            except (ScanInvalid, fmt.FormatError) as e:
                 report.invalid.append((sid, f"already packed, renders now invalid: {e}"))
                 continue
             if digest == entry["source_digest"]:
@@ -314,9 +316,12 @@ class _ShardSequence:
     def run(self, todo: list[Path], passes, workers: int, progress: bool, labels: str = "default") -> None:
         def load(d: Path):
             try:
-                return load_scan_for_pack(d, passes, labels=labels)
+                with publish.scan_lock(d, "pack", shared=True):  # not while labels_fused/ is swapped
+                    return load_scan_for_pack(d, passes, labels=labels)
             except ScanInvalid as e:
                 return e
+            except fmt.FormatError as e:  # busy for the whole wait: a fusion that does not end
+                return ScanInvalid(str(e))
 
         report = self.report
         try:
