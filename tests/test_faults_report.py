@@ -188,3 +188,14 @@ def test_concurrent_reports_into_one_folder_take_turns(R, tmp_path):
         t.join(30)
     assert isinstance(got[0], publish.BusyError) and "busy" in str(got[0])
     assert build_report(R, out, workers=1).page.is_file()
+
+
+def test_pack_refuses_an_unsafe_camera_name_in_one_line(R, tmp_path):
+    from hcdata.shards import read_index
+    from hcdata.shards.pack import pack
+
+    _edit_meta(R / BAD, lambda m: m["cameras"][0].__setitem__("name", "../../../secret"))
+    rep = pack(R, tmp_path / "P", passes=["rgb"], progress=False)
+    why = dict(rep.invalid)[BAD]
+    assert "unsafe camera name '../../../secret'" in why and "\n" not in why
+    assert BAD not in read_index(tmp_path / "P")["scans"]

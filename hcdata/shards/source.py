@@ -88,6 +88,12 @@ def _scan_plan(scan_dir: Path, passes: Iterable[str] | None, labels: str = "defa
         views = [c["name"] for c in cams]
     except (KeyError, TypeError) as e:
         raise ScanInvalid(f"meta.json: missing or malformed field {e}") from None
+    from hcdata.renders import check_names
+
+    try:  # view names become paths (<pass>/<view>.png): the one safe-name rule
+        check_names(meta, "meta.json")
+    except fmt.FormatError as e:
+        raise ScanInvalid(str(e)) from None
     unknown = [p for p in have if p not in fmt.PASSES]
     if unknown:
         raise ScanInvalid(f"meta.json: unknown passes {unknown}")
