@@ -180,8 +180,28 @@ class Persistence:
             _durable_write(self.prompts_path, data.encode())
             with self._journal_lock:
                 self._durable_seq = max(self._durable_seq, seq)
-                if self._journal_fd is not None and self._edit_seq == seq:
-                    os.ftruncate(self._journal_fd, 0)  # every line is in prompts.json now
+                if self._journal_fd is not None:
+                    self._trim_journal(seq)
+
+    def _trim_journal(self, seq: int) -> None:
+        """Drop the journal lines prompts.json now holds (``seq`` and older; call holding the
+        journal lock): empty it, or under a steady stream of edits keep only the newer lines,
+        so the journal never grows with the session."""
+        if self._edit_seq == seq:
+            os.ftruncate(self._journal_fd, 0)  # every line is in prompts.json now
+            return
+        lines = [ln for ln in self.journal_path.read_bytes().split(b"\n") if ln]
+        keep = []
+        for ln in lines:
+            try:
+                if json.loads(ln)["seq"] > seq:
+                    keep.append(ln)
+            except (ValueError, KeyError, TypeError):
+                pass
+        if len(keep) < len(lines):
+            _durable_write(self.journal_path, b"".join(k + b"\n" for k in keep))
+            os.close(self._journal_fd)
+            self._journal_fd = os.open(self.journal_path, os.O_WRONLY | os.O_APPEND | os.O_CLOEXEC | os.O_NOFOLLOW)
 
     def save_pending(self) -> None:
         """Write prompts.json if an edit is not on disk yet (the server calls it right after

@@ -195,3 +195,56 @@ def test_writes_do_not_follow_a_symlinked_annotation_folder(tmp_path):
     with pytest.raises(AnnotationError, match="a symlink out of .*refusing to write there"):
         Annotation(scan, ClassicalEngine())
     assert list(outside.iterdir()) == []
+
+
+def test_the_journal_stays_short_and_replays_what_prompts_json_lacks(tmp_path):
+    """In-process: every acknowledged edit is a journal line until prompts.json holds it; a
+    snapshot drops the lines it holds; a restart folds the rest in (and a torn last line, never
+    acknowledged, is dropped)."""
+    from annotate.engines.classical import ClassicalEngine
+    from annotate.session import Annotation
+
+    scan = F.make_toy_scan(tmp_path / "renders")
+    ann = Annotation(scan, ClassicalEngine())
+    ann.defer_prompt_save = True  # as under the server: the snapshot comes later
+    ids = []
+    for k in range(5):
+        ids.append(ann.stroke("full_000", 3, 2, [[30, 20 + k], [40, 20 + k]]))
+        ann.make_durable()
+    journal = scan / "annotation" / "prompts.journal"
+    assert len(journal.read_bytes().splitlines()) == 5
+    ann.save_prompts()
+    assert journal.read_bytes() == b""
+    ids.append(ann.stroke("full_090", 3, 2, [[30, 30], [40, 30]]))
+    ann.make_durable()
+    with open(journal, "ab") as f:
+        f.write(b'{"seq": 999, "head": {}, "views": {"full_000": ')  # a torn, unanswered write
+    del ann  # "killed": no close, no final save
+    ann2 = Annotation(scan, ClassicalEngine(), autosave=False)
+    got = [s["id"] for vs in ann2.state["views"].values() for s in vs["strokes"]]
+    assert sorted(got) == sorted(ids)
+    assert journal.read_bytes() == b""
+    assert ann2.stroke("full_000", 3, 2, [[30, 40], [40, 40]]) not in ids  # ids go on after a replay
+
+
+def test_a_snapshot_under_a_stream_of_edits_keeps_only_the_newer_lines(tmp_path):
+    from annotate.engines.classical import ClassicalEngine
+    from annotate.persistence import replay_journal
+    from annotate.session import Annotation
+
+    scan = F.make_toy_scan(tmp_path / "renders")
+    ann = Annotation(scan, ClassicalEngine())
+    ann.defer_prompt_save = True
+    seqs = []
+    for k in range(4):
+        ann.stroke("full_000", 3, 2, [[30, 20 + k], [40, 20 + k]])
+        ann.make_durable()
+        seqs.append(ann._edit_seq)
+    with ann._journal_lock:
+        ann._trim_journal(seqs[1])  # a snapshot that holds the first two edits; two came after
+    lines = [json.loads(ln) for ln in (scan / "annotation" / "prompts.journal").read_bytes().splitlines()]
+    assert [ln["seq"] for ln in lines] == seqs[2:]
+    ann.stroke("full_000", 3, 2, [[30, 50], [40, 50]])
+    ann.make_durable()  # appends to the rewritten journal
+    assert len((scan / "annotation" / "prompts.journal").read_bytes().splitlines()) == 3
+    assert replay_journal(ann.prompts_path) == 3
