@@ -129,6 +129,7 @@ def test_8_threads_kill_9_loses_no_acknowledged_edit(tmp_path):
             t.join(30)
     assert len(acked) >= 100
     missing = set(acked) - _ids_on_disk(scan)
+    print(f"8-thread kill test: {len(acked)} strokes acknowledged, {len(missing)} lost")
     assert not missing, f"{len(missing)} of {len(acked)} acknowledged strokes lost"
 
 
