@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from hcdata import format as fmt
+from hcdata import publish
 from hcdata.shards.pack import exclude_line, read_exclude_list
 
 from .flags import FLAGS
@@ -24,8 +25,15 @@ def parse_flags(text: str) -> list[str]:
 
 
 def write_exclusions(path: Path, rows: list[dict], flags: list[str]) -> list[str]:
-    """Append every scan carrying one of ``flags`` (and not yet listed); the ids added."""
+    """Append every scan carrying one of ``flags`` (and not yet listed); the ids added. Holds
+    the lock of the list's folder: two runs appending at once both keep their lines."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with publish.scan_lock(path.parent, "exclusion list"):
+        return _append(path, rows, flags)
+
+
+def _append(path: Path, rows: list[dict], flags: list[str]) -> list[str]:
     listed = read_exclude_list(path) if path.is_file() else {}  # checks the file (UTF-8, ids)
     old = path.read_bytes().decode("utf-8") if path.is_file() else ""
     added, lines = [], []
