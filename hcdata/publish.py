@@ -75,7 +75,10 @@ def scan_lock(folder: str | Path, what: str = "hcdata", timeout: float | None = 
             held[key] -= 1
         return
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666 & ~fmt.UMASK)
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666 & ~fmt.UMASK)
+        except PermissionError:  # another user's lock file: flock needs no write access
+            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
     except OSError as e:
         if shared:
             yield path
@@ -95,8 +98,11 @@ def scan_lock(folder: str | Path, what: str = "hcdata", timeout: float | None = 
                                 f"(waited {timeout:.0f} s for {what}); try again when it has finished")
             time.sleep(0.05)
         if not shared:
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            try:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            except OSError:
+                pass  # read-only descriptor: the lock holds, the pid is only for messages
         held[key] = 1
         try:
             yield path
