@@ -8,6 +8,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from annotate.cli import annotate_command
+from .cli_fit import fit_command
 from .cli_labels import labels_app
 from .cli_pack import pack_command, verify_command
 from .cli_report import report_command
@@ -130,6 +131,7 @@ app.command("annotate")(annotate_command)
 app.command("pack")(pack_command)
 app.command("verify")(verify_command)
 app.command("report")(report_command)
+app.command("fit")(fit_command)
 app.add_typer(labels_app, name="labels")
 
 

@@ -151,13 +151,52 @@ def picture(v: np.ndarray, parts: np.ndarray, path: Path, size: int = 640) -> No
     cv2.imwrite(str(path), canvas)
 
 
+def check_tables(v: np.ndarray, parts: np.ndarray) -> None:
+    """Every body part present; Left_* at +x and Right_* at -x (the subject faces +z)."""
+    from hcdata.body import BODY_CLASSES
+
+    missing = [c for c in BODY_CLASSES if not (parts == c).any()]
+    if missing:
+        raise ValueError(f"parts missing from the table: {missing}")
+    for n, i in CLASS_ID.items():
+        if n.startswith(("Left_", "Right_")) and (parts == i).any():
+            x = v[parts == i, 0]
+            wrong = float(((x < 0) if n.startswith("Left_") else (x > 0)).mean())
+            if wrong > 0.01:
+                raise ValueError(f"{n}: {wrong:.1%} of its vertices on the wrong side")
+
+
+def anny_tables(out: Path, png: Path | None) -> None:
+    """parts_anny.npy / regions_anny.npy from Anny's strongest skinning bone per vertex."""
+    import torch
+
+    from hcdata.body.anny import AnnyModel, part_tables
+
+    m = AnnyModel.load()
+    with torch.no_grad():
+        v, _ = m.forward(torch.zeros(m.n_pose, 3), torch.zeros(m.n_shape))
+    v = v.numpy()
+    parts, regions = part_tables(m)
+    check_tables(v, parts)
+    np.save(out / "parts_anny.npy", parts)
+    np.save(out / "regions_anny.npy", regions)
+    counts = {n: int((parts == i).sum()) for n, i in CLASS_ID.items() if (parts == i).any()}
+    print("anny", len(v), counts, "regions", np.bincount(regions).tolist())
+    if png:
+        png.mkdir(parents=True, exist_ok=True)
+        picture(v - [0, v[:, 1].min(), 0], parts, png / "parts_anny.png")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--body-dir", type=Path, default=ROOT / "tests" / "data" / "body")
     ap.add_argument("--out", type=Path, default=ROOT / "hcdata" / "body" / "data")
     ap.add_argument("--png", type=Path, default=None, help="also write check pictures here")
+    ap.add_argument("--anny", action="store_true", help="only the Anny tables (from its skinning bones)")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
+    if a.anny:
+        return anny_tables(a.out, a.png)
     for kind, name in TEMPLATES.items():
         v, f = read_obj_vertices_faces(a.body_dir / name)
         parts, regions, L = label(v, f)

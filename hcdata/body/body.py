@@ -16,7 +16,7 @@ from hcdata.classes import CLASS_ID
 from hcdata.scans import ScanError
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
-TOPOLOGY = {6890: "smpl", 10475: "smplx"}  # vertex count -> topology
+TOPOLOGY = {6890: "smpl", 10475: "smplx", 13718: "anny"}  # vertex count -> topology
 # Vertex groups (hcdata/body/data/regions_<kind>.npy) whose centroids give the aiming joints.
 REGION = {"other": 0, "head": 1, "neck": 2, "chest": 3, "pelvis": 4}
 AIM_JOINTS = ("pelvis", "chest", "neck", "head")
@@ -92,8 +92,8 @@ def body_from_vertices(vertices: np.ndarray, faces: np.ndarray, kind: str, path=
     v = np.asarray(vertices, np.float64)
     topo = TOPOLOGY.get(len(v))
     if topo is None:
-        raise BodyError(path or "<vertices>", f"{len(v)} vertices: a body mesh needs SMPL (6890) or "
-                                               f"SMPL-X (10475) topology")
+        raise BodyError(path or "<vertices>", f"{len(v)} vertices: a body mesh needs SMPL (6890), "
+                                               f"SMPL-X (10475) or Anny (13718) topology")
     if not np.isfinite(v).all():
         raise BodyError(path or "<vertices>", "body vertices contain NaN/Inf")
     if np.ptp(v, axis=0).max() <= 0:

@@ -11,6 +11,10 @@ Layouts (docs/body.md has the details):
   2k2k     ``<id>/<id>.ply`` + an SMPL-X ``.json`` in the same folder or a parallel folder
   generic  ``<id>/`` holding exactly one mesh (obj/ply/glb/gltf/off/stl) and optionally a body
            file (params .pkl/.json/.npz, or a body mesh named body.*, smpl*.*, smplx*.*)
+
+In every layout a scan folder may also hold ``body_fit.obj`` + ``body_fit.json``, written by
+`hcdata fit`: the fitted body is used when the scan has no other body (a supplied fit wins), and
+``body_fit.json`` (the fit report) is never taken for body params.
 """
 from __future__ import annotations
 
@@ -25,6 +29,9 @@ PARAM_EXTS = (".pkl", ".json", ".npz")
 # Names that mark a mesh in a scan folder as the body fit, not the scan.
 _BODY_MESH_RE = re.compile(r"^(body([_\-.].*)?|smpl.*)$", re.IGNORECASE)
 _PARAMS_HINT_RE = re.compile(r"smplx?|body|param|fit", re.IGNORECASE)
+# What `hcdata fit` writes into a scan folder (docs/body.md, docs/format.md).
+FIT_BODY_FILE = "body_fit.obj"
+FIT_REPORT_FILE = "body_fit.json"
 
 
 
@@ -50,7 +57,14 @@ def _mesh_files(d: Path) -> list[Path]:
 
 
 def _param_files(d: Path) -> list[Path]:
-    return sorted(p for p in d.iterdir() if p.is_file() and p.suffix.lower() in PARAM_EXTS)
+    return sorted(p for p in d.iterdir() if p.is_file() and p.suffix.lower() in PARAM_EXTS
+                  and p.name != FIT_REPORT_FILE)
+
+
+def _fitted(d: Path) -> Path | None:
+    """The body `hcdata fit` stored in scan folder ``d``, if any."""
+    p = d / FIT_BODY_FILE
+    return p if p.is_file() else None
 
 
 def _kind_from_name(p: Path) -> str | None:
@@ -106,7 +120,8 @@ def _generic(scan_dir: Path, body_dirs: list[Path]) -> ScanSource:
     params = _param_files(scan_dir)
     if len(params) > 1:  # several side files: only the ones named like a body fit count
         params = [p for p in params if _PARAMS_HINT_RE.search(p.stem)]
-    cands = [(p, _kind_from_name(p)) for p in params] + [(p, "mesh") for p in body_meshes]
+    cands = [(p, _kind_from_name(p)) for p in params] + [(p, "mesh") for p in body_meshes
+                                                         if p.name != FIT_BODY_FILE]
     if len(cands) > 1:
         names = ", ".join(p.name for p, _ in cands)
         return ScanSource(sid, "generic", mesh, error=f"{scan_dir}: ambiguous body files ({names}); keep one")
@@ -114,6 +129,8 @@ def _generic(scan_dir: Path, body_dirs: list[Path]) -> ScanSource:
         return ScanSource(sid, "generic", mesh, cands[0][0], cands[0][1])
     bp = _find_in(body_dirs, sid, ("smplx_param.pkl",), PARAM_EXTS + MESH_EXTS)
     hint = None if bp is None else ("mesh" if bp.suffix.lower() in MESH_EXTS else _kind_from_name(bp))
+    if bp is None and _fitted(scan_dir):
+        bp, hint = _fitted(scan_dir), "mesh"
     return ScanSource(sid, "generic", mesh, bp, hint)
 
 
@@ -137,6 +154,9 @@ def discover_scans(root: Path, body_dir: Path | None = None) -> list[ScanSource]
                 out.append(_generic(d, body_dirs))
                 continue
             bp = _find_in(smplx_dirs, d.name, ("smplx_param.pkl",), (".pkl",))
+            if bp is None and _fitted(d):
+                out.append(ScanSource(d.name, "thuman", obj, _fitted(d), "mesh"))
+                continue
             out.append(ScanSource(d.name, "thuman", obj, bp, "smplx" if bp else None))
         return sorted(out, key=lambda s: s.scan_id)
 
@@ -146,7 +166,7 @@ def discover_scans(root: Path, body_dir: Path | None = None) -> list[ScanSource]
         ply = d / f"{d.name}.ply"
         others = [p for p in _mesh_files(d) if p != ply and not _BODY_MESH_RE.match(p.stem)]
         if ply.is_file() and not others:
-            jsons = [p for p in d.iterdir() if p.suffix.lower() == ".json"]
+            jsons = [p for p in d.iterdir() if p.suffix.lower() == ".json" and p.name != FIT_REPORT_FILE]
             bp = jsons[0] if len(jsons) == 1 else None
             if len(jsons) > 1:
                 out.append(ScanSource(d.name, "2k2k", ply, error=(
