@@ -153,7 +153,7 @@ def devdata(args, work: Path) -> None:
         shutil.copy(d / "face_labels_sapiens28.npy", out / "mesh.labels.npy")
     res, wall = fit(dev, args.model, args.workers)
     render(dev, work / "r_dev", args.size, args.workers)
-    cmd = [sys.executable, "-m", "hcdata", "annotate", str(work / "r_dev"), "--auto"]
+    cmd = [sys.executable, "-m", "hcdata", "annotate", "--renders", str(work / "r_dev"), "--auto"]
     p = subprocess.run(cmd, capture_output=True, text=True)
     print(f"  annotate --auto: rc {p.returncode}: {p.stderr.strip().splitlines()[-1] if p.stderr.strip() else ''}")
     if p.returncode != 0:

@@ -120,9 +120,9 @@ def fit_body(model, keypoints: np.ndarray, weights: np.ndarray, scan: ScanSample
         s = torch.exp(g_ls)
         return s * v @ R.T + g_t, s * k @ R.T + g_t
 
-    def kp_loss(k):
+    def kp_loss(k, scale=None):
         r2 = ((k - target) ** 2).sum(-1)
-        rho = cfg.robust ** 2
+        rho = (cfg.robust if scale is None else scale) ** 2
         return (w * r2 * rho / (r2 + rho)).sum() / w.sum().clamp_min(1e-9)
 
     def prior():
@@ -141,10 +141,13 @@ def fit_body(model, keypoints: np.ndarray, weights: np.ndarray, scan: ScanSample
     for it in range(cfg.kp_iters):
         opt.zero_grad()
         _, k = posed()
-        loss = kp_loss(k) + prior()
+        # robust scale annealed from 1 (about the body's half height: far limbs still pull) down
+        scale = cfg.robust * (1.0 / cfg.robust) ** max(0.0, 1.0 - 2.0 * it / max(cfg.kp_iters, 1))
+        loss = kp_loss(k, scale) + prior()
         loss.backward()
         opt.step()
-    losses["keypoints"] = float(kp_loss(posed()[1]))
+    with torch.no_grad():
+        losses["keypoints"] = float(kp_loss(posed()[1]))
 
     if scan is not None and cfg.surf_iters > 0:
         rng = np.random.default_rng(cfg.seed)
@@ -175,12 +178,12 @@ def fit_body(model, keypoints: np.ndarray, weights: np.ndarray, scan: ScanSample
             loss = surf + cfg.w_kp_surf * kp_loss(k) + prior()
             loss.backward()
             opt.step()
-        losses["surface"] = float(surf)
+        losses["surface"] = float(surf.detach())
     with torch.no_grad():
         v, k = posed()
     err = np.linalg.norm(k.numpy() - np.asarray(keypoints), axis=1)
     err[~(np.asarray(weights) > 0)] = np.nan
-    return FitResult(v.numpy(), k.numpy(), err, float(torch.exp(g_ls)),
+    return FitResult(v.numpy(), k.numpy(), err, float(torch.exp(g_ls).detach()),
                      {"global_orient": g_aa.detach().numpy().tolist(), "transl": g_t.detach().numpy().tolist(),
                       "scale": float(torch.exp(g_ls)), "pose": pose.detach().numpy().tolist(),
                       "shape": shape.detach().numpy().tolist()}, losses)
