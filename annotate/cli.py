@@ -65,6 +65,16 @@ def annotate_command(
         if not ids:
             raise AnnotationError(f"{renders}: no finished scans (folders with meta.json)")
         dirs = [resolve_scan_dir(renders, i) for i in ids] if headless else []
+        if auto and prelabel is None:
+            from hcdata.format import read_meta
+
+            bare = [d.name for d in dirs if "parts" not in read_meta(d).get("passes", [])]
+            if bare:
+                raise AnnotationError(
+                    f"--auto: {len(bare)} of {len(dirs)} scans have no body prior ({bare[0]}"
+                    f"{', ...' if len(bare) > 1 else ''}: rendered without a body), so their label maps "
+                    f"would be empty; run `hcdata fit SCANS` then `hcdata render SCANS` again, or pass "
+                    f"--prelabel MODEL")
         engine = make_engine(encoder, decoder, models, threads)
         if prelabel is not None and no_prior:
             raise PrelabelError("--prelabel and --no-prior exclude each other")

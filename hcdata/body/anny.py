@@ -94,8 +94,9 @@ class AnnyModel:
         """(V×k bone indices, V×k weights) of the skinning."""
         return (self.model.vertex_bone_indices.cpu().numpy(), self.model.vertex_bone_weights.cpu().numpy())
 
-    def forward(self, pose, shape):
-        """pose: n_pose×3 axis-angle (bone-local); shape: n_shape logits (0 = Anny's average)."""
+    def forward(self, pose, shape, vertices: bool = True):
+        """pose: n_pose×3 axis-angle (bone-local); shape: n_shape logits (0 = Anny's average).
+        Anny always skins every vertex (``vertices`` is accepted for the fitter's interface)."""
         import roma
         import torch
 

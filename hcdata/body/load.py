@@ -78,3 +78,25 @@ def load_body(path: str | Path, kind_hint: str | None = None, model_dir: str | P
 
     return body_from_params(path, Path(model_dir), kind_hint=kind_hint, gender=gender,
                             flat_hand_mean=flat_hand_mean)
+
+
+# ----------------------------------------------------------------------------- provenance
+
+def body_origin(path: str | Path | None) -> dict:
+    """Where a scan's body came from: {"origin": "none" | "supplied" | "hcdata fit", ...}; a fitted
+    body adds the model, its version and the hcdata version from the fit report beside it."""
+    import json
+
+    from hcdata.scans.discover import FIT_BODY_FILE, FIT_REPORT_FILE
+
+    if path is None:
+        return {"origin": "none"}
+    path = Path(path)
+    if path.name != FIT_BODY_FILE:
+        return {"origin": "supplied"}
+    try:
+        rep = json.loads((path.parent / FIT_REPORT_FILE).read_text())
+    except (OSError, ValueError):
+        rep = {}
+    return {"origin": "hcdata fit", "model": rep.get("model"), "model_version": rep.get("model_version"),
+            "fit_tool_version": (rep.get("tool") or {}).get("version")}

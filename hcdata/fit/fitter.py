@@ -21,10 +21,10 @@ import numpy as np
 
 @dataclass
 class FitConfig:
-    kp_iters: int = 250
+    kp_iters: int = 400
     surf_iters: int = 150
     lr: float = 0.02
-    w_pose: float = 2e-4
+    w_pose: float = 2e-5
     w_shape: float = 2e-4
     w_out: float = 20.0
     w_in: float = 0.5
@@ -114,8 +114,8 @@ def fit_body(model, keypoints: np.ndarray, weights: np.ndarray, scan: ScanSample
     g_t = torch.tensor(t0, dtype=dt, requires_grad=True)
     g_ls = torch.tensor(np.log(max(s0, 1e-6)), dtype=dt, requires_grad=True)
 
-    def posed():
-        v, k = model.forward(pose, shape)
+    def posed(vertices=True):
+        v, k = model.forward(pose, shape, vertices=vertices)
         R = rodrigues(g_aa[None])[0]
         s = torch.exp(g_ls)
         return s * v @ R.T + g_t, s * k @ R.T + g_t
@@ -133,21 +133,21 @@ def fit_body(model, keypoints: np.ndarray, weights: np.ndarray, scan: ScanSample
     opt = torch.optim.Adam([g_aa, g_t, g_ls], lr=cfg.lr)
     for _ in range(40):
         opt.zero_grad()
-        _, k = posed()
+        _, k = posed(False)
         loss = kp_loss(k)
         loss.backward()
         opt.step()
     opt = torch.optim.Adam([g_aa, g_t, g_ls, pose, shape], lr=cfg.lr)
     for it in range(cfg.kp_iters):
         opt.zero_grad()
-        _, k = posed()
+        _, k = posed(False)
         # robust scale annealed from 1 (about the body's half height: far limbs still pull) down
         scale = cfg.robust * (1.0 / cfg.robust) ** max(0.0, 1.0 - 2.0 * it / max(cfg.kp_iters, 1))
         loss = kp_loss(k, scale) + prior()
         loss.backward()
         opt.step()
     with torch.no_grad():
-        losses["keypoints"] = float(kp_loss(posed()[1]))
+        losses["keypoints"] = float(kp_loss(posed(False)[1]))
 
     if scan is not None and cfg.surf_iters > 0:
         rng = np.random.default_rng(cfg.seed)
@@ -185,7 +185,7 @@ def fit_body(model, keypoints: np.ndarray, weights: np.ndarray, scan: ScanSample
     err[~(np.asarray(weights) > 0)] = np.nan
     return FitResult(v.numpy(), k.numpy(), err, float(torch.exp(g_ls).detach()),
                      {"global_orient": g_aa.detach().numpy().tolist(), "transl": g_t.detach().numpy().tolist(),
-                      "scale": float(torch.exp(g_ls)), "pose": pose.detach().numpy().tolist(),
+                      "scale": float(torch.exp(g_ls).detach()), "pose": pose.detach().numpy().tolist(),
                       "shape": shape.detach().numpy().tolist()}, losses)
 
 

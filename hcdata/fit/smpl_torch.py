@@ -39,8 +39,11 @@ class SmplModel:
         names = list(bm.joint_names)
         face = FACE_VERTICES[bm.kind]
         self._kp = [("v", face[n]) if n in face else ("j", names.index(_JOINT_KP[n])) for n in COCO]
+        self._kp_vertices = sorted({i for k, i in self._kp if k == "v"})
 
-    def forward(self, pose, shape):
+    def forward(self, pose, shape, vertices: bool = True):
+        """-> (V×3 vertices, 17×3 COCO keypoints); ``vertices=False`` skins only the keypoints'
+        vertices (the first rows of the returned array), for the keypoint stage."""
         import torch
 
         from hcdata.fit.rotation import rodrigues
@@ -63,7 +66,9 @@ class SmplModel:
         G = torch.stack(G)
         joints = G[:, :3, 3]
         Gr = torch.cat([G[:, :3, :3], (G[:, :3, 3] - torch.einsum("jab,jb->ja", G[:, :3, :3], Jt))[..., None]], 2)
-        T = torch.einsum("vj,jab->vab", self.weights, Gr)
-        verts = torch.einsum("vab,vb->va", T[:, :, :3], v) + T[:, :, 3]
-        kps = torch.stack([verts[i] if k == "v" else joints[i] for k, i in self._kp])
+        sel = slice(None) if vertices else self._kp_vertices
+        T = torch.einsum("vj,jab->vab", self.weights[sel], Gr)
+        verts = torch.einsum("vab,vb->va", T[:, :, :3], v[sel]) + T[:, :, 3]
+        at = (lambda i: i) if vertices else self._kp_vertices.index  # noqa: E731
+        kps = torch.stack([verts[at(i)] if k == "v" else joints[i] for k, i in self._kp])
         return verts, kps

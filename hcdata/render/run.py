@@ -77,6 +77,12 @@ def _body_surface(body) -> shading.Surface:
     return shading.Surface.from_arrays(body.vertices, body.faces, vertex_labels=np.asarray(body.parts, np.uint8))
 
 
+def _body_origin(path) -> dict:
+    from hcdata.body.load import body_origin
+
+    return body_origin(path)
+
+
 def _load_body(source, opts: RenderOptions):
     if opts.no_body or source.body_path is None:
         return None
@@ -155,6 +161,7 @@ def _render_claimed(source, out_root: Path, opts: RenderOptions, renderer) -> Sc
         body_meta = {"kind": body.kind, "topology": body.topology, "n_vertices": int(len(body.vertices)),
                      "scan_to_body": {k: float(v) for k, v in dist.items() if k != "misaligned"},
                      "misaligned": bool(dist.get("misaligned", False)),
+                     **_body_origin(source.body_path),
                      "joints": {k: np.asarray(v).tolist() for k, v in joints.items()}}
     body_surf = _body_surface(body) if body is not None else None
     gt_path = find_gt_file(source.mesh_path)
@@ -208,7 +215,7 @@ def _render_claimed(source, out_root: Path, opts: RenderOptions, renderer) -> Sc
                 "mesh_sha256": fmt.sha256_file(Path(source.mesh_path)),
                 "body": None if body is None else {
                     "kind": body.kind, "path": str(source.body_path),
-                    "sha256": fmt.sha256_file(Path(source.body_path))},
+                    "sha256": fmt.sha256_file(Path(source.body_path)), **_body_origin(source.body_path)},
                 "gt_labels": None if gt_path is None else {
                     "path": str(gt_path), "sha256": fmt.sha256_file(gt_path)},
             },
