@@ -20,7 +20,8 @@ $(STAMP): pyproject.toml Makefile
 	# torch first and alone: pip then takes the CPU wheel that lies on disk.
 	$(PY) -m pip install -q torch==2.13.0
 	echo "torch==2.13.0" > $(VENV)/constraints.txt
-	$(PY) -m pip install -q -c $(VENV)/constraints.txt -e '.[test,bench]'
+	$(PY) -m pip install -q -c $(VENV)/constraints.txt -e '.[test,bench,fit]'
+	$(PY) tools/fetch_pose_model.py
 	touch $(STAMP)
 
 test: setup

@@ -56,6 +56,7 @@ def _placed(bm, sm, pose_name, seed):
     return f(v), f(k), s
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pose_name", ["arms_down", "walking", "seated"])
 def test_fitter_recovers_a_known_body(models, pose_name):
     bm, sm = models

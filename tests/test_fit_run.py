@@ -109,8 +109,16 @@ def test_resumable_and_supplied_bodies_left_alone(tmp_path, monkeypatch):
     assert r.status == "skipped" and r.reason.startswith("has a body")
 
 
+def _litert() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("ai_edge_litert") is not None
+
+
+@pytest.mark.slow
 @pytest.mark.skipif(not MODEL_FILE.is_file(), reason="pose model absent: `make setup` fetches it "
                     "(tools/fetch_pose_model.py)")
+@pytest.mark.skipif(not _litert(), reason="LiteRT absent: pip install ai-edge-litert==2.3.0 (extra 'fit')")
 def test_fit_end_to_end_with_the_pose_model(tmp_path):
     """Real MediaPipe keypoints on the renders of a synthetic human, stand-in SMPL (no Anny
     build in tests): a body is written, it is not misaligned, and it lies near the true one."""
