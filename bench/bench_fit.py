@@ -59,6 +59,8 @@ def score_renders(renders: Path, use_labels: bool = False) -> tuple[dict, np.nda
         scan = load_scan(d)
         cm = np.zeros_like(total)
         for v in scan.view_names:
+            if use_labels and not fmt.label_path(d, v).is_file():
+                continue  # annotate writes the views it labels (annotation/record.json)
             gt = scan.read(v, "gt_labels")
             if use_labels:
                 pred = fmt.read_png(fmt.label_path(d, v))
@@ -150,7 +152,16 @@ def devdata(args, work: Path) -> None:
         for f in d.iterdir():
             if f.suffix in (".obj", ".mtl", ".png"):
                 shutil.copy(f, out / f.name)
-        shutil.copy(d / "face_labels_sapiens28.npy", out / "mesh.labels.npy")
+        # Per-face labels in the file's f-line order reach the loaded mesh scrambled for a
+        # multi-material OBJ (its faces come back grouped by material), so hand the renderer
+        # per-vertex labels of the file instead (garments are separate meshes: no shared vertices).
+        from hcdata.body import read_obj_vertices_faces
+
+        fv, ff = read_obj_vertices_faces(out / "mesh.obj")
+        lab = np.load(d / "face_labels_sapiens28.npy")
+        vl = np.full(len(fv), 255, np.uint8)
+        vl[ff.ravel()] = np.repeat(lab, 3)
+        np.save(out / "mesh.labels.npy", vl)
     res, wall = fit(dev, args.model, args.workers)
     render(dev, work / "r_dev", args.size, args.workers)
     cmd = [sys.executable, "-m", "hcdata", "annotate", "--renders", str(work / "r_dev"), "--auto"]
