@@ -85,7 +85,7 @@ def pack_command(
         _err.print(f"[red]error:[/red] {' '.join(str(e).split())}", soft_wrap=True)
         raise typer.Exit(2) from None
     for line in report.lines():
-        style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:", "excluded")) else None
+        style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:", "excluded", "warning")) else None
         _err.print(line, style=style, markup=False, highlight=False)
     if strict and (report.invalid or report.changed):
         raise typer.Exit(1)

@@ -148,3 +148,19 @@ def test_fit_end_to_end_with_the_pose_model(tmp_path):
     assert err < 60, err  # mm at 1.75 m; same topology, so vertex to vertex
     (src,) = discover_scans(tmp_path / "scans")
     assert src.body_path == d / FIT_BODY_FILE
+
+
+def test_pack_counts_scans_without_body_or_labels(tmp_path):
+    from hcdata.render import RenderOptions, render_all
+    from hcdata.render.rig import RigConfig
+    from hcdata.shards.pack import pack
+
+    _human(tmp_path / "scans")  # a fitted body, no labels
+    d = _human(tmp_path / "scans", "h1", keep_body=True)
+    (d / "body.obj").unlink()  # no body at all
+    render_all(discover_scans(tmp_path / "scans"), tmp_path / "renders",
+               RenderOptions(rig=RigConfig(width=64, height=64)))
+    rep = pack(tmp_path / "renders", tmp_path / "shards", progress=False)
+    assert rep.no_body == ["h1"] and sorted(rep.no_labels) == ["h0", "h1"]
+    text = "\n".join(rep.lines())
+    assert "1 of 2 packed scans have no body prior" in text and "2 of 2 packed scans have no labelled pixel" in text

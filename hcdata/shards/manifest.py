@@ -153,6 +153,8 @@ class PackReport:
     adopted: list[str] = field(default_factory=list)  # finished shards a killed run left unlisted
     removed: list[str] = field(default_factory=list)  # stale temp files removed
     notes: list[str] = field(default_factory=list)
+    no_body: list[str] = field(default_factory=list)  # packed without a body prior (no body.npz)
+    no_labels: list[str] = field(default_factory=list)  # packed without one labelled foreground pixel
     bytes_in: int = 0  # stored array bytes packed
     bytes_out: int = 0  # shard bytes written
     seconds: float = 0.0
@@ -170,4 +172,11 @@ class PackReport:
         out += [f"changed: {s}: sources differ from the packed copy" for s in self.changed]
         out += [f"skipped: {s}: {why}" for s, why in self.invalid]
         out += self.notes
+        for ids, what, fix in ((self.no_body, "no body prior (body passes and prior absent; the trainer "
+                                "feeds zeros)", "`hcdata fit` then `hcdata render` gives them one"),
+                               (self.no_labels, "no labelled pixel (label maps missing or all "
+                                "background/ignore)", "label them, or `annotate --auto` after `hcdata fit`")):
+            if ids:
+                out.append(f"warning: {len(ids)} of {len(self.packed) or len(ids)} packed scans have {what}: "
+                           f"{', '.join(ids[:3])}{', ...' if len(ids) > 3 else ''}; {fix}")
         return out

@@ -322,6 +322,10 @@ class _ShardSequence:
             self.writer = ShardWriter(self.out_dir, f"{self.prefix}-{self.seq:05d}.h5", self.compression)
         self.writer.add(scan)
         self.pending.append(scan)
+        if scan.body is None:
+            self.report.no_body.append(scan.scan_id)
+        if scan.labels is None or not ((scan.labels > 0) & (scan.labels != 255)).any():
+            self.report.no_labels.append(scan.scan_id)
         self.report.bytes_in += scan.nbytes
         _hook("scan_written", scan_id=scan.scan_id, shard=self.writer.name, n=len(self.pending))
         if self.writer.size() >= self.target:
