@@ -103,6 +103,20 @@ def verify_command(
     for sid, why in excluded_scans(shards_dir).items():
         _err.print(f"excluded: {sid}: {why}", style="yellow", markup=False, highlight=False)
     problems = verify(shards_dir, data=not quick)
+    try:
+        import json
+
+        scans = json.loads((Path(shards_dir) / "index.json").read_text()).get("scans", {})
+        no_body = sorted(k for k, e in scans.items() if "body_normal" not in e.get("passes", ())
+                         and "body_depth" not in e.get("passes", ()))
+        no_labels = sorted(k for k, e in scans.items() if not e.get("labelled_views"))
+        for ids, what in ((no_body, "without a body prior (`hcdata fit`, then render)"),
+                          (no_labels, "without labelled views")):
+            if ids:
+                _err.print(f"note: {len(ids)} of {len(scans)} scans {what}: {', '.join(ids[:3])}"
+                           f"{', ...' if len(ids) > 3 else ''}", style="yellow", markup=False, highlight=False)
+    except (OSError, ValueError, AttributeError):
+        pass  # verify itself reports an unreadable manifest
     for p in problems:
         typer.echo(str(p))
     if problems:

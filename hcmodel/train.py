@@ -297,6 +297,12 @@ def train(cfg: Config, shards_dir: str | os.PathLike, out_dir: str | os.PathLike
         f"world {di.world} on {device}; steps {step} -> {stop} of {total}")
 
     train_shards = ShardViews(shards_dir, "train", cfg, cfg.data.resolution, train=True)
+    infos = [train_shards.ss.info(sid) for sid in train_shards.scan_ids]
+    no_body = sum("body_normal" not in i["passes"] and "body_depth" not in i["passes"] for i in infos)
+    no_labels = sum(not i["labelled_views"] for i in infos)
+    say(f"data: {len(infos)} train scans; {no_body} without a body prior"
+        f"{' (fed zeros as the body input: `hcdata fit` then render gives them one)' if no_body else ''}, "
+        f"{no_labels} without labelled views")
     has_val = False
     try:
         has_val = bool(train_shards.ss.scans("val"))
