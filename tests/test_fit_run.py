@@ -164,3 +164,19 @@ def test_pack_counts_scans_without_body_or_labels(tmp_path):
     assert rep.no_body == ["h1"] and sorted(rep.no_labels) == ["h0", "h1"]
     text = "\n".join(rep.lines())
     assert "1 of 2 packed scans have no body prior" in text and "2 of 2 packed scans have no labelled pixel" in text
+
+
+def test_annotate_auto_without_a_body_says_what_to_run(tmp_path):
+    from typer.testing import CliRunner
+
+    from hcdata.cli import app
+    from hcdata.render import RenderOptions, render_all
+    from hcdata.render.rig import RigConfig
+
+    _human(tmp_path / "scans", keep_body=True)
+    render_all(discover_scans(tmp_path / "scans"), tmp_path / "renders",
+               RenderOptions(rig=RigConfig(width=64, height=64), no_body=True))
+    r = CliRunner().invoke(app, ["annotate", "--renders", str(tmp_path / "renders"), "--auto"])
+    assert r.exit_code == 2
+    assert "hcdata fit" in r.output and "--prelabel MODEL" in r.output and "1 of 1 scans" in r.output
+    assert not (tmp_path / "renders" / "h0" / "labels").exists()
