@@ -180,3 +180,16 @@ def test_annotate_auto_without_a_body_says_what_to_run(tmp_path):
     assert r.exit_code == 2
     assert "hcdata fit" in r.output and "--prelabel MODEL" in r.output and "1 of 1 scans" in r.output
     assert not (tmp_path / "renders" / "h0" / "labels").exists()
+
+
+def test_fit_cli_one_line_per_scan(tmp_path):
+    from typer.testing import CliRunner
+
+    from hcdata.cli import app
+
+    _human(tmp_path / "scans", keep_body=True)
+    r = CliRunner().invoke(app, ["fit", str(tmp_path / "scans")])
+    assert r.exit_code == 0, r.output
+    assert "[1/1] h0: skipped - has a body:" in r.output and "1 skipped" in r.output
+    r = CliRunner().invoke(app, ["fit", str(tmp_path / "scans"), "--model", "smplx"])
+    assert r.exit_code == 2 and "--body-models" in r.output
