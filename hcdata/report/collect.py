@@ -172,6 +172,8 @@ def _meta_row(scan_dir: Path, out_dir: Path, label_files: dict, meta: dict) -> d
         n_vertices=stats.get("n_vertices"), textured=stats.get("textured"),
         extent=2.0 / scale if scale else None,  # longest side in source units
         body_kind=str(body.get("kind") or (src.get("body") or {}).get("kind") or "none"),
+        body_origin=("none" if not body else " ".join(str(x) for x in (
+            body.get("origin") or "supplied", body.get("model") or "", body.get("model_version") or "") if x)),
         s2b_median=_num(s2b.get("median")), s2b_p95=_num(s2b.get("p95")),
         misaligned_stored=body.get("misaligned"), n_views=len(views),
         width=cams[0].get("width") if cams else None, height=cams[0].get("height") if cams else None,
