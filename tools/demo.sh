@@ -53,4 +53,14 @@ hcmodel eval "$OUT/shards" --ckpt "$OUT/runs/demo" --out "$OUT/metrics.json" | t
 val=$(tail -n 1 "$OUT/val_scans.txt")
 hcmodel infer --from-renders "$OUT/renders/$val" --views full_000 --ckpt "$OUT/runs/demo" --out "$OUT/infer_$val" > /dev/null
 
+if python -c "import anny, ai_edge_litert" 2>/dev/null; then
+  step "extra: hcdata fit on 2 synthetic humans with their bodies removed (Anny; the first build takes ~2 min)"
+  hcdata synth --out "$OUT/nobody" --count 2 --seed 7
+  rm "$OUT"/nobody/*/body.obj
+  hcdata fit "$OUT/nobody"
+  hcdata render "$OUT/nobody" --out "$OUT/nobody_renders" --size "$SIZE" --strict
+  hcdata annotate --renders "$OUT/nobody_renders" --auto > /dev/null
+  hcdata labels score "$OUT/nobody_renders" --against gt_labels | tee "$OUT/fit_label_scores.txt"
+fi
+
 printf '\nDone. Pictures: %s/pictures, %s/infer_%s; report: %s/report/index.html; label scores: %s/label_scores.txt; metrics: %s/metrics.txt\n' "$OUT" "$OUT" "$val" "$OUT" "$OUT" "$OUT"
