@@ -57,7 +57,7 @@ def fit_command(
             extra = (f"scan-to-body median {d.get('median')} mm, p95 {d.get('p95')} mm (at 1.75 m), "
                      f"pose in {r.report.get('views_with_pose')}/{r.report.get('views')} views")
         _err.print(f"[{done}/{total}] {r.scan_id}: {r.status}{' - ' + r.reason if r.reason else ''}"
-                   f"{' - ' + extra if extra else ''} ({r.seconds:.1f} s)", markup=False, highlight=False)
+                   f"{' - ' + extra if extra else ''} ({r.seconds:.1f} s)", markup=False, highlight=False, soft_wrap=True)
 
     results = fit_all(sources, opts, workers=workers, force=force, on_result=line)
     _err.print(", ".join(f"{v} {k}" for k, v in sorted(counts.items())) or "no scans", markup=False)
