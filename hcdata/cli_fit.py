@@ -47,6 +47,12 @@ def fit_command(
         _err.print(str(e))
         raise typer.Exit(2)
     opts = FitOptions(model=model, body_models=body_models, size=size, pose_model=pose_model)
+    if model == "anny":
+        import os
+
+        cache = os.environ.get("ANNY_CACHE_DIR") or "~/.cache/anny"
+        _err.print(f"body model: Anny (its first build takes ~2 min, then anny caches it in {cache})",
+                   markup=False, highlight=False, soft_wrap=True)
     counts: dict[str, int] = {}
 
     def line(r, done, total):
