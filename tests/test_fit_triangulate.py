@@ -85,3 +85,26 @@ def test_low_confidence_points_are_left_out():
         d.conf[COCO.index("left_wrist")] = 0.05
     tri = triangulate(cams, dets)
     assert not tri.valid[COCO.index("left_wrist")] and tri.valid.sum() == 16
+
+
+def test_scan_normals_oriented_by_the_skeleton():
+    """A tube around one bone: outward, inward-wound and randomly wound samples all come out
+    pointing away from the bone."""
+    from hcdata.fit.normals import orient_normals
+
+    X = skeleton()
+    valid = np.ones(17, bool)
+    a, b = X[COCO.index("left_hip")], X[COCO.index("left_knee")]
+    rng = np.random.default_rng(0)
+    t = rng.uniform(0.2, 0.8, 500)
+    axis = (b - a) / np.linalg.norm(b - a)
+    u = np.cross(axis, [0, 0, 1.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(axis, u)
+    ang = rng.uniform(0, 2 * np.pi, 500)
+    radial = np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * w
+    pts = a + t[:, None] * (b - a) + 0.06 * radial
+    for normals, how in ((radial, "kept"), (-radial, "flipped"),
+                         (radial * rng.choice([-1, 1], 500)[:, None], "per point")):
+        out, got = orient_normals(pts, normals, X, valid)
+        assert got == how and ((out * radial).sum(1) > 0.99).all()

@@ -151,6 +151,9 @@ def fit_scan(source, opts: FitOptions, renderer=None) -> dict:
     skin = skin_faces(surf, nose)
     samples = ScanSamples.from_surface(surf.vertices, surf.faces, surf.face_normals, skin,
                                        n=opts.fit.n_scan_points, seed=opts.fit.seed)
+    from .normals import orient_normals
+
+    samples.normals, rep["scan_normals"] = orient_normals(samples.points, samples.normals, tri.points, tri.valid)
     t1 = time.perf_counter()
     res = fit_body(model, kp, tri.valid.astype(float), samples, opts.fit)
     t_fit = time.perf_counter() - t1
