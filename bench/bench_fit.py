@@ -4,6 +4,7 @@ vs true bodies, seconds per scan; optionally `annotate --auto` mIoU on clothed a
     python bench/bench_fit.py                                  # seeds 1-2 x 4 poses, Anny
     python bench/bench_fit.py --seeds 1-3 --poses a_pose,walking --workers 2
     python bench/bench_fit.py --devdata ../shared/devdata      # + the avatars' --auto mIoU
+    python bench/bench_fit.py --no-synthetic --bare --seeds 1  # bare bodies as untextured scans
 
 Synthetic humans (hcdata.synth, posed by hcdata.fit.synth_poses: a_pose, arms_down, walking,
 seated) are written twice: with their true body (body.obj) and without it. `hcdata fit` fits the
@@ -142,6 +143,36 @@ def synthetic(args, work: Path) -> None:
     print(f"{'':<42}{'ALL (pooled)':<16} {miou(iou_table(tt)):>10.3f} {miou(iou_table(tf)):>8.3f}")
 
 
+def bare(args, work: Path) -> None:
+    """The true bodies themselves as untextured scans (the issue's "bodies given as untextured
+    scans"): how close the fitted surface comes when nothing is worn."""
+    from hcdata.body import load_body
+    from hcdata.fit.synth_poses import pose_human
+    from hcdata.synth import make_human
+    from hcdata.synth.humans import _obj_text
+
+    poses = args.poses.split(",")
+    for s in parse_seeds(args.seeds):
+        for p in poses:
+            h = pose_human(make_human(s * 1000), p)
+            d = work / "bare" / f"s{s:03d}_{p}"
+            d.mkdir(parents=True)
+            (d / "scan.obj").write_text(_obj_text(h["body_vertices"], h["faces"]))
+    res, wall = fit(work / "bare", args.model, args.workers)
+    print(f"\nuntextured bare bodies as scans: {'scan':<18} {'surface mm':>11}")
+    sds = []
+    for r in res:
+        if r.status != "fitted":
+            print(f"{'':<32}{r.scan_id:<18} {r.status}: {r.reason}")
+            continue
+        t, f = load_body(work / "bare" / r.scan_id / "scan.obj"), load_body(work / "bare" / r.scan_id / "body_fit.obj")
+        mm = 1750.0 / float(np.ptp(t.vertices[:, 1]))
+        sds.append(surface_distance(t.vertices, t.faces, f.vertices, f.faces) * mm)
+        print(f"{'':<32}{r.scan_id:<18} {sds[-1]:>11.1f}")
+    if sds:
+        print(f"{'':<32}{'MEAN':<18} {np.mean(sds):>11.1f}   ({wall / len(res):.1f} s per scan)")
+
+
 def devdata(args, work: Path) -> None:
     dev = work / "dev"
     for d in sorted(Path(args.devdata).iterdir()):
@@ -190,6 +221,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--devdata", type=Path, default=None, help="folder of avatars with ground-truth labels")
     ap.add_argument("--no-synthetic", action="store_true")
+    ap.add_argument("--bare", action="store_true", help="also fit the true bodies given as untextured scans")
     ap.add_argument("--work", type=Path, default=None, help="keep everything here (default: temp, removed)")
     args = ap.parse_args()
     ctx = tempfile.TemporaryDirectory(prefix="bench_fit_") if args.work is None else None
@@ -197,6 +229,8 @@ def main() -> None:
     try:
         if not args.no_synthetic:
             synthetic(args, work)
+        if args.bare:
+            bare(args, work)
         if args.devdata:
             devdata(args, work)
     finally:
