@@ -193,3 +193,22 @@ def test_fit_cli_one_line_per_scan(tmp_path):
     assert "[1/1] h0: skipped - has a body:" in r.output and "1 skipped" in r.output
     r = CliRunner().invoke(app, ["fit", str(tmp_path / "scans"), "--model", "smplx"])
     assert r.exit_code == 2 and "--body-models" in r.output
+
+
+def test_thuman_layout_finds_the_fitted_body(tmp_path):
+    from hcdata.synth.humans import _obj_text
+
+    h = make_human(0, "smpl_male")
+    d = tmp_path / "THuman" / "model" / "0001"
+    d.mkdir(parents=True)
+    (d / "0001.obj").write_text(_obj_text(h["scan_vertices"], h["faces"]))
+    (s,) = discover_scans(tmp_path / "THuman")
+    assert s.layout == "thuman" and s.body_path is None
+    (d / FIT_BODY_FILE).write_text(_obj_text(h["body_vertices"], h["faces"]))
+    (s,) = discover_scans(tmp_path / "THuman")
+    assert s.layout == "thuman" and s.body_path == d / FIT_BODY_FILE and s.body_kind_hint == "mesh"
+    fits = tmp_path / "THuman" / "smplx" / "0001"
+    fits.mkdir(parents=True)
+    (fits / "smplx_param.pkl").write_bytes(b"")  # a supplied fit wins
+    (s,) = discover_scans(tmp_path / "THuman")
+    assert s.body_path == fits / "smplx_param.pkl"
