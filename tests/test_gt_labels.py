@@ -158,3 +158,31 @@ def test_no_body_has_no_prior(sample_scans, tmp_path):
     scan = load_scan(list_scans(tmp_path)[0])
     assert "prior" not in scan.passes and "gt_labels" in scan.passes
     assert not fmt.pass_path(scan.path, "prior", "full_000").exists()
+
+
+def test_per_triangle_labels_follow_the_obj_f_lines_across_materials(tmp_path):
+    """A multi-material OBJ is regrouped by material when loaded; per-triangle labels given in
+    the order of its ``f`` lines must still land on their triangles. Each material block here is
+    a quad strip at its own height, labelled by that height (the independent rule), with the
+    materials interleaved and one quad fanned into two triangles."""
+    from hcdata.render.gt_labels import load_face_labels
+    from hcdata.scans.mesh import load_scan_mesh
+
+    (tmp_path / "m.mtl").write_text("newmtl A\nKd 1 0 0\nnewmtl B\nKd 0 0 1\n")
+    lines, labels, nv = ["mtllib m.mtl"], [], 0
+    for block, mat in enumerate("ABAB"):
+        y = float(block)
+        lines += [f"v 0 {y} 0", f"v 1 {y} 0", f"v 1 {y + 0.5} 0", f"v 0 {y + 0.5} 0", f"v 2 {y} 0"]
+        lines += [f"usemtl {mat}", f"f {nv + 1} {nv + 2} {nv + 3} {nv + 4}", f"f {nv + 2} {nv + 5} {nv + 3}"]
+        labels += [block + 1] * 3  # the quad is two triangles, then one triangle
+        nv += 5
+    mesh = tmp_path / "m.obj"
+    mesh.write_text("\n".join(lines) + "\n")
+    gt = tmp_path / "m.labels.npy"
+    np.save(gt, np.array(labels, np.uint8))
+
+    loaded = load_scan_mesh(mesh)
+    got = load_face_labels(gt, mesh, loaded.vertices, loaded.faces)
+    block_of_face = np.floor(loaded.vertices[loaded.faces][:, :, 1].min(axis=1)).astype(int) + 1
+    assert len(got) == 12
+    np.testing.assert_array_equal(got, block_of_face)
