@@ -29,20 +29,19 @@ class Surface:
     welded_faces: np.ndarray | None = None  # faces over position-unique vertices (see weld)
 
     def __post_init__(self):
-        # Per-face tables so that each pixel needs one gather per attribute (the hot path).
+        # Per-face tables, so that each pixel needs one gather per attribute (the hot path) and
+        # each view only a few matrix products over the faces (see view_table).
         tri = self.vertices[self.faces]
-        v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-        n = np.cross(e1, e2)
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         self.face_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
-        d11, d12, d22 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
-        det = d11 * d22 - d12 * d12
-        det = np.where(np.abs(det) < 1e-30, 1e-30, det)[:, None]
-        # Dual basis: for q = p - v0 in the triangle's plane, b1 = q·a1 and b2 = q·a2.
-        a1 = (d22[:, None] * e1 - d12[:, None] * e2) / det
-        a2 = (d11[:, None] * e2 - d12[:, None] * e1) / det
-        offset = (self.face_normals * v0).sum(1, keepdims=True)  # plane: n·x = offset
-        self._plane = np.concatenate([self.face_normals, v0, a1, a2, offset], axis=1).astype(np.float32)
-        self._corner_normals = self.vertex_normals[self.faces].astype(np.float32)  # F×3×3
+        # 22×F, rows: V_j × V_k (corners i, j, k cyclic; 3 per corner), V_j − V_k (likewise),
+        # n, n·V_0: what every view's per-face coefficients are one matrix product of (view_table)
+        nxt, prv = tri[:, [1, 2, 0]], tri[:, [2, 0, 1]]
+        self._face_terms = np.concatenate([np.cross(nxt, prv).reshape(-1, 9), (nxt - prv).reshape(-1, 9), n,
+                                           (n * tri[:, 0]).sum(1, keepdims=True)], axis=1).T.copy()
+        # 9×F, one row per (corner, axis): gathers along axis 1 are the fast numpy path
+        self._corner_normals = np.ascontiguousarray(self.vertex_normals[self.faces].reshape(-1, 9).T, np.float32)
+        self._corner_labels = None if self.vertex_labels is None else self.vertex_labels[self.faces]
 
     @classmethod
     def from_arrays(cls, vertices, faces, **kw) -> "Surface":
@@ -86,49 +85,105 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, welded: np.ndarray |
     return out
 
 
-@dataclass
 class Hits:
     """Ray hits of the foreground pixels of one view (flat arrays over those pixels)."""
 
-    mask: np.ndarray  # H×W bool
-    face: np.ndarray  # N
-    bary: np.ndarray  # N×3
-    points: np.ndarray  # N×3 world
-    depth: np.ndarray  # N camera z
-    view_dirs: np.ndarray  # N×3 world, camera -> point, unit
+    def __init__(self, mask, flat, face, bary, depth, uv1, M, C):
+        self.mask = mask  # H×W bool
+        self.flat = flat  # N flat (row-major) indices of those pixels
+        self.face = face  # N triangle ids
+        self.bary = bary  # N×3 barycentrics of the hit, clipped into the triangle
+        self.depth = depth  # N camera z
+        # 3×N pixel centres (u, v, 1); M: pixel -> world direction with camera z 1; C: centre
+        self._uv1, self._M, self._C = uv1, M, C
+
+    def dot_rays(self, vectors: np.ndarray) -> np.ndarray:
+        """N values vectors · rays without forming the rays: v·(M p) = (v M)·p."""
+        q = (vectors @ self._M).T
+        out = q[0] * self._uv1[0]
+        out += q[1] * self._uv1[1]
+        out += q[2]
+        return out
+
+    @property
+    def rays(self) -> np.ndarray:
+        """N×3 world directions camera -> point with camera z 1 (point = C + depth · ray)."""
+        return (self._M @ self._uv1).T
+
+    @property
+    def view_dirs(self) -> np.ndarray:
+        """N×3 unit world directions camera -> point."""
+        d = self.rays
+        return d / np.sqrt(np.einsum("ij,ij->i", d, d))[:, None]
+
+    @property
+    def points(self) -> np.ndarray:
+        """N×3 world hit points."""
+        return self.rays * self.depth[:, None] + self._C
+
+
+def view_table(surface: Surface, M: np.ndarray, C: np.ndarray, faces: np.ndarray | None = None) -> np.ndarray:
+    """13×F float32 per-face coefficients of one view (of the faces ``faces``, or all).
+
+    For the ray x = C + s·d through pixel p = (u, v, 1), d = M·p (camera z 1), and a triangle
+    with corners a_i = V_i − C relative to the centre, Cramer's rule gives the hit's
+    barycentrics b_i = e_i / e with e_i = (a_j × a_k)·d (i, j, k cyclic) and e = n·d (n the
+    unnormalized face normal, = Σ_i a_j × a_k), and its depth s = (a_0·n) / e. Every e is
+    linear in p: rows 3i, 3i+1, 3i+2 hold its coefficients of p's three entries (i = 0, 1, 2
+    the corners, 3 for e); row 12 holds a_0·n. With a_j × a_k = V_j × V_k + C × (V_j − V_k)
+    all of it is one float64 product of the surface's per-face terms, rounded once to float32.
+    """
+    terms = surface._face_terms if faces is None else np.take(surface._face_terms, faces, axis=1)
+    Cx = np.array([[0.0, -C[2], C[1]], [C[2], 0.0, -C[0]], [-C[1], C[0], 0.0]])  # Cx @ y = C × y
+    W = np.zeros((13, 22))
+    for i in range(3):  # (x·(M p)) = (M^T x)·p; C × y = Cx y
+        W[3 * i:3 * i + 3, 3 * i:3 * i + 3] = M.T
+        W[3 * i:3 * i + 3, 9 + 3 * i:12 + 3 * i] = M.T @ Cx
+    W[9:12, 18:21] = M.T
+    W[12, 18:21] = -C
+    W[12, 21] = 1.0
+    return (W @ terms).astype(np.float32)
 
 
 def intersect(surface: Surface, face_ids: np.ndarray, K: np.ndarray, w2c: np.ndarray) -> Hits:
-    """Hits of every foreground pixel. float32 throughout (the hot path); vertices live in
-    [-1, 1]^3 so that is ~1e-7 relative, far below the stored 1e-4 depth resolution."""
+    """Hits of every foreground pixel on the triangle the id pass found there (view_table).
+    float32 per pixel (the hot path; vertices live in [-1, 1]^3, so depth is ~1e-7 relative,
+    far below the stored 1e-4 resolution) on float64 per-face coefficients."""
     mask = face_ids >= 0
     flat = np.flatnonzero(mask)
     f = face_ids.ravel()[flat]
-    w = mask.shape[1]
-    M = (w2c[:3, :3].T @ np.linalg.inv(K)).astype(np.float32)  # pixel (u, v, 1) -> world dir, cam z 1
-    u = (flat % w).astype(np.float32) + 0.5
-    v = (flat // w).astype(np.float32) + 0.5
-    d = np.outer(u, M[:, 0])
-    d += np.outer(v, M[:, 1])
-    d += M[:, 2]
-    C = geometry.camera_center(w2c).astype(np.float32)
-    pl = surface._plane[f]
-    n, v0, a1, a2 = pl[:, 0:3], pl[:, 3:6], pl[:, 6:9], pl[:, 9:12]
-    denom = np.einsum("ij,ij->i", d, n)
-    denom[np.abs(denom) < 1e-20] = 1e-20  # grazing: the GPU still saw it
-    t = (pl[:, 12] - n @ C) / denom
-    q = d * t[:, None]
-    q += C
-    q -= v0  # hit point relative to v0
-    bary = np.empty((len(f), 3), np.float32)
-    bary[:, 1] = np.einsum("ij,ij->i", q, a1)
-    bary[:, 2] = np.einsum("ij,ij->i", q, a2)
-    bary[:, 0] = 1.0 - bary[:, 1] - bary[:, 2]
+    h, w = mask.shape
+    # Pixel centres (u, v, 1) relative to the image centre (smaller numbers, less rounding),
+    # and M: such a pixel -> world direction with camera z 1.
+    centre = np.array([[1.0, 0.0, w // 2], [0.0, 1.0, h // 2], [0.0, 0.0, 1.0]])
+    M = w2c[:3, :3].T @ np.linalg.inv(K) @ centre
+    C = geometry.camera_center(w2c)
+    uv1 = np.empty((3, len(flat)), np.float32)
+    uv1[0] = flat % w
+    uv1[1] = flat // w
+    uv1[0] -= w // 2 - 0.5
+    uv1[1] -= h // 2 - 0.5
+    uv1[2] = 1.0
+    n_faces = len(surface.faces)
+    if n_faces > len(flat):  # a big mesh on few pixels: coefficients of the faces seen only
+        seen = np.zeros(n_faces, bool)
+        seen[f] = True
+        used = np.flatnonzero(seen)
+        local = np.empty(n_faces, np.int32)
+        local[used] = np.arange(len(used), dtype=np.int32)
+        g = np.take(view_table(surface, M, C, used), local[f], axis=1)
+    else:
+        g = np.take(view_table(surface, M, C), f, axis=1)
+    e = g[0:12:3] * uv1[0]  # 4×N: e_0, e_1, e_2, e
+    e += g[1:12:3] * uv1[1]
+    e += g[2:12:3]
+    e[3][np.abs(e[3]) < 1e-20] = 1e-20  # grazing: the GPU still saw it
+    inv = np.float32(1.0) / e[3]
+    depth = g[12] * inv
+    bary = e[:3].T * inv[:, None]
     np.clip(bary, 0.0, 1.0, out=bary)
     bary /= np.maximum(bary.sum(1, keepdims=True), 1e-12)
-    q += v0
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return Hits(mask, f, bary, q, t, d)
+    return Hits(mask, flat, f, bary, depth, uv1, M.astype(np.float32), C.astype(np.float32))
 
 
 def _interp(values: np.ndarray, faces: np.ndarray, hits: Hits) -> np.ndarray:
@@ -142,20 +197,25 @@ def scatter(hits: Hits, values: np.ndarray, fill=0, dtype=None) -> np.ndarray:
     h, w = hits.mask.shape
     shape = (h, w) + values.shape[1:]
     out = np.full(shape, fill, dtype=dtype or values.dtype)
-    out[hits.mask] = values
+    out.reshape((h * w,) + values.shape[1:])[hits.flat] = values
     return out
 
 
 def normals(surface: Surface, hits: Hits) -> np.ndarray:
-    """Interpolated unit normals facing the camera (world space)."""
-    b = hits.bary
-    cn = surface._corner_normals[hits.face]
-    n = b[:, 0:1] * cn[:, 0] + b[:, 1:2] * cn[:, 1] + b[:, 2:3] * cn[:, 2]
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    n = np.where(length > 1e-6, n / np.maximum(length, 1e-20), surface.face_normals[hits.face])
+    """Interpolated unit normals facing the camera (world space), N×3 float32."""
+    b = hits.bary.T
+    cn = np.take(surface._corner_normals, hits.face, axis=1)  # 9×N
+    n = cn[0:3] * b[0]
+    n += cn[3:6] * b[1]
+    n += cn[6:9] * b[2]
+    n = n.T
+    length = np.sqrt(np.einsum("ij,ij->i", n, n))
+    degenerate = length <= 1e-6
+    n /= np.maximum(length, 1e-20)[:, None]
+    if degenerate.any():  # corner normals that cancel: the face's own
+        n[degenerate] = surface.face_normals[hits.face[degenerate]]
     # Seen from behind (open or double-sided meshes): show the side that faces the camera.
-    flip = np.einsum("ij,ij->i", n, hits.view_dirs) > 0
-    n[flip] *= -1
+    n[hits.dot_rays(n) > 0] *= -1
     return n
 
 
@@ -183,9 +243,11 @@ def albedo(surface: Surface, hits: Hits) -> np.ndarray:
 
 def labels(surface: Surface, hits: Hits) -> np.ndarray:
     """N uint8 class ids: the label of the triangle corner nearest the hit (never blended)."""
-    corner = np.argmax(hits.bary, axis=1)
-    vid = surface.faces[hits.face, corner]
-    return surface.vertex_labels[vid]
+    b = hits.bary
+    second = b[:, 1] > b[:, 0]  # np.argmax(b, 1) (first of equal maxima), without its slow axis loop
+    corner = second.astype(np.intp)
+    corner[b[:, 2] > np.where(second, b[:, 1], b[:, 0])] = 2
+    return surface._corner_labels[hits.face, corner]
 
 
 def headlight(rgb: np.ndarray, n: np.ndarray, hits: Hits) -> np.ndarray:
