@@ -28,6 +28,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .png import encode_png
+
 FORMAT_NAME = "humancrafter-renders"
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
@@ -137,15 +139,12 @@ def decode(pass_name: str, stored: np.ndarray) -> np.ndarray:
 
 def write_png(path: Path, stored: np.ndarray) -> None:
     """Write an encoded array as PNG atomically (RGB order in memory, as everywhere)."""
-    img = stored[..., ::-1] if stored.ndim == 3 else stored
-    # Level 1, "up" filter, RLE: measured 2x faster than level 1 with adaptive filters at
-    # 5 % more bytes, on the 7 passes of a 512² view (50.6 -> 25.6 ms, 1077 -> 1133 KB).
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [
-        cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP,
-        cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
-    if not ok:
-        raise FormatError(f"{path}: PNG encoding failed")
-    atomic_write_bytes(path, buf.tobytes())
+    # "up" filter, fast level-1 deflate (hcdata/png.py): the same pixels as any PNG encoder
+    try:
+        data = encode_png(stored)
+    except ValueError as e:
+        raise FormatError(f"{path}: PNG encoding failed: {e}") from None
+    atomic_write_bytes(path, data)
 
 
 def read_png(path: Path) -> np.ndarray:
