@@ -40,10 +40,6 @@ def _read_color(renderer) -> np.ndarray:
     from OpenGL import GL
 
     w, h = renderer._main_fb_dims
-    GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, renderer._main_fb_ms)
-    GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, renderer._main_fb)
-    # MSAA is off under SEG, so every sample holds the same id and NEAREST resolves it exactly.
-    GL.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
     GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, renderer._main_fb)
     # RGBA so that each pixel is one little-endian uint32: R | G << 8 | B << 16 | A << 24.
     buf = GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE)
@@ -83,6 +79,19 @@ class FaceIdRenderer:
         # pyrender reads back and linearizes the depth buffer on every render (~half the GL
         # time at 512²); we only need the id colours (pyrender 0.1.45 internals, pinned).
         renderer._read_main_framebuffer = lambda scene, flags: (_read_color(renderer), None)
+        # pyrender draws into a 4-sample framebuffer and resolves it by a blit. MSAA is off under
+        # SEG (one id per pixel, sampled at its centre, in every sample), so drawing into the
+        # single-sample framebuffer gives the same ids for a quarter of the raster memory and
+        # no blit; tests/test_render_gl.py compares the two.
+        configure = renderer._configure_forward_pass_viewport
+
+        def single_sample(flags):
+            from OpenGL import GL
+
+            configure(flags)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, renderer._main_fb)
+
+        renderer._configure_forward_pass_viewport = single_sample
         self.scene = pyrender.Scene(bg_color=np.zeros(4))
         self._cam_node = None
         self._meshes: dict[str, tuple[object, int]] = {}
