@@ -42,6 +42,7 @@ class Surface:
         # 9×F, one row per (corner, axis): gathers along axis 1 are the fast numpy path
         self._corner_normals = np.ascontiguousarray(self.vertex_normals[self.faces].reshape(-1, 9).T, np.float32)
         self._corner_labels = None if self.vertex_labels is None else self.vertex_labels[self.faces]
+        self._corner_tables: dict[str, np.ndarray] = {}  # see _interp
 
     @classmethod
     def from_arrays(cls, vertices, faces, **kw) -> "Surface":
@@ -186,10 +187,19 @@ def intersect(surface: Surface, face_ids: np.ndarray, K: np.ndarray, w2c: np.nda
     return Hits(mask, flat, f, bary, depth, uv1, M.astype(np.float32), C.astype(np.float32))
 
 
-def _interp(values: np.ndarray, faces: np.ndarray, hits: Hits) -> np.ndarray:
-    corner = values[faces[hits.face]].astype(np.float32)  # N×3×C
-    b = hits.bary
-    return b[:, 0:1] * corner[:, 0] + b[:, 1:2] * corner[:, 1] + b[:, 2:3] * corner[:, 2]
+def _interp(surface: Surface, key: str, values: np.ndarray, hits: Hits) -> np.ndarray:
+    """N×C float32 barycentric blend of per-vertex ``values`` (V×C) at the hits."""
+    table = surface._corner_tables.get(key)
+    if table is None:  # (3·C)×F, corner-major rows, built once per surface and attribute
+        table = np.ascontiguousarray(values[surface.faces].reshape(len(surface.faces), -1).T, np.float32)
+        surface._corner_tables[key] = table
+    c = len(table) // 3
+    g = np.take(table, hits.face, axis=1)
+    b = hits.bary.T
+    out = g[0:c] * b[0]
+    out += g[c:2 * c] * b[1]
+    out += g[2 * c:] * b[2]
+    return out.T
 
 
 def scatter(hits: Hits, values: np.ndarray, fill=0, dtype=None) -> np.ndarray:
@@ -222,7 +232,7 @@ def normals(surface: Surface, hits: Hits) -> np.ndarray:
 def albedo(surface: Surface, hits: Hits) -> np.ndarray:
     """N×3 uint8 unlit colour: bilinear texture lookup, or interpolated vertex colours."""
     if surface.texture is not None and surface.uv is not None:
-        uv = _interp(surface.uv, surface.faces, hits)
+        uv = _interp(surface, "uv", surface.uv, hits)
         th, tw = surface.texture.shape[:2]
         # OBJ/GL uv: origin at the bottom-left, texel centres at (i + 0.5) / size.
         map_x = (uv[:, 0] % 1.0) * tw - 0.5
@@ -237,7 +247,7 @@ def albedo(surface: Surface, hits: Hits) -> np.ndarray:
                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         return sampled.reshape(-1, 3)[:n]
     if surface.vertex_colors is not None:
-        return np.clip(np.round(_interp(surface.vertex_colors, surface.faces, hits)), 0, 255).astype(np.uint8)
+        return np.clip(np.round(_interp(surface, "colors", surface.vertex_colors, hits)), 0, 255).astype(np.uint8)
     return np.full((len(hits.face), 3), 180, np.uint8)
 
 
