@@ -7,7 +7,12 @@ release's half-size images of the 2448×2048 sensors) with --frames entries. --r
 a real MVHumanNet outfit folder instead (nothing is downloaded; pass your copy).
 Goal (issue 20): >= 10 entries/min on 2 cores at 512².
 
+--stages: instead, one process times each step of the body passes per view (CPU time, no writer
+threads) on the first entry: the GL id draw, intersection, normals, part labels, images,
+encodings and each pass's PNG write.
+
 Usage: python bench/bench_ingest.py [--size 512] [--cameras 48] [--frames 4] [--workers 2] [--real DIR]
+                                    [--stages]
 """
 from __future__ import annotations
 
@@ -48,6 +53,59 @@ def baseline_entry(args) -> int:
     return n
 
 
+def stage_times(frame, out: Path, size: int) -> None:
+    """CPU ms per view of each step of one entry's passes, one process, no writer threads."""
+    from hcdata.ingest import entry as E
+    from hcdata.render import shading
+    from hcdata.render.raster_gl import FaceIdRenderer
+    from hcdata.render.run import body_surface, normalization_for
+
+    opts = IngestOptions(size=size)
+    body = E.load_entry_body(frame, opts)
+    norm = normalization_for(body.vertices)
+    body = body.transformed(norm.matrix)
+    plan = E.plan_views(frame, E.load_cameras(frame), norm.center, norm.scale, body.joints,
+                        E.subject_height(body), opts)
+    surf = body_surface(body)
+    cpu: dict[str, float] = {}
+    pixels = 0
+    with FaceIdRenderer(size, size) as r:
+        r.set_mesh("body", surf.vertices, surf.faces, double_sided=False)
+        for v in plan.views:
+            cam = v.camera
+            t = time.process_time()
+
+            def lap(name):
+                nonlocal t
+                now = time.process_time()
+                cpu[name] = cpu.get(name, 0.0) + now - t
+                t = now
+
+            ids = r.face_ids("body", cam.K, cam.w2c)
+            lap("GL id draw + read-back")
+            hits = shading.intersect(surf, ids, cam.K, cam.w2c)
+            lap("ray/triangle intersection")
+            n = shading.normals(surf, hits)
+            lap("interpolated normals")
+            parts = shading.labels(surf, hits)
+            lap("part labels")
+            images = {"rgb": v.rgb, "alpha": v.alpha, "body_depth": shading.scatter(hits, hits.depth.astype(np.float32), 0.0),
+                      "body_normal": shading.scatter(hits, n.astype(np.float32), 0.0),
+                      "parts": shading.scatter(hits, parts, 255, np.uint8)}
+            lap("images (scatter)")
+            stored = {p: fmt.encode(p, img) for p, img in images.items()}
+            lap("encodings (format.encode)")
+            for p, img in stored.items():
+                fmt.write_png(out / f"{p}.png", img)
+                lap(f"PNG {p}")
+            pixels += int(hits.mask.sum())
+    nv = len(plan.views)
+    print(f"stages: {nv} views of {frame.scan_id}, {pixels / nv:.0f} body pixels/view, {len(surf.faces)} faces, {size}²")
+    for name, s in cpu.items():
+        print(f"  {name:28s} {1000 * s / nv:6.1f} ms/view CPU")
+    print(f"  {'total':28s} {1000 * sum(cpu.values()) / nv:6.1f} ms/view CPU")
+
+
 def _child_cpu() -> float:
     r = resource.getrusage(resource.RUSAGE_CHILDREN)
     return r.ru_utime + r.ru_stime
@@ -62,6 +120,7 @@ def main() -> None:
     ap.add_argument("--photo", default="1224x1024")
     ap.add_argument("--real", type=Path, default=None, help="a real MVHumanNet outfit folder (or a folder of them)")
     ap.add_argument("--keep", action="store_true")
+    ap.add_argument("--stages", action="store_true", help="per-step CPU times of one entry instead")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_ingest_"))
     try:
@@ -78,6 +137,9 @@ def main() -> None:
         else:
             src = a.real
         frames = discover(src, "mvhumannet")[: a.frames]
+        if a.stages:
+            (tmp / "stages").mkdir()
+            return stage_times(frames[0], tmp / "stages", a.size)
         print(f"{len(frames)} entries, {sum(len(f.photos) for f in frames)} photos, size {a.size}², "
               f"{a.workers} workers, {os.cpu_count()} CPUs")
 

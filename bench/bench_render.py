@@ -56,9 +56,10 @@ def make_scans(root: Path, n: int, subdivide: int) -> list:
 def time_ours(src, opts, out) -> float:
     with FaceIdRenderer(opts.rig.width, opts.rig.height) as r:
         render_scan(src, out, opts, r)  # warm-up: context, shader compile
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         render_scan(src, out, opts, r)
-        return (time.perf_counter() - t) / len(opts.rig.tiers) / opts.rig.tiers[0].n_views
+        n = len(opts.rig.tiers) * opts.rig.tiers[0].n_views
+        return (time.perf_counter() - t) / n, (time.process_time() - c) / n
 
 
 def naive_ms_per_view(src, opts, out, n_views: int) -> float:
@@ -73,13 +74,13 @@ def naive_ms_per_view(src, opts, out, n_views: int) -> float:
     body = _body_surface(load_body(src.body_path).transformed(norm.matrix))
     cams = build_cameras(opts.rig, scan.vertices)[:n_views]
     passes = opts.resolved_passes(True)
-    t = time.perf_counter()
+    t, c0 = time.perf_counter(), time.process_time()
     for cam in cams:
         with FaceIdRenderer(opts.rig.width, opts.rig.height) as r:
             for c, images in render_views(r, scan, body, [cam], passes, False):
                 for p, img in images.items():
                     fmt.write_png(fmt.pass_path(out, p, c.name), fmt.encode(p, img))
-    return (time.perf_counter() - t) / len(cams)
+    return (time.perf_counter() - t) / len(cams), (time.process_time() - c0) / len(cams)
 
 
 def gl_only_ms_per_view(src, opts) -> float:
@@ -96,11 +97,11 @@ def gl_only_ms_per_view(src, opts) -> float:
         r.set_mesh("scan", scan.vertices, scan.faces, False)
         r.set_mesh("body", body.vertices, body.faces, False)
         r.face_ids("scan", cams[0].K, cams[0].w2c)
-        t = time.perf_counter()
+        t, c0 = time.perf_counter(), time.process_time()
         for c in cams:
             r.face_ids("scan", c.K, c.w2c)
             r.face_ids("body", c.K, c.w2c)
-        return (time.perf_counter() - t) / len(cams)
+        return (time.perf_counter() - t) / len(cams), (time.process_time() - c0) / len(cams)
 
 
 def main() -> None:
@@ -116,12 +117,16 @@ def main() -> None:
         opts = RenderOptions(rig=RigConfig(width=args.size, height=args.size))
         n_faces = len(load_scan_mesh(srcs[0].mesh_path).faces)
         print(f"scan: {n_faces} faces, {args.size}², passes {opts.resolved_passes(True)}")
-        ours = time_ours(srcs[0], opts, tmp / "ours")
-        naive = naive_ms_per_view(srcs[0], opts, tmp / "naive", args.naive_views)
-        gl = gl_only_ms_per_view(srcs[0], opts)
-        print(f"hcdata render      {ours * 1e3:8.1f} ms/view (all passes, PNG writes included)")
-        print(f"(a) naive loop     {naive * 1e3:8.1f} ms/view   -> ours is {naive / ours:5.2f}x faster (goal >= 4)")
-        print(f"(b) bare GL passes {gl * 1e3:8.1f} ms/view   -> ours is {ours / gl:5.2f}x of it (goal <= 1.3)")
+        (ours, ours_c) = time_ours(srcs[0], opts, tmp / "ours")
+        (naive, naive_c) = naive_ms_per_view(srcs[0], opts, tmp / "naive", args.naive_views)
+        (gl, gl_c) = gl_only_ms_per_view(srcs[0], opts)
+        # wall time, and the process's CPU time (all its threads: GL raster, PNG writers), which
+        # a machine shared with other jobs inflates far less
+        print(f"hcdata render      {ours * 1e3:8.1f} ms/view, CPU {ours_c * 1e3:6.1f} (all passes, PNG writes included)")
+        print(f"(a) naive loop     {naive * 1e3:8.1f} ms/view, CPU {naive_c * 1e3:6.1f}  -> ours is {naive / ours:5.2f}x "
+              f"faster, CPU {naive_c / ours_c:5.2f}x (goal >= 4)")
+        print(f"(b) bare GL passes {gl * 1e3:8.1f} ms/view, CPU {gl_c * 1e3:6.1f}  -> ours is {ours / gl:5.2f}x of it, "
+              f"CPU {ours_c / gl_c:5.2f}x (goal <= 1.3)")
         times = {}
         for w in (1, 2):
             out = tmp / f"w{w}"
