@@ -76,13 +76,13 @@ class TierFrame:
 
 def frame_full(mask: np.ndarray, size: int, margin: float, min_person: float) -> tuple[Crop | None, str]:
     """(crop, "") or (None, reason) for the full-body view of one photo."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))  # the mask's box
+    if len(cols) == 0:
         return None, "no person in the mask"
     h, w = mask.shape
-    if xs.min() == 0 or ys.min() == 0 or xs.max() == w - 1 or ys.max() == h - 1:
+    if cols[0] == 0 or rows[0] == 0 or cols[-1] == w - 1 or rows[-1] == h - 1:
         return None, "person cut off by the photo border"
-    x_lo, x_hi, y_lo, y_hi = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    x_lo, x_hi, y_lo, y_hi = int(cols[0]), int(cols[-1]) + 1, int(rows[0]), int(rows[-1]) + 1
     extent = max(x_hi - x_lo, y_hi - y_lo)
     if extent < min_person * size:
         return None, f"person too small ({extent} px, need {int(math.ceil(min_person * size))})"
