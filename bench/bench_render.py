@@ -71,13 +71,20 @@ def naive_ms_per_view(src, opts, out, n_views: int) -> float:
     sm = load_scan_mesh(src.mesh_path)
     norm = normalization_for(sm.vertices)
     scan, _ = _scan_surface(sm, norm)
-    body = _body_surface(load_body(src.body_path).transformed(norm.matrix))
+    body_n = load_body(src.body_path).transformed(norm.matrix)
+    body = _body_surface(body_n)
     cams = build_cameras(opts.rig, scan.vertices)[:n_views]
     passes = opts.resolved_passes(True)
     t, c0 = time.perf_counter(), time.process_time()
+    face_labels = {}
+    if "prior" in passes:  # decided once per scan, as hcdata render does
+        from hcdata.body.garment import face_albedo, garment_prior
+
+        face_labels["prior"] = garment_prior(scan.vertices, scan.faces, face_albedo(scan), body_n,
+                                             welded_faces=scan.welded_faces)
     for cam in cams:
         with FaceIdRenderer(opts.rig.width, opts.rig.height) as r:
-            for c, images in render_views(r, scan, body, [cam], passes, False):
+            for c, images in render_views(r, scan, body, [cam], passes, False, face_labels):
                 for p, img in images.items():
                     fmt.write_png(fmt.pass_path(out, p, c.name), fmt.encode(p, img))
     return (time.perf_counter() - t) / len(cams), (time.process_time() - c0) / len(cams)
