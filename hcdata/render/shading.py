@@ -126,7 +126,8 @@ class Hits:
 def view_table(surface: Surface, M: np.ndarray, C: np.ndarray, faces: np.ndarray | None = None) -> np.ndarray:
     """13×F float32 per-face coefficients of one view (of the faces ``faces``, or all).
 
-    For the ray x = C + s·d through pixel p = (u, v, 1), d = M·p (camera z 1), and a triangle
+    For the ray x = C + s·d through pixel p = (u, v, 1) (any pixel frame: intersect centres
+    it on the image), d = M·p (camera z 1), and a triangle
     with corners a_i = V_i − C relative to the centre, Cramer's rule gives the hit's
     barycentrics b_i = e_i / e with e_i = (a_j × a_k)·d (i, j, k cyclic) and e = n·d (n the
     unnormalized face normal, = Σ_i a_j × a_k), and its depth s = (a_0·n) / e. Every e is
@@ -148,8 +149,8 @@ def view_table(surface: Surface, M: np.ndarray, C: np.ndarray, faces: np.ndarray
 
 def intersect(surface: Surface, face_ids: np.ndarray, K: np.ndarray, w2c: np.ndarray) -> Hits:
     """Hits of every foreground pixel on the triangle the id pass found there (view_table).
-    float32 per pixel (the hot path; vertices live in [-1, 1]^3, so depth is ~1e-7 relative,
-    far below the stored 1e-4 resolution) on float64 per-face coefficients."""
+    float32 per pixel (the hot path) on float64 per-face coefficients: depth within ~1e-5 of a
+    float64 reference, below the stored 1e-4 resolution (tests/test_shading_exact.py)."""
     mask = face_ids >= 0
     flat = np.flatnonzero(mask)
     f = face_ids.ravel()[flat]
