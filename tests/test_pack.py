@@ -362,3 +362,30 @@ def test_real_renders_round_trip(tmp_path):
         assert np.array_equal(got[p], np.stack([scan.read(v, p) for v in scan.view_names])), p
     assert np.array_equal(ss.cameras(sid)["w2c"], np.stack([c.w2c for c in scan.cameras]))
     assert verify(out) == []
+
+
+def test_each_renders_folder_keeps_its_own_exclusions_in_one_pack(rendered64, tmp_path):
+    """Two renders folders packed into one shards folder: each one's exclude.txt applies to its
+    own scans and both stay recorded (a second folder does not erase the first one's list)."""
+    from hcdata.shards.pack import pack
+    from hcdata.shards.verify import excluded_scans
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(rendered64, a, ignore=shutil.ignore_patterns("exclude.txt"))
+    b.mkdir()
+    ids = sorted(p.name for p in a.iterdir() if (p / "meta.json").is_file())
+    assert len(ids) >= 3
+    shutil.move(str(a / ids[2]), b / ids[2])
+    (a / "exclude.txt").write_text(f"{ids[0]} blurry\n")
+    (b / "exclude.txt").write_text(f"{ids[2]} misaligned\n")
+    out = tmp_path / "shards"
+    pack(a, out, progress=False)
+    pack(b, out, progress=False)
+    index = json.loads((out / "index.json").read_text())
+    assert sorted(index["scans"]) == [ids[1]]
+    assert excluded_scans(out) == {ids[0]: "blurry", ids[2]: "misaligned"}
+    # the first folder's list shrinks to nothing: only the second one's exclusion stays
+    (a / "exclude.txt").write_text("")
+    pack(a, out, progress=False)
+    assert excluded_scans(out) == {ids[2]: "misaligned"}
+    assert sorted(json.loads((out / "index.json").read_text())["scans"]) == sorted([ids[0], ids[1]])

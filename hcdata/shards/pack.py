@@ -220,7 +220,7 @@ def pack(renders_dir: str | Path, out_dir: str | Path, target_shard_mb: float = 
         _recover(out_dir, prefix, m, known_other, report)
         if report.adopted or report.removed or new_split is not None or not mpath.is_file():
             write_manifest(mpath, m)
-        if _apply_exclusions(m, excluded, exclude, report):
+        if _apply_exclusions(m, excluded, exclude, report, renders_dir):
             write_manifest(mpath, m)
         todo = _plan(renders_dir, prt, m, known_other, passes, repack_changed, report, set(excluded), labels)
         _ShardSequence(out_dir, prefix, mpath, m, compression, target_shard_mb * 1e6, report).run(
@@ -250,11 +250,23 @@ def _recover(out_dir: Path, prefix: str, m: dict, known_other: dict, report: Pac
     _adopt_orphans(out_dir, prefix, m, known_other["shards"], report)
 
 
-def _apply_exclusions(m: dict, excluded: dict[str, str], path, report: PackReport) -> bool:
-    """Record the exclusion list in the manifest; drop excluded scans packed by earlier runs.
-    True when the manifest changed."""
-    record = {"file": str(path), "scans": dict(sorted(excluded.items()))} if excluded else {}
-    changed = m.get("excluded", {}) != record or any(sid in m["scans"] for sid in excluded)
+def _apply_exclusions(m: dict, excluded: dict[str, str], path, report: PackReport, renders_dir) -> bool:
+    """Record this renders folder's exclusion list in the manifest; drop excluded scans packed by
+    earlier runs. Each folder packed into the same shards keeps its own list (``lists``, by the
+    folder's path); ``scans`` is their union, what ``hcdata verify`` prints. True when the
+    manifest changed."""
+    old = m.get("excluded") or {}
+    lists = {k: v for k, v in (old.get("lists") or {}).items() if isinstance(v, dict)} if isinstance(old, dict) else {}
+    key = str(Path(renders_dir).resolve())
+    if excluded:
+        lists[key] = {"file": str(path), "scans": dict(sorted(excluded.items()))}
+    else:
+        lists.pop(key, None)
+    union: dict[str, str] = {}
+    for rec in lists.values():
+        union.update(rec.get("scans") or {})
+    record = {"lists": dict(sorted(lists.items())), "scans": dict(sorted(union.items()))} if lists else {}
+    changed = old != record or any(sid in m["scans"] for sid in excluded)
     m["excluded"] = record
     for sid, why in sorted(excluded.items()):
         if sid in m["scans"]:
