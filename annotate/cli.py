@@ -18,6 +18,10 @@ def annotate_command(
                                  help="Matching prompt decoder .onnx (official SAM export or samexporter SAM2)."),
     models: Path = typer.Option(None, "--models", exists=True, file_okay=False,
                                 help="Folder holding one *encoder*.onnx and one *decoder*.onnx."),
+    model: str = typer.Option(None, "--model", help="A model installed with `hcdata models` (default: "
+                              "the installed mobile-sam when no --models/--encoder/--decoder is given)."),
+    classical: bool = typer.Option(False, "--classical", help="The classical GrabCut engine even when a "
+                                   "model is installed."),
     prompts: Path = typer.Option(None, "--prompts", exists=True, dir_okay=False,
                                  help="Prompt file to load (the JSON the UI saves); with --no-ui it is replayed."),
     no_ui: bool = typer.Option(False, "--no-ui", help="Headless: replay --prompts (or the saved prompts) and write the label maps."),
@@ -65,7 +69,7 @@ def annotate_command(
         if not ids:
             raise AnnotationError(f"{renders}: no finished scans (folders with meta.json)")
         dirs = [resolve_scan_dir(renders, i) for i in ids] if headless else []
-        engine = make_engine(encoder, decoder, models, threads)
+        engine = make_engine(encoder, decoder, models, threads, model=model, classical=classical)
         if prelabel is not None and no_prior:
             raise PrelabelError("--prelabel and --no-prior exclude each other")
         model = SapiensSegmenter.load(prelabel, threads) if prelabel is not None else None
@@ -82,8 +86,7 @@ def annotate_command(
         ann.record["prelabel"] = prelabel_record(ann.scan.passes, not no_prior, model)
         return ann
 
-    typer.echo(f"engine: {engine.name}" + ("" if engine.family != "classical" else
-               "  (no --encoder/--decoder given: classical fallback)"), err=True)
+    typer.echo(f"engine: {engine.name}  ({engine.source})", err=True)
     if headless:
         for scan_dir in dirs:
             t0 = time.perf_counter()

@@ -9,6 +9,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from annotate.cli import annotate_command
 from .cli_labels import labels_app
+from .cli_models import models_app
 from .cli_pack import pack_command, verify_command
 from .cli_report import report_command
 
@@ -131,6 +132,7 @@ app.command("pack")(pack_command)
 app.command("verify")(verify_command)
 app.command("report")(report_command)
 app.add_typer(labels_app, name="labels")
+app.add_typer(models_app, name="models")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -11,7 +12,7 @@ from rich.table import Table
 
 labels_app = typer.Typer(help="Labels on the scan surface: fuse labelled views into all views, score label sets.",
                          no_args_is_help=True, add_completion=False)
-_out = Console()
+_out = Console(width=None if sys.stdout.isatty() else 1000)  # a file gets the full width
 DEFAULT_MAX_PIXELS = 10000  # per view; at 128² every interior pixel, at 512² about one in eight
 _err = Console(stderr=True)
 

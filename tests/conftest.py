@@ -10,6 +10,13 @@ import pytest
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("PYGLET_HEADLESS", "1")
 
+# Tests never see the user's installed models (`hcdata models`): the models folder is an empty
+# temporary one. Only tests/test_models_real.py looks at the real one (REAL_MODELS_DIR).
+from hcdata.models.store import ENV_DIR as _MODELS_ENV, models_root as _models_root  # noqa: E402
+
+REAL_MODELS_DIR = _models_root()
+os.environ[_MODELS_ENV] = __import__("tempfile").mkdtemp(prefix="hcdata-test-models-")
+
 TEST_BODY = Path(__file__).resolve().parent / "data" / "body"  # CC BY 4.0, see its README.md
 TEST_SIZE = 128
 

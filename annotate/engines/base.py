@@ -101,6 +101,7 @@ class Engine:
 
     name = "engine"
     family = "none"
+    source = ""  # why this engine runs (factory.make_engine): shown in the UI banner
 
     def __init__(self) -> None:
         self.encode_calls = 0
@@ -113,7 +114,8 @@ class Engine:
         return self.family
 
     def describe(self) -> dict:
-        return {"name": self.name, "family": self.family, "model_hash": self.model_hash}
+        return {"name": self.name, "family": self.family, "model_hash": self.model_hash,
+                "source": self.source}
 
     def encode(self, image: np.ndarray) -> Embedding:
         raise NotImplementedError

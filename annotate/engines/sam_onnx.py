@@ -107,7 +107,7 @@ class OnnxSamEngine(Engine):
 
     def describe(self) -> dict:
         return {"name": self.name, "family": self.family, "model_hash": self.model_hash,
-                "encoder": {"path": str(self.encoder_path), "sha256": file_sha256(self.encoder_path)},
+                "source": self.source, "encoder": {"path": str(self.encoder_path), "sha256": file_sha256(self.encoder_path)},
                 "decoder": {"path": str(self.decoder_path), "sha256": file_sha256(self.decoder_path)},
                 "in_graph_preprocess": self.in_graph_preprocess}
 
