@@ -61,6 +61,7 @@ def view_summary(ann, v: str, fresh: bool = True) -> dict:
 
 def view_state(ann, view: str) -> dict:
     """What the UI needs to draw one view."""
+    ann.focus(view)  # the background encoder takes this view (then its neighbours) next
     with ann.lock:
         lab = ann.labels(view)
         vs = ann.state["views"][view]
@@ -72,7 +73,7 @@ def view_state(ann, view: str) -> dict:
             "points": vs["points"], "strokes": len(vs["strokes"]), "done": vs["done"],
             "prior_from": vs["prior_from"], "objects": objects,
             "labels": pack(lab), "undo": undo, "redo": redo,
-            "unlabelled": unlabelled_regions(ann, view),
+            "unlabelled": unlabelled_regions(ann, view), "encoded": ann.encoded(view),
             "views": {v: view_summary(ann, v, fresh=v == view) for v in ann.views},
         }
 

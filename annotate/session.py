@@ -88,7 +88,8 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
         self._wake = threading.Event()
         self._stop = False
         self._last_edit = time.monotonic()
-        self.progress = {"encoded": 0, "total": 0, "error": None}
+        self.progress = {"encoded": 0, "total": 0, "error": None, "encoding": None, "ready": []}
+        self._focus: str | None = None  # the view the annotator looks at (focus())
         self._init_persistence()
         self.defer_prompt_save = False  # the server sets it and calls save_pending per reply
 
@@ -142,17 +143,46 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
             px["key"] = image_sha256(px["rgb"])
         return self.cache.get(px["rgb"], px["key"])
 
+    def encoded(self, view: str) -> bool:
+        """Whether the view's embedding is ready (memory or disk): a click will not wait."""
+        px = self.pixels(view)
+        if "key" not in px:
+            px["key"] = image_sha256(px["rgb"])
+        return self.cache.ready(px["key"])
+
+    def focus(self, view: str) -> None:
+        """The annotator looks at ``view``: the background encoder does it next, then the views
+        nearest to it (viewing directions), so the next view a user opens is likely ready."""
+        if view in self.views:
+            self._focus = view
+
+    def encode_order(self, focus: str | None) -> list[str]:
+        """Views in the order the background encoder takes them: ``focus`` (default the first
+        view), then by angle between viewing directions, nearest first."""
+        from .propagation import _view_cos
+
+        f = focus if focus in self.views else self.views[0]
+        cam = self.scan.camera(f)
+        return sorted(self.views, key=lambda v: (v != f, -_view_cos(cam, self.scan.camera(v)),
+                                                 self.views.index(v)))
+
     def encode_all(self) -> None:
-        """Encode every view once (the background job behind the UI's progress bar)."""
-        self.progress = {"encoded": 0, "total": len(self.views), "error": None}
-        for v in self.views:
-            if self._stop:
-                return
+        """Encode every view once, in the order the annotator needs them (encode_order after
+        every view: a view the user moves to jumps the queue). The UI shows ``progress``."""
+        self.progress = {"encoded": 0, "total": len(self.views), "error": None,
+                         "encoding": None, "ready": []}
+        todo = set(self.views)
+        while todo and not self._stop:
+            v = next(u for u in self.encode_order(self._focus) if u in todo)
+            todo.discard(v)
+            self.progress["encoding"] = v
             try:
                 self.embedding(v)
             except Exception as e:  # shown in the UI; clicks on that view will raise again
                 self.progress["error"] = f"{v}: {e}"
             self.progress["encoded"] += 1
+            self.progress["ready"] = [u for u in self.views if u not in todo]
+        self.progress["encoding"] = None
 
     # ------------------------------------------------------------ prompts file
     def load_prompts(self, data: dict, replace: bool = True) -> None:

@@ -95,8 +95,10 @@ def time_vit_b_encoder(sam, runs: int = 2) -> list[float]:
     return out
 
 
-def bench_decoder(name: str, enc: Path, dec: Path, scan: Path, clicks: int) -> dict:
-    engine = OnnxSamEngine(enc, dec)
+def bench_decoder(name: str, enc, dec: Path | None, scan: Path, clicks: int, lift: bool = False) -> dict:
+    """``enc``: an encoder path (with ``dec``) or an engine. ``lift``: clicks lift their mask into
+    the other views (the UI default) instead of only the clicked view."""
+    engine = enc if dec is None else OnnxSamEngine(enc, dec)
     ann = Annotation(scan, engine, resume=False)
     view = ann.views[0]
     t0 = time.perf_counter()
@@ -146,7 +148,7 @@ def bench_decoder(name: str, enc: Path, dec: Path, scan: Path, clicks: int) -> d
 
     http_s, overhead, nbytes = [], [], 0
     for i, (x, y) in enumerate(pts[:3] + pts):
-        body = {"x": x, "y": y, "positive": True, "class": 1, "propagate": False}
+        body = {"x": x, "y": y, "positive": True, "class": 1, "propagate": False, "lift": lift}
         t0 = time.perf_counter()
         data, dec_s = post(f"/view/{view}/click", body)
         dt = time.perf_counter() - t0
@@ -162,7 +164,8 @@ def bench_decoder(name: str, enc: Path, dec: Path, scan: Path, clicks: int) -> d
     med = statistics.median
     return {"name": name, "encode_s": enc_s, "bare_ms": 1e3 * med(bare),
             "predict_ms": 1e3 * med(predict), "http_ms": 1e3 * med(http_s),
-            "http_p90_ms": 1e3 * float(np.percentile(http_s, 90)), "reply_kb": nbytes / 1024,
+            "http_p90_ms": 1e3 * float(np.percentile(http_s, 90)),
+            "http_p95_ms": 1e3 * float(np.percentile(http_s, 95)), "reply_kb": nbytes / 1024,
             "overhead_ms": 1e3 * med(overhead),
             "overhead_p90_ms": 1e3 * float(np.percentile(overhead, 90))}
 
@@ -172,6 +175,9 @@ def main() -> None:
     ap.add_argument("--clicks", type=int, default=40)
     ap.add_argument("--size", type=int, default=512, help="view side in pixels")
     ap.add_argument("--no-encoder", action="store_true", help="skip timing ViT-B's encoder")
+    ap.add_argument("--model", default="mobile-sam", help="installed model (hcdata models) to time "
+                    "end to end; 'none' skips it")
+    ap.add_argument("--no-vit-b", action="store_true", help="skip the random-weight ViT-B decoder")
     args = ap.parse_args()
     import torch
 
@@ -180,24 +186,40 @@ def main() -> None:
         tmp = Path(tmp)
         scan = F.make_toy_scan(tmp / "renders", size=args.size, azimuths=(0, 90))
         enc, dec = F.export_tiny_sam(tmp / "tiny")
-        t0 = time.perf_counter()
-        sam = export_vit_b_decoder(tmp / "vit_b_decoder.onnx")
-        print(f"exported SAM ViT-B decoder (random weights) in {time.perf_counter() - t0:.1f} s")
-        rows = [bench_decoder("tiny decoder", enc, dec, scan, args.clicks),
-                bench_decoder("SAM ViT-B decoder", enc, tmp / "vit_b_decoder.onnx", scan, args.clicks)]
-        print(f"{'decoder':18s} {'bare ms':>8s} {'predict':>8s} {'HTTP ms':>8s} {'HTTP/bare':>9s} "
-              f"{'overhead':>9s} {'ovh p90':>8s} {'reply KB':>9s}")
+        rows = [bench_decoder("tiny decoder", enc, dec, scan, args.clicks)]
+        sam = None
+        if not args.no_vit_b:
+            t0 = time.perf_counter()
+            sam = export_vit_b_decoder(tmp / "vit_b_decoder.onnx")
+            print(f"exported SAM ViT-B decoder (random weights) in {time.perf_counter() - t0:.1f} s")
+            rows.append(bench_decoder("SAM ViT-B decoder", enc, tmp / "vit_b_decoder.onnx", scan, args.clicks))
+        real = None
+        if args.model != "none":
+            from annotate.engines.factory import installed_engine
+
+            real = installed_engine(args.model, required=False)
+            if real is None:
+                print(f"model {args.model!r} not installed (hcdata models get {args.model}): its rows skipped")
+            else:
+                rows.append(bench_decoder(args.model, real, None, scan, args.clicks))
+                rows.append(bench_decoder(args.model + " lift", real, None, scan, args.clicks, lift=True))
+        print(f"{'decoder':18s} {'bare ms':>8s} {'predict':>8s} {'HTTP ms':>8s} {'HTTP p95':>8s} "
+              f"{'HTTP/bare':>9s} {'overhead':>9s} {'ovh p90':>8s} {'reply KB':>9s} {'encode s':>8s}")
         for r in rows:
             print(f"{r['name']:18s} {r['bare_ms']:8.2f} {r['predict_ms']:8.2f} {r['http_ms']:8.2f} "
-                  f"{r['http_ms'] / r['bare_ms']:9.2f} {r['overhead_ms']:9.2f} "
-                  f"{r['overhead_p90_ms']:8.2f} {r['reply_kb']:9.1f}")
+                  f"{r['http_p95_ms']:8.2f} {r['http_ms'] / r['bare_ms']:9.2f} {r['overhead_ms']:9.2f} "
+                  f"{r['overhead_p90_ms']:8.2f} {r['reply_kb']:9.1f} {r['encode_s']:8.2f}")
+        if real is not None:
+            p95 = max(r["http_p95_ms"] for r in rows if r["name"].startswith(args.model))
+            print(f"{args.model}: click -> mask round trip p95 {p95:.0f} ms at {args.size}² "
+                  f"({'meets' if p95 <= 300 else 'MISSES'} the 300 ms goal)")
         print("bare = onnxruntime session.run alone; predict = engine.predict (+ mask postprocessing);\n"
               "HTTP = POST click -> reply with the composed label map; overhead = HTTP round trip "
               "minus that click's own decoder time (Server-Timing), median")
         worst = max(r["overhead_ms"] for r in rows)
         print(f"server overhead per click: {worst:.2f} ms "
               f"({'meets' if worst <= 5 else 'MISSES'} the 5 ms goal)")
-        if not args.no_encoder:
+        if not args.no_encoder and sam is not None:
             ts = time_vit_b_encoder(sam)
             print("SAM ViT-B image encoder (torch, 1024², random weights): "
                   + ", ".join(f"{t:.2f} s" for t in ts) + " per view (first includes warm-up)")

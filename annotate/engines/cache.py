@@ -60,6 +60,14 @@ class EmbeddingCache:
             self._put(key, emb)
             return emb
 
+    def ready(self, key: str) -> bool:
+        """In memory, or on disk for this model (a click on it will not run the encoder)."""
+        with self._lock:
+            if key in self._mem:
+                return True
+        p = self._path(key)
+        return self.engine.family == "classical" or (p is not None and p.is_file())
+
     def _path(self, key: str) -> Path | None:
         return self.dir / f"{key[:16]}.npz" if self.dir else None
 

@@ -94,7 +94,10 @@ async function openScan(id) {
   ui.session = info;
   $("scan").textContent = `scan ${info.scan_id}`;
   const eng = $("engine");
-  eng.textContent = `engine: ${info.engine.name}`;
+  // The banner says which engine runs and why (an installed model, given files, the fallback).
+  const fallback = info.engine.family === "classical" && (info.engine.source || "").startsWith("fallback");
+  eng.textContent = `engine: ${info.engine.name}` + (fallback ? " · no model installed: hcdata models get mobile-sam" : "");
+  eng.title = `segmentation engine in use: ${info.engine.source || info.engine.name}`;
   eng.classList.toggle("classical", info.engine.family === "classical");
   buildPalette();
   buildStrip();
@@ -140,8 +143,9 @@ async function pollProgress() {
   try {
     const info = await call("GET", "/session");
     const p = info.progress;
+    ui.ready = new Set(p.ready || []);
     $("progress").textContent = p.error ? `encoder error: ${p.error}` :
-      (p.encoded < p.total ? `encoding ${p.encoded}/${p.total}` : `encoded ${p.total}/${p.total}`);
+      (p.encoded < p.total ? `encoding ${p.encoding || ""} (${p.encoded}/${p.total} ready)` : `encoded ${p.total}/${p.total}`);
     if (p.encoded < p.total && !p.error) setTimeout(pollProgress, 700);
   } catch (e) {
     setTimeout(pollProgress, 2000);
@@ -181,6 +185,7 @@ async function inflate(b64) {
 async function setState(st) {
   const lab = await inflate(st.labels);
   if (st.view !== ui.view) return;
+  if (st.encoded && ui.ready) ui.ready.add(st.view);
   ui.state = st;
   ui.labels = lab;
   buildLayers();

@@ -74,6 +74,8 @@ function onDown(e) {
     const pend = { ...body, pending: true, view: ui.view };
     ui.pending.push(pend);
     draw();
+    if (ui.state && !ui.state.encoded && !(ui.ready && ui.ready.has(ui.view)))
+      status(`${ui.view} is still encoding: the click lands when it is ready`);
     act("POST", `/view/${ui.view}/click`, body, (st) => {
       ui.pending = ui.pending.filter((p) => p !== pend);
       if (st && st.propagated) status(`saved · ${body.lift ? "mask lifted" : "point propagated"} to ${st.propagated.length} views`);
