@@ -19,6 +19,7 @@ import numpy as np
 from hcdata.classes import IGNORE, body_prior_labels
 
 from .engines import Prediction
+from .engines.choice import choose
 
 
 class _LRU(OrderedDict):
@@ -193,6 +194,9 @@ class Composer:
             if i == 0 and chain[0][0] == "lift":  # the source's projected mask as SAM's mask prompt
                 low = lifted(chain[0]).mask_input
             pred = self.engine.predict(emb, coords, labels, low, region, box=box)
+            # the candidate the class means (engines/choice.py); the chain continues from it
+            pred.best = choose(pred, int(pts[0]["class"]), region,
+                               self.base_labels(view) if self.use_prior else None)
             low = pred.low_res[pred.best].copy()  # not a view: it would pin all K candidates
             self._low.put((view, chain[: i + 1]), low)
         return pred
