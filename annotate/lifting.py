@@ -25,6 +25,16 @@ class Lifting:
     def _init_lifting(self) -> None:
         self._lifted = _LRU(self.LIFTED)
         self._lift_index: dict[str, frozenset] = {}  # view -> the sources its lifted entries name
+        self._surface = "unopened"  # the scan's triangles (surface.scan_surface), opened on first lift
+
+    def lift_surface(self):
+        if isinstance(self._surface, str):
+            self._surface = surface.scan_surface(self.scan)
+        return self._surface
+
+    def _project(self, source: str, m: np.ndarray, view: str):
+        return surface.project(self.scan, source, m, [view], self.depth_tol,
+                               depth=lambda v: self.pixels(v)["depth"], surf=self.lift_surface())[view]
 
     def lift_source_mask(self, source: str, key: str) -> np.ndarray | None:
         """The source's mask of an object from its own prompts (lifted entries left out)."""
@@ -59,10 +69,8 @@ class Lifting:
             digest = hashlib.sha1(np.packbits(m).tobytes()).hexdigest()[:16]
             el = ("lift", src, digest)
             if (view, el) not in self._lifted:
-                px, sx = self.pixels(view), self.pixels(src)
-                proj, seen = surface.project_mask((sx["cam"].K, sx["cam"].w2c, sx["depth"]), m,
-                                                  (px["cam"].K, px["cam"].w2c, px["depth"]),
-                                                  self.depth_tol)
+                px = self.pixels(view)
+                proj, seen = self._project(src, m, view)
                 self._lifted.put((view, el), surface.prompt_from_projection(
                     proj & px["alpha"], seen, self.engine.family))
             if not self._lifted.get((view, el)).empty:
@@ -84,8 +92,7 @@ class Lifting:
         if hit is None:
             sx, px = self.pixels(src), self.pixels(view)
             m = self.stroke_mask_cached(src, s, sx["alpha"].shape) & sx["alpha"]
-            proj, _seen = surface.project_mask((sx["cam"].K, sx["cam"].w2c, sx["depth"]), m,
-                                               (px["cam"].K, px["cam"].w2c, px["depth"]), self.depth_tol)
+            proj, _seen = self._project(src, m, view)
             hit = _packed(proj & px["alpha"])
             self._lifted.put(key, hit)
         return hit
@@ -110,4 +117,5 @@ class Lifting:
         same result as surface.propagate_mask on the scan)."""
         targets = self.targets(source, include_done) if targets is None else targets
         return surface.propagate_mask(self.scan, source, mask, targets, self.depth_tol,
-                                      self.engine.family, depth=lambda v: self.pixels(v)["depth"])
+                                      self.engine.family, depth=lambda v: self.pixels(v)["depth"],
+                                      surf=self.lift_surface())

@@ -325,7 +325,7 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
             self.check_view(view)
             x, y, positive, box = self._checked_prompt(view, x, y, positive, box)
             pts = list(dict(self.objects(view)).get(self.object_key(cls, int(obj)), []))
-            pt = {"x": x, "y": y, "positive": bool(positive)}
+            pt = {"x": x, "y": y, "positive": bool(positive), "class": cls}
             if box is not None:
                 pt["box"] = box
             pred = self.predict_object(view, pts + [pt])

@@ -1,9 +1,12 @@
 """Masks through the scan surface: a mask made in one view becomes prompts for the others.
 
-The mask is lifted with its view's depth and cameras (docs/format.md: OpenCV K, w2c; depth is
-camera z) and seen from each target view by backward warping (every covered target pixel is
-lifted with its own depth, projected into the source and kept where the source saw the same
-surface: the depth test of ``consistency``). What the target gets:
+The geometry is hcdata.labels.surface.propagate_mask, the one implementation: the mask's
+triangles (the face_id pass) drawn in each target. Renders without a face_id pass (made before
+it existed, and the tests' ray-cast toy scene) fall back to depth: the mask is lifted with its
+view's depth and cameras (docs/format.md: OpenCV K, w2c; depth is camera z) and seen from each
+target view by backward warping (every covered target pixel is lifted with its own depth,
+projected into the source and kept where the source saw the same surface: the depth test of
+``consistency``). What the target gets:
 
 * ``mask``: the projected mask (the part of the object both views see), H×W bool;
 * ``seen``: the target pixels the source sees at all (inside or outside the mask);
@@ -21,6 +24,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from hcdata.labels.surface import open_surface
+from hcdata.labels.surface import propagate_mask as _propagate_faces
+from hcdata.labels.surface import sample_points as _sample_points
 
 from .consistency import DEPTH_TOL, warp_labels
 from .engines.base import LONG_SIDE, LOW_RES, resized_shape
@@ -52,22 +59,30 @@ def project_mask(src, mask: np.ndarray, dst, tol: float = DEPTH_TOL) -> tuple[np
 
 
 def sample_points(mask: np.ndarray, n: int = 3, min_pixels: int = MIN_PIXELS) -> np.ndarray:
-    """Up to n interior-most points of a mask, far from each other (deterministic: ties go to
-    the first pixel in raster order)."""
-    m = np.ascontiguousarray(mask, np.uint8)
-    if int(m.sum()) < min_pixels:
-        return np.zeros((0, 2))
-    dist = cv2.distanceTransform(np.pad(m, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
-    out = []
-    for _ in range(n):
-        i = int(np.argmax(dist))
-        r = float(dist.flat[i])
-        if r < 1.0:
-            break
-        iy, ix = divmod(i, dist.shape[1])
-        out.append((ix + 0.5, iy + 0.5))
-        cv2.circle(dist, (ix, iy), max(int(np.ceil(2 * r)), 2), 0.0, -1)  # the next one elsewhere
-    return np.array(out, np.float64).reshape(-1, 2)
+    """Up to n interior-most points of a mask, far from each other (hcdata.labels.surface's rule)."""
+    return _sample_points(mask, n, min_pixels)
+
+
+def scan_surface(scan):
+    """The scan's triangles when it has a face_id pass (the triangle path), else None (depth)."""
+    return open_surface(scan) if "face_id" in scan.passes and scan.surface_faces is not None else None
+
+
+def project(scan, source: str, mask: np.ndarray, targets: list[str], tol: float = DEPTH_TOL,
+            depth=None, surf=None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """(projected mask, seen) per target: through the triangles with ``surf`` (scan_surface),
+    else through depth (``depth``: optional view -> depth map cache)."""
+    if surf is not None:
+        r = _propagate_faces(scan, source, np.asarray(mask, bool), list(targets), n_points=0, surf=surf)
+        return {t: (r[t]["mask"], r[t]["seen"]) for t in targets}
+    depth = depth or (lambda v: scan.read(v, "depth"))
+    cam = scan.camera(source)
+    src = (cam.K, cam.w2c, depth(source))
+    out = {}
+    for t in targets:
+        tc = scan.camera(t)
+        out[t] = project_mask(src, mask, (tc.K, tc.w2c, depth(t)), tol)
+    return out
 
 
 def mask_input_logits(mask: np.ndarray, seen: np.ndarray, family: str) -> np.ndarray | None:
@@ -98,23 +113,21 @@ def prompt_from_projection(proj: np.ndarray, seen: np.ndarray, family: str, n_po
 
 def propagate_mask(scan, source: str, mask: np.ndarray, targets: list[str] | None = None,
                    tol: float = DEPTH_TOL, family: str = "sam", n_points: int = 3,
-                   min_pixels: int = MIN_PIXELS, depth=None) -> dict[str, MaskPrompt]:
+                   min_pixels: int = MIN_PIXELS, depth=None, surf="auto") -> dict[str, MaskPrompt]:
     """Prompts for every target view from one view's mask, through the scan surface.
 
     ``scan``: a :class:`hcdata.renders.RenderedScan`; ``mask``: H×W bool in ``source``;
     ``targets``: default every other camera; ``family``: the engine family ('sam', 'sam2' get a
-    mask_input, 'classical' points only); ``depth``: optional ``view -> depth`` (a cache).
+    mask_input, 'classical' points only); ``depth``: optional ``view -> depth`` (a cache);
+    ``surf``: a ScanSurface (or None for the depth path; "auto": the triangles when rendered).
     Views that see too little of the mask get an empty prompt (no points).
     """
-    depth = depth or (lambda v: scan.read(v, "depth"))
     cam = scan.camera(source)
     mask = np.asarray(mask, bool)
     if mask.shape != (cam.height, cam.width):
         raise ValueError(f"mask of shape {mask.shape} for view {source!r} of {cam.height}×{cam.width}")
-    src = (cam.K, cam.w2c, depth(source))
-    out = {}
-    for t in targets if targets is not None else [v for v in scan.view_names if v != source]:
-        tc = scan.camera(t)
-        proj, seen = project_mask(src, mask, (tc.K, tc.w2c, depth(t)), tol)
-        out[t] = prompt_from_projection(proj, seen, family, n_points, min_pixels)
-    return out
+    surf = scan_surface(scan) if isinstance(surf, str) else surf
+    targets = targets if targets is not None else [v for v in scan.view_names if v != source]
+    proj = project(scan, source, mask, targets, tol, depth, surf)
+    return {t: prompt_from_projection(proj[t][0], proj[t][1], family, n_points, min_pixels)
+            for t in targets}

@@ -158,18 +158,21 @@ def render_labels(surf: ScanSurface, labels: np.ndarray, view: str, background: 
 
 
 def propagate_mask(scan: RenderedScan, view: str, mask: np.ndarray, targets: list[str] | None = None,
-                   n_points: int = 3, min_share: float = 0.5, rings: int = 2, seed: int = 0) -> dict[str, dict]:
+                   n_points: int = 3, min_share: float = 0.5, rings: int = 2, seed: int = 0,
+                   surf: ScanSurface | None = None, min_pixels: int = 1) -> dict[str, dict]:
     """A mask in one view -> the triangles it covers -> their mask and prompt points in each target.
 
-    A triangle is taken when at least ``min_share`` of its pixels in ``view`` are in the mask
-    (its per-triangle vote). Triangles too small to hold a pixel centre in ``view`` take the
-    majority of their neighbours for up to ``rings`` rings (so a closer target view gets no
-    holes); what ``view`` did not see at all stays out. Per target: ``{"mask": H×W bool,
-    "points": k×2 float (x, y) pixel centres}``; the first point is the interior-most pixel of
-    the largest projected region (distance-transform maximum), the rest are drawn at random
-    (seeded per target view) inside the mask.
+    The one implementation of "carry a mask to other views" (annotate's lifted masks and the
+    effort bench call it). A triangle is taken when at least ``min_share`` of its pixels in
+    ``view`` are in the mask (its per-triangle vote). Triangles too small to hold a pixel centre
+    in ``view`` take the majority of their neighbours for up to ``rings`` rings (so a closer
+    target view gets no holes); what ``view`` did not see at all stays out. Per target:
+    ``{"mask": H×W bool, "seen": H×W bool (target pixels on triangles ``view`` saw, in the mask
+    or not), "points": k×2 float (x, y) pixel centres}``; points are :func:`sample_points` of
+    the mask (the first the interior-most pixel). ``surf``: an open ScanSurface to reuse (its
+    per-view ids are cached); ``seed`` is kept for callers, the points are deterministic.
     """
-    surf = open_surface(scan)
+    surf = surf if surf is not None else open_surface(scan)
     ids = surf.face_ids(view)
     if mask.shape != ids.shape:
         raise LabelsError(f"mask {list(mask.shape)} does not match view {view!r} {list(ids.shape)}")
@@ -177,25 +180,40 @@ def propagate_mask(scan: RenderedScan, view: str, mask: np.ndarray, targets: lis
     total = np.bincount(ids[on], minlength=surf.n_faces + 1)
     inside = np.bincount(ids[on & mask.astype(bool)], minlength=surf.n_faces + 1)
     lab = np.where(total[1:] > 0, (inside[1:] >= min_share * total[1:]).astype(np.uint8), IGNORE)
-    lab = fill_unseen(surf, lab.astype(np.uint8), max_rounds=rings)[0] if rings > 0 else lab
+    if rings > 0 and inside.any():
+        lab = fill_unseen(surf, lab.astype(np.uint8), max_rounds=rings)[0]
     take = np.concatenate([[False], lab == 1])
+    seen = np.concatenate([[False], lab != IGNORE])
     out = {}
     for t in (scan.view_names if targets is None else targets):
-        m = take[surf.face_ids(t)]
-        rng = np.random.default_rng((seed, scan.view_names.index(t)))  # same points whatever else is asked
-        out[t] = {"mask": m, "points": _prompt_points(m, n_points, rng)}
+        tid = surf.face_ids(t)
+        m = take[tid]
+        out[t] = {"mask": m, "seen": seen[tid], "points": sample_points(m, n_points, min_pixels)}
     return out
 
 
-def _prompt_points(mask: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    if not mask.any() or n <= 0:
+def sample_points(mask: np.ndarray, n: int = 3, min_pixels: int = 1) -> np.ndarray:
+    """Up to n interior-most points of a mask, far from each other: each the distance-transform
+    maximum (the region padded by one pixel so the border counts) of what the earlier ones left
+    (each clears twice its own depth around it); when that leaves fewer than n, the rest are
+    the next interior-most pixels 2 px apart. k×2 (x, y) pixel centres. Deterministic (ties:
+    first in raster order)."""
+    m = np.ascontiguousarray(mask, np.uint8)
+    if n <= 0 or int(m.sum()) < max(min_pixels, 1):
         return np.zeros((0, 2), np.float64)
-    n_comp, comp = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-    largest = 1 + int(np.argmax(np.bincount(comp.ravel(), minlength=n_comp)[1:]))
-    dist = cv2.distanceTransform((comp == largest).astype(np.uint8), cv2.DIST_L2, 5)
-    iy, ix = np.unravel_index(int(np.argmax(dist)), dist.shape)
-    pts = [(ix + 0.5, iy + 0.5)]
-    ys, xs = np.nonzero(mask)
-    for k in rng.choice(len(xs), size=min(n - 1, len(xs)), replace=False):
-        pts.append((xs[k] + 0.5, ys[k] + 0.5))
-    return np.array(pts, np.float64)
+    dist0 = cv2.distanceTransform(np.pad(m, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    out = []
+    for clear in ("far", "near"):
+        dist = dist0.copy()
+        for ix, iy in out:
+            cv2.circle(dist, (int(ix), int(iy)), 2, 0.0, -1)
+        while len(out) < n:
+            i = int(np.argmax(dist))
+            r = float(dist.flat[i])
+            if r < 1.0:
+                break
+            iy, ix = divmod(i, dist.shape[1])
+            out.append((ix + 0.5, iy + 0.5))
+            rad = max(int(np.ceil(2 * r)), 2) if clear == "far" else 2
+            cv2.circle(dist, (ix, iy), rad, 0.0, -1)  # the next one elsewhere
+    return np.array(out, np.float64).reshape(-1, 2)
