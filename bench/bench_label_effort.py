@@ -145,8 +145,10 @@ class ScanData:
                 raise SystemExit(f"bench: {s.path}/{v}: ground-truth draw does not cover the alpha pass")
             p["gt"] = np.where(p["alpha"], gts[v], IGNORE).astype(np.uint8)
             p["valid"] = p["alpha"] & (p["gt"] != IGNORE)
-        self.prelabels = {"body": {v: body_prior_labels(self.px[v]["alpha"], s.read(v, "parts"))
-                                   for v in self.views}}
+        self.prelabels = {}
+        if "parts" in s.passes:  # renders made without a body have no body prior
+            self.prelabels["body"] = {v: body_prior_labels(self.px[v]["alpha"], s.read(v, "parts"))
+                                      for v in self.views}
         if "prior" in s.passes:  # garment-aware prior (branch `prior`), when rendered
             self.prelabels["garment"] = {v: s.read_stored(v, "prior") for v in self.views}
         self.embs: dict[str, dict] = {}
@@ -229,7 +231,8 @@ def start_state(sd: ScanData, u: str, mode: str, finished: dict, propagated: dic
     prompts = {c: ClassPrompt(interior_points(warped == c), warped == c, apply=True) for c in classes}
     if mode == "c":
         return empty, prompts
-    pre = sd.prelabels[prelabel][u].copy()
+    pre = (sd.prelabels[prelabel][u].copy() if prelabel != "none"
+           else np.full(p["alpha"].shape, IGNORE, np.uint8))  # prior off
     pre[~p["alpha"]] = 0
     if mode == "e":
         pre[inside] = warped[inside]
@@ -241,9 +244,23 @@ def start_state(sd: ScanData, u: str, mode: str, finished: dict, propagated: dic
     return pre, prompts
 
 
+def next_view(sd: ScanData, mode: str, finished: dict, order: str) -> str:
+    """The next view to label: in select_views order, or ("cover") the view whose scan pixels
+    the finished views' labels reach least (mode a carries nothing: select_views order)."""
+    todo = [v for v in sd.views if v not in finished]
+    if order == "select" or mode == "a" or not finished:
+        return todo[0]
+
+    def reached(u):
+        lab = sd.carried(u, finished, fuse=False)
+        a = sd.px[u]["alpha"]
+        return float(((lab != IGNORE) & a).sum() / max(int(a.sum()), 1))
+    return min(todo, key=lambda u: (reached(u), sd.views.index(u)))
+
+
 def run_scan(sd: ScanData, engine, embs: dict, mode: str, budgets: tuple[int, ...] = (),
              prelabel: str | None = None, target: float = 0.90,
-             thresholds: tuple[float, ...] = (0.85, 0.90)) -> dict:
+             thresholds: tuple[float, ...] = (0.85, 0.90), order: str = "select") -> dict:
     """One simulated annotation of a scan; NoC at every threshold from its one click sequence."""
     finished: dict[str, np.ndarray] = {}
     sd._lifted.clear()
@@ -261,7 +278,7 @@ def run_scan(sd: ScanData, engine, embs: dict, mode: str, budgets: tuple[int, ..
             if u not in maps:  # not reached yet: its start map as of now
                 start, prompts = start_state(sd, u, mode, finished, propagated, prelabel)
                 maps[u] = simulate_view(engine, embs[u], sd.px[u]["alpha"], sd.px[u]["gt"], start,
-                                        prompts, target=0.0).labels
+                                        prompts, target=0.0, evidence=evidence(u)).labels
         return maps
 
     def on_click(c, click, lab):
@@ -280,13 +297,20 @@ def run_scan(sd: ScanData, engine, embs: dict, mode: str, budgets: tuple[int, ..
         if state["clicks"] in budgets:
             snaps[state["clicks"]] = scan_miou(sd, current_maps(lab))
 
+    def evidence(u):  # the pre-label layer the session's candidate choice reads
+        if prelabel in (None, "none") or prelabel not in sd.prelabels:
+            return None
+        return sd.prelabels[prelabel][u]
+
     if 0 in budgets:
         snaps[0] = scan_miou(sd, current_maps(None))
-    for v in sd.views:
+    while len(finished) < len(sd.views):
+        v = next_view(sd, mode, finished, order)
         state["view"] = v
         start, prompts = start_state(sd, v, mode, finished, propagated, prelabel)
         r = simulate_view(engine, embs[v], sd.px[v]["alpha"], sd.px[v]["gt"], start, prompts,
-                          target=target, cap=CAP, on_click=on_click, thresholds=thresholds)
+                          target=target, cap=CAP, on_click=on_click, thresholds=thresholds,
+                          evidence=evidence(v))
         finished[v] = r.labels
         capped += len(r.capped)
         failures += r.engine_failures
@@ -295,6 +319,7 @@ def run_scan(sd: ScanData, engine, embs: dict, mode: str, budgets: tuple[int, ..
     for b in budgets:
         snaps.setdefault(b, scan_miou(sd, finished))
     return {"noc": noc, "clicks": state["clicks"], "miou": scan_miou(sd, finished),
+            "order": list(finished),
             "snapshots": snaps, "capped": capped, "engine_failures": failures, "maps": finished}
 
 
@@ -341,10 +366,18 @@ def export_tiny_sam(out_dir: Path) -> tuple[Path, Path]:
     return enc_p, dec_p
 
 
-def make_engines(specs: list[tuple[str, str | None, str | None]]):
-    # one thread each: the scans run in parallel processes
-    return [(name, make_engine(Path(e) if e else None, Path(d) if d else None, threads=1))
-            for name, e, d in specs]
+def make_engines(specs: list[tuple[str, str | None, str | None]], threads: int = 1):
+    # one thread each by default: the scans run in parallel processes
+    out = []
+    for name, e, d in specs:
+        if e == "installed":
+            from annotate.engines.factory import installed_engine
+
+            out.append((name, installed_engine(d, threads=threads)))
+        else:
+            out.append((name, make_engine(Path(e) if e else None, Path(d) if d else None,
+                                          threads=threads, default=False)))
+    return out
 
 
 def confusion(sd: ScanData, maps: dict[str, np.ndarray]) -> np.ndarray:
@@ -357,7 +390,7 @@ def confusion(sd: ScanData, maps: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def bench_scan(job) -> dict:
-    scan_dir, specs, modes, budgets = job
+    scan_dir, specs, modes, budgets, opts = job
     sd = ScanData(Path(scan_dir))
     out = {"scan": sd.scan.scan_id, "views": sd.views, "gt_source": sd.gt_source, "impl": sd.impl,
            "prelabels": {k: {"miou": scan_miou(sd, m), "conf": confusion(sd, m),
@@ -365,12 +398,17 @@ def bench_scan(job) -> dict:
                                                         for v in sd.views]))}
                          for k, m in sd.prelabels.items()},
            "runs": {}}
-    for ename, engine in make_engines(specs):
+    for ename, engine in make_engines(specs, opts["threads"]):
+        t0 = time.perf_counter()
         embs = {v: engine.encode(sd.px[v]["rgb"]) for v in sd.views}
+        out.setdefault("encode_s", {})[ename] = round(time.perf_counter() - t0, 1)
         for mode in modes:
-            for pre in (sd.prelabels if mode in ("d", "e") else [None]):
+            for pre in ([*sd.prelabels, "none"] if mode in ("d", "e") else [None]):
+                if mode == "d" and pre == "none":
+                    continue  # d without pre-labels is c
                 t0 = time.perf_counter()
-                r = run_scan(sd, engine, embs, mode, budgets + (0,), pre)
+                r = run_scan(sd, engine, embs, mode, budgets + (0,), pre, target=max(opts["thresholds"]),
+                             thresholds=opts["thresholds"], order=opts["order"])
                 r["conf"] = confusion(sd, r.pop("maps"))
                 r["seconds"] = time.perf_counter() - t0
                 out["runs"][(ename, mode, pre)] = r
@@ -381,7 +419,15 @@ def bench_scan(job) -> dict:
 def engine_specs(names: list[str], args, tmp: Path) -> list[tuple[str, str | None, str | None]]:
     out = []
     for name in names:
-        if name == "classical":
+        if name == "model":  # the model `hcdata models get` installed (what annotate uses by default)
+            from hcdata.models import installed, models_root
+
+            m = installed(args.model)
+            if m is None:
+                raise SystemExit(f"bench: model {args.model!r} is not installed in {models_root()} "
+                                 f"(`hcdata models get {args.model}`), or pass --engines classical,sam")
+            out.append((f"{args.model} (installed, ONNX)", "installed", args.model))
+        elif name == "classical":
             out.append(("classical (GrabCut)", None, None))
         elif name == "sam":
             if args.encoder:
@@ -390,7 +436,7 @@ def engine_specs(names: list[str], args, tmp: Path) -> list[tuple[str, str | Non
                 enc, dec = export_tiny_sam(tmp / "tiny_sam")
                 out.append(("tiny SAM-format ONNX (tests' disc model)", str(enc), str(dec)))
         else:
-            raise SystemExit(f"bench: unknown engine {name!r} (classical, sam)")
+            raise SystemExit(f"bench: unknown engine {name!r} (model, classical, sam)")
     return out
 
 
@@ -407,7 +453,16 @@ def main() -> None:
     ap.add_argument("--scans", type=int, default=6)
     ap.add_argument("--seed", type=int, default=11, help="hcdata synth seed (tests use 0, 4, 7)")
     ap.add_argument("--size", type=int, default=128)
-    ap.add_argument("--engines", default="classical,sam")
+    ap.add_argument("--engines", default="model", help="model (the installed --model, default), "
+                    "classical, sam (the tiny disc model, or --encoder/--decoder)")
+    ap.add_argument("--model", default="mobile-sam", help="installed model for --engines model")
+    ap.add_argument("--renders", type=Path, help="label these rendered scans (with a gt_labels pass, "
+                    "e.g. other people's) instead of synthetic humans")
+    ap.add_argument("--thresholds", default="0.85,0.9,0.95", help="IoU targets (the annotator stops "
+                    "each class at the highest)")
+    ap.add_argument("--order", default="select", choices=("select", "cover"),
+                    help="view order: select_views order, or the view the labels so far reach least")
+    ap.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker")
     ap.add_argument("--encoder", type=Path, help="a real SAM encoder .onnx (else the tiny model)")
     ap.add_argument("--decoder", type=Path)
     ap.add_argument("--modes", default=",".join(MODES))
@@ -430,10 +485,17 @@ def main() -> None:
         tmp = Path(tmpd)
         work = args.work or tmp / "work"
         t0 = time.perf_counter()
-        dirs = prepare(work, args.scans, args.seed, args.size)
+        if args.renders:
+            from hcdata.renders import list_scans
+
+            dirs = list_scans(args.renders)[: args.scans]
+        else:
+            dirs = prepare(work, args.scans, args.seed, args.size)
         specs = engine_specs(args.engines.split(","), args, tmp)
-        print(f"{len(dirs)} scans rendered at {args.size}² in {time.perf_counter() - t0:.1f} s", flush=True)
-        jobs = [(str(d), specs, modes, budgets) for d in dirs]
+        print(f"{len(dirs)} scans ready in {time.perf_counter() - t0:.1f} s", flush=True)
+        opts = {"thresholds": tuple(float(t) for t in args.thresholds.split(",")), "order": args.order,
+                "threads": args.threads}
+        jobs = [(str(d), specs, modes, budgets, opts) for d in dirs]
         if args.workers > 1:
             import multiprocessing as mp
 
@@ -441,14 +503,14 @@ def main() -> None:
                 scans = pool.map(bench_scan, jobs)
         else:
             scans = [bench_scan(j) for j in jobs]
-    report(scans, specs, modes, budgets, args)
+    report(scans, specs, modes, budgets, args, opts["thresholds"])
     print(f"\ntotal {time.perf_counter() - t_all:.0f} s wall on {platform.node()} "
           f"({os.cpu_count()} cores, {platform.machine()}), --workers {args.workers}")
 
 
-def report(scans: list[dict], specs, modes, budgets, args) -> None:
+def report(scans: list[dict], specs, modes, budgets, args, thresholds=(0.85, 0.90)) -> None:
     print(f"views per scan: {scans[0]['views']}; ground truth: {scans[0]['gt_source']}; "
-          f"propagation (c-e): {scans[0]['impl']}")
+          f"propagation (c-e): {scans[0]['impl']}; view order: {args.order}")
     print("\npre-label sources against ground truth (8 views per scan, scan pixels):")
     sources = [k for k in scans[0]["prelabels"] if all(k in s["prelabels"] for s in scans)]
     for src in sources:
@@ -459,56 +521,62 @@ def report(scans: list[dict], specs, modes, budgets, args) -> None:
         print("    pooled per class:", miou_of(sum(s["prelabels"][src]["conf"] for s in scans)))
     table = {}
     for ename, _e, _d in specs:
+        enc = [s.get("encode_s", {}).get(ename) for s in scans]
+        print(f"\n{ename}: encoder {np.mean([e for e in enc if e is not None]):.1f} s per scan (8 views)")
         rows = []
         for mode in modes:
-            for pre in (sources if mode in ("d", "e") else [None]):
+            for pre in ([*sources, "none"] if mode in ("d", "e") else [None]):
+                if (ename, mode, pre) not in scans[0]["runs"]:
+                    continue
                 runs = [s["runs"][(ename, mode, pre)] for s in scans]
                 impl = IMPL.get(mode) or IMPL[scans[0]["impl"]][mode]
+                snaps = {b: [r["snapshots"][b] for r in runs] for b in (0,) + budgets}
                 rows.append({
                     "mode": mode, "prelabel": pre, "implementation": impl,
-                    "noc85": float(np.mean([r["noc"][0.85] for r in runs])),
-                    "noc90": float(np.mean([r["noc"][0.90] for r in runs])),
+                    "noc": {t: float(np.mean([r["noc"][t] for r in runs])) for t in thresholds},
                     "clicks": float(np.mean([r["clicks"] for r in runs])),
                     "miou_end": float(np.mean([r["miou"] for r in runs])),
                     "capped": int(sum(r["capped"] for r in runs)),
                     "engine_failures": int(sum(r["engine_failures"] for r in runs)),
-                    "miou_at": {b: float(np.mean([r["snapshots"][b] for r in runs]))
-                                for b in (0,) + budgets},
-                    "noc85_per_scan": [r["noc"][0.85] for r in runs],
+                    "miou_at": {b: float(np.mean(v)) for b, v in snaps.items()},
+                    "miou_at_per_scan": snaps,
+                    "noc_per_scan": {t: [r["noc"][t] for r in runs] for t in thresholds},
+                    "order": [r["order"] for r in runs],
                     "seconds": round(sum(r["seconds"] for r in runs), 1)})
         table[ename] = rows
-        print_table(ename, rows, budgets)
+        print_table(ename, rows, budgets, thresholds)
     if args.json:
         from hcdata.format import atomic_write_json
 
-        atomic_write_json(args.json, {"scans": [s["scan"] for s in scans], "table": table})
+        atomic_write_json(args.json, {"scans": [s["scan"] for s in scans], "table": table,
+                                      "args": {k: str(v) for k, v in vars(args).items()}})
 
 
-def print_table(ename: str, rows: list[dict], budgets) -> None:
+def print_table(ename: str, rows: list[dict], budgets, thresholds=(0.85, 0.90)) -> None:
     base = next((r for r in rows if r["mode"] == "a"), None)
+    t0 = thresholds[0]
     print(f"\nengine: {ename}")
-    head = ["mode", "NoC@85", "NoC@90", "NoC@85 / a", "mIoU end", "capped classes"]
+    head = ["mode"] + [f"NoC@{round(t * 100)}" for t in thresholds] + [f"NoC@{round(t0 * 100)} / a",
+                                                                       "mIoU end", "capped classes"]
     head += [f"mIoU@{b}" for b in (0,) + tuple(budgets)] + ["CPU s"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for r in rows:
-        ratio = f"{r['noc85'] / base['noc85']:.2f}" if base and base["noc85"] else "-"
+        ratio = f"{r['noc'][t0] / base['noc'][t0]:.2f}" if base and base["noc"][t0] else "-"
         name = r["mode"] + (f" ({r['prelabel']} pre-labels)" if r["prelabel"] else "")
-        cells = [name, f"{r['noc85']:.0f}", f"{r['noc90']:.0f}", ratio, f"{r['miou_end']:.3f}",
-                 str(r["capped"])] + [f"{r['miou_at'][b]:.3f}" for b in (0,) + tuple(budgets)]
+        cells = [name] + [f"{r['noc'][t]:.0f}" for t in thresholds] + [ratio, f"{r['miou_end']:.3f}",
+                                                                      str(r["capped"])]
+        cells += [f"{r['miou_at'][b]:.3f}" for b in (0,) + tuple(budgets)]
         print("| " + " | ".join(cells + [f"{r['seconds']:.0f}"]) + " |")
     for r in rows:
+        name = r["mode"] + (f"/{r['prelabel']}" if r["prelabel"] else "")
+        per = "; ".join(f"@{b}: " + ", ".join(f"{x:.2f}" for x in v) for b, v in r["miou_at_per_scan"].items())
+        print(f"  {name}: NoC@{round(t0 * 100)} per scan {r['noc_per_scan'][t0]}; scan mIoU {per}")
         if r["engine_failures"]:
-            print(f"  {r['mode']}{'/' + r['prelabel'] if r['prelabel'] else ''}: the engine raised "
-                  f"on {r['engine_failures']} clicks (mask kept, click counted)")
+            print(f"  {name}: the engine raised on {r['engine_failures']} clicks (mask kept, click counted)")
     for r in rows:
         if not r["prelabel"] or r["mode"] == "e":
             print(f"  {r['mode']}: {r['implementation']}")
-    c = next((r for r in rows if r["mode"] == "c"), None)
-    for r in rows:
-        if r["prelabel"] and c:
-            print(f"  {r['mode']}: pre-labels '{r['prelabel']}' save {c['noc85'] - r['noc85']:.0f} "
-                  f"clicks per scan at NoC@85 against c")
 
 
 if __name__ == "__main__":
