@@ -18,6 +18,7 @@ from hcdata import format as fmt
 from hcdata.classes import CLASS_NAMES, IGNORE, PALETTE
 
 from . import consistency
+from .prompts import DEFAULT_CARRY
 from .propagation import _view_cos
 
 FUSED_DIR = "labels_fused"  # written by `hcdata labels fuse`: same encoding as labels/
@@ -136,4 +137,5 @@ def session_info(ann) -> dict:
                     for i, n in enumerate(CLASS_NAMES)],
         "progress": ann.progress, "prior": ann.use_prior, "depth_tol": ann.depth_tol,
         "fused": (Path(ann.scan_dir) / FUSED_DIR).is_dir(),
+        "defaults": {"carry": DEFAULT_CARRY},  # the UI's checkboxes start from the session's default
     }

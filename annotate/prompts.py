@@ -17,6 +17,10 @@ PROMPTS_FORMAT = "humancrafter-prompts"
 PROMPTS_VERSION = 1
 ANNOTATION_DIR = "annotation"
 DEFAULT_N_VIEWS = 8
+# What a click carries to the other views by default, everywhere (Annotation.click, the HTTP
+# API, the UI's checkboxes): "lift" = the object's mask through the surface (lifting.py),
+# "points" = the click's 3D point (propagation.py). docs/label_effort.md has the measurements.
+DEFAULT_CARRY = "lift"
 _SCAN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 _PROMPT_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 STROKE_DECIMALS = 2  # stroke points are kept to 1/100 px: compact, and what is saved is what is drawn

@@ -233,7 +233,7 @@ class Handler(BaseHTTPRequestHandler):
                 extra = ann.click(view, body.get("x", 0), body.get("y", 0), bool(body.get("positive", True)),
                                   body["class"], body.get("object", 0),
                                   propagate=bool(body.get("propagate", True)), box=body.get("box"),
-                                  lift=bool(body.get("lift", False)))
+                                  lift=None if body.get("lift") is None else bool(body["lift"]))
             elif action == "preview":
                 mask = ann.preview(view, body.get("x", 0), body.get("y", 0),
                                    bool(body.get("positive", True)), body["class"],

@@ -24,6 +24,7 @@ from .lifting import Lifting
 from .persistence import Persistence
 from .prompts import (
     ANNOTATION_DIR,
+    DEFAULT_CARRY,
     DEFAULT_N_VIEWS,
     PROMPTS_FORMAT,
     PROMPTS_VERSION,
@@ -274,12 +275,17 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
         return x, y, positive, box
 
     def click(self, view: str, x: float, y: float, positive: bool, cls, obj: int = 0,
-              propagate: bool = True, box=None, lift: bool = False) -> dict:
-        """Add a point (or a box, corners [x0, y0, x1, y1]); with ``propagate`` also to every
-        other view that sees its 3D point, except views marked done (locked until reopened).
-        With ``lift`` the object's mask is lifted through the surface instead: every other
-        (not done) view without prompts for the object gets a lifted entry (lifting.py)."""
+              propagate: bool = True, box=None, lift: bool | None = None) -> dict:
+        """Add a point (or a box, corners [x0, y0, x1, y1]) and carry it to the other views
+        (except views marked done: locked until reopened). Without flags it does what the UI
+        does by default (prompts.DEFAULT_CARRY). ``lift``: the object's mask is lifted through
+        the surface: every other (not done) view without prompts for the object gets a lifted
+        entry (lifting.py); else, with ``propagate``, the point goes to every view that sees its
+        3D point. ``propagate=False`` alone carries nothing."""
         from .undo import MISSING
+
+        if lift is None:
+            lift = bool(propagate) and DEFAULT_CARRY == "lift"
 
         cls = _class_id(cls)
         x, y = finite(x, "click x"), finite(y, "click y")

@@ -99,6 +99,7 @@ async function openScan(id) {
   eng.textContent = `engine: ${info.engine.name}` + (fallback ? " · no model installed: hcdata models get mobile-sam" : "");
   eng.title = `segmentation engine in use: ${info.engine.source || info.engine.name}`;
   eng.classList.toggle("classical", info.engine.family === "classical");
+  if (info.defaults) $("lift").checked = info.defaults.carry === "lift"; // one default everywhere
   buildPalette();
   buildStrip();
   setClass(ui.cls);
