@@ -274,9 +274,12 @@ def run_scan(sd: ScanData, engine, embs: dict, mode: str, budgets: tuple[int, ..
         maps = dict(finished)
         if state["view"] is not None:
             maps[state["view"]] = lab_now
+        # what the tool shows in the views not reached yet: with masks carried (c-e) the view
+        # being labelled counts as it is now (the UI lifts every click at once)
+        live = maps if mode in ("c", "d", "e") else finished
         for u in sd.views:
             if u not in maps:  # not reached yet: its start map as of now
-                start, prompts = start_state(sd, u, mode, finished, propagated, prelabel)
+                start, prompts = start_state(sd, u, mode, live, propagated, prelabel)
                 maps[u] = simulate_view(engine, embs[u], sd.px[u]["alpha"], sd.px[u]["gt"], start,
                                         prompts, target=0.0, evidence=evidence(u)).labels
         return maps
@@ -412,6 +415,11 @@ def bench_scan(job) -> dict:
                 r["conf"] = confusion(sd, r.pop("maps"))
                 r["seconds"] = time.perf_counter() - t0
                 out["runs"][(ename, mode, pre)] = r
+                print(f"[{sd.scan.scan_id}] {ename} {mode}{'/' + pre if pre else ''}: "
+                      + ", ".join(f"NoC@{round(t * 100)} {r['noc'][t]}" for t in opts["thresholds"])
+                      + f", clicks {r['clicks']}, mIoU end {r['miou']:.3f}, "
+                      + ", ".join(f"@{b} {v:.3f}" for b, v in sorted(r["snapshots"].items()))
+                      + f", order {r['order']}, {r['seconds']:.0f} s", flush=True)
     return out
 
 

@@ -233,7 +233,7 @@ def test_click_propagates_to_views_that_see_it(toy):
     X = np.array([0.0, -0.2, 0.72]) + 0.14 * np.array([np.sqrt(0.5), 0.0, np.sqrt(0.5)])
     x, y = F.project_world(toy, "full_000", X)
     x, y = np.floor(x) + 0.5, np.floor(y) + 0.5  # the centre of the clicked pixel: its depth is exact
-    res = ann.click("full_000", x, y, True, "Left_Hand")
+    res = ann.click("full_000", x, y, True, "Left_Hand", lift=False)  # point propagation
     got = {p["view"]: (p["x"], p["y"]) for p in res["propagated"]}
     assert set(got) == {"full_090"}
     scan = load_scan(toy)
@@ -395,7 +395,7 @@ def test_left_hand_click_propagates_on_synthetic_human(human):
     m = (scan.read(src, "parts") == hand).astype(np.uint8)
     dist = cv2.distanceTransform(np.pad(m, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
     iy, ix = np.unravel_index(np.argmax(dist), dist.shape)
-    res = ann.click(src, ix + 0.5, iy + 0.5, True, "Left_Hand")
+    res = ann.click(src, ix + 0.5, iy + 0.5, True, "Left_Hand", lift=False)
     landed = {p["view"]: (p["x"], p["y"]) for p in res["propagated"]}
     assert landed, "the click reached no other view"
     for v, (x, y) in landed.items():

@@ -299,11 +299,11 @@ def test_done_views_are_locked_against_propagation(models, tmp_path):
     free = set(ann.propagate_point("full_000", 62.5, 60.5))
     assert "full_090" in free
     ann.set_done("full_090", True)
-    out = ann.click("full_000", 62.5, 60.5, True, "Torso")
+    out = ann.click("full_000", 62.5, 60.5, True, "Torso", lift=False)
     assert {p["view"] for p in out["propagated"]} == free - {"full_090"}
     assert ann.prompts()["views"]["full_090"]["points"] == []
     ann.set_done("full_090", False)  # reopened: takes prompts again
-    out = ann.click("full_000", 63.5, 60.5, True, "Torso")
+    out = ann.click("full_000", 63.5, 60.5, True, "Torso", lift=False)
     assert "full_090" in {p["view"] for p in out["propagated"]}
 
 
