@@ -7,7 +7,7 @@ APT_PACKAGES := libegl1 libgl1 libgl1-mesa-dri libosmesa6 libxrender1 chromium
 export PYOPENGL_PLATFORM ?= egl
 export PYGLET_HEADLESS ?= 1
 
-.PHONY: setup test demo bench clean
+.PHONY: setup test demo bench clean models
 
 setup: $(STAMP)
 
@@ -31,6 +31,10 @@ demo: setup
 
 bench: setup
 	for b in bench/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+# MobileSAM for the labeller (downloads ~38 MB once; make test never needs it). docs/models.md
+models: setup
+	$(VENV)/bin/hcdata models get mobile-sam
 
 clean:
 	rm -rf demo_out .pytest_cache
