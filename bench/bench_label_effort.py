@@ -461,8 +461,9 @@ def main() -> None:
     ap.add_argument("--scans", type=int, default=6)
     ap.add_argument("--seed", type=int, default=11, help="hcdata synth seed (tests use 0, 4, 7)")
     ap.add_argument("--size", type=int, default=128)
-    ap.add_argument("--engines", default="model", help="model (the installed --model, default), "
-                    "classical, sam (the tiny disc model, or --encoder/--decoder)")
+    ap.add_argument("--engines", default=None, help="model (the installed --model; the default when "
+                    "installed, else classical,sam), classical, sam (the tiny disc model, or "
+                    "--encoder/--decoder)")
     ap.add_argument("--model", default="mobile-sam", help="installed model for --engines model")
     ap.add_argument("--renders", type=Path, help="label these rendered scans (with a gt_labels pass, "
                     "e.g. other people's) instead of synthetic humans")
@@ -488,6 +489,13 @@ def main() -> None:
     if set(modes) - set(MODES):
         raise SystemExit(f"bench: modes are {MODES}")
     budgets = tuple(int(b) for b in args.budgets.split(","))
+    if args.engines is None:
+        from hcdata.models import installed
+
+        args.engines = "model" if installed(args.model) is not None else "classical,sam"
+        if args.engines != "model":
+            print(f"model {args.model!r} not installed (hcdata models get {args.model}): "
+                  "engines classical,sam")
     t_all = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmpd:
         tmp = Path(tmpd)
