@@ -92,15 +92,20 @@ def chain_inputs(chain: tuple, lifted=None) -> tuple[np.ndarray, np.ndarray, np.
     """coords N×2, labels N (1/0) and the latest box (or None) of a chain; a lifted element
     ("lift", view, digest) stands for its sampled points (``lifted(el)`` gives them)."""
     pts = []
+    box = None  # the latest box: a box prompt, or a lifted mask's box
     for c in chain:
         if c[0] == "lift":
-            pts.extend((x, y, True) for x, y in lifted(c).points)
-        elif c[0] != "box":
+            lp = lifted(c)
+            pts.extend((x, y, True) for x, y in lp.points)
+            if lp.box is not None:
+                box = np.asarray(lp.box, np.float64)
+        elif c[0] == "box":
+            box = np.array(c[1:], np.float64)
+        else:
             pts.append(c)
-    boxes = [c for c in chain if c[0] == "box"]
     coords = np.array([c[:2] for c in pts], np.float64).reshape(-1, 2)
     labels = np.array([1.0 if c[2] else 0.0 for c in pts], np.float32)
-    return coords, labels, (np.array(boxes[-1][1:], np.float64) if boxes else None)
+    return coords, labels, box
 
 
 class ObjectMasks:

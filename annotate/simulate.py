@@ -48,6 +48,7 @@ class ClassPrompt:
     points: list[Click] = field(default_factory=list)  # automatic points (propagated)
     mask: np.ndarray | None = None  # H×W bool known mask, given as mask_input on the first call
     apply: bool = False  # predict the class's mask from the prompt before any click
+    box: np.ndarray | None = None  # (x0, y0, x1, y1) around the known mask, for SAM engines
 
 
 @dataclass
@@ -149,8 +150,9 @@ class _Object:
         if mask_input is None and self.prompt.mask is not None and engine.family in ("sam", "sam2"):
             mask_input = mask_to_low_res(self.prompt.mask, emb, engine.family)
         try:
-            pred = engine.predict(emb, coords, labels,
-                                  mask_input if engine.family != "classical" else None, region)
+            sam = engine.family != "classical"
+            pred = engine.predict(emb, coords, labels, mask_input if sam else None, region,
+                                  box=self.prompt.box if sam else None)
         except cv2.error:
             # GrabCut asserts when a negative seed disc covers every positive seed (no
             # foreground samples left): the tool shows no new mask, the click still counted.

@@ -43,6 +43,7 @@ class MaskPrompt:
     mask: np.ndarray  # H×W bool: the source mask where the target sees the same surface
     seen: np.ndarray  # H×W bool: target pixels the source sees
     mask_input: np.ndarray | None  # 256×256 float32 logits in the engine's frame, or None
+    box: np.ndarray | None = None  # (x0, y0, x1, y1) around the mask, for SAM/SAM2 (pixel edges)
 
     @property
     def empty(self) -> bool:
@@ -104,11 +105,25 @@ def mask_input_logits(mask: np.ndarray, seen: np.ndarray, family: str) -> np.nda
     return out
 
 
+def mask_box(mask: np.ndarray) -> np.ndarray | None:
+    """(x0, y0, x1, y1) continuous coordinates of the pixel edges around a mask (None if empty)."""
+    ys = np.flatnonzero(mask.any(1))
+    xs = np.flatnonzero(mask.any(0))
+    if not len(ys):
+        return None
+    return np.array([xs[0], ys[0], xs[-1] + 1, ys[-1] + 1], np.float64)
+
+
 def prompt_from_projection(proj: np.ndarray, seen: np.ndarray, family: str, n_points: int = 3,
                            min_pixels: int = MIN_PIXELS) -> MaskPrompt:
-    pts = sample_points(proj, n_points, min_pixels)
+    """A projected mask as a prompt. SAM/SAM2: the interior-most point, the mask's box and the
+    mask as ``mask_input`` (measured best: docs/label_effort.md, "How a lifted mask prompts
+    SAM"); engines without box and mask prompts (classical): up to ``n_points`` points."""
+    sam = family in ("sam", "sam2")
+    pts = sample_points(proj, 1 if sam else n_points, min_pixels)
     return MaskPrompt(pts, np.ones(len(pts), np.float32), proj, seen,
-                      mask_input_logits(proj, seen, family) if len(pts) else None)
+                      mask_input_logits(proj, seen, family) if len(pts) else None,
+                      mask_box(proj) if sam and len(pts) else None)
 
 
 def propagate_mask(scan, source: str, mask: np.ndarray, targets: list[str] | None = None,

@@ -57,6 +57,7 @@ from annotate.engine import make_engine  # noqa: E402
 from annotate.prompts import select_views  # noqa: E402
 from annotate.propagation import _view_cos  # noqa: E402
 from annotate.simulate import CAP, ClassPrompt, Click, interior_points, simulate_view  # noqa: E402
+from annotate.surface import mask_box  # noqa: E402
 from hcdata.classes import CLASS_NAMES, IGNORE, NUM_CLASSES, body_prior_labels  # noqa: E402
 from hcdata.renders import load_scan  # noqa: E402
 
@@ -180,7 +181,9 @@ class ScanData:
         from hcdata.labels.fuse import fuse_maps
         from hcdata.labels.surface import face_labels, fill_unseen, render_labels, seen_faces, vote
 
-        key = (tuple(finished), fuse)
+        # keyed by the maps' contents: the same views with other labels (a view being labelled,
+        # its start map) must not hit the entry of their finished labels
+        key = (tuple((v, hash(m.tobytes())) for v, m in finished.items()), fuse)
         if key not in self._lifted:
             if fuse:
                 self._lifted[key] = fuse_maps(self.surf, finished)[0]
@@ -215,8 +218,17 @@ def scan_miou(sd: ScanData, maps: dict[str, np.ndarray]) -> float:
 
 
 # ---------------------------------------------------------------- one simulated annotation
+def carried_prompt(m: np.ndarray, family: str, apply: bool) -> ClassPrompt:
+    """A carried (or pre-labelled) class mask as its prompt, the way annotate's lifted entries
+    prompt the engine (annotate.surface.prompt_from_projection): SAM gets the interior-most
+    point, the mask's box and the mask; the classical engine the interior points of its parts."""
+    if family in ("sam", "sam2"):
+        return ClassPrompt(interior_points(m, 1), m, apply=apply, box=mask_box(m))
+    return ClassPrompt(interior_points(m), m, apply=apply)
+
+
 def start_state(sd: ScanData, u: str, mode: str, finished: dict, propagated: dict,
-                prelabel: str | None) -> tuple[np.ndarray, dict[int, ClassPrompt]]:
+                prelabel: str | None, family: str = "sam") -> tuple[np.ndarray, dict[int, ClassPrompt]]:
     """The view's start map and automatic prompts in a mode (module docstring)."""
     p = sd.px[u]
     empty = np.where(p["alpha"], IGNORE, 0).astype(np.uint8)
@@ -228,7 +240,7 @@ def start_state(sd: ScanData, u: str, mode: str, finished: dict, propagated: dic
     warped = sd.carried(u, finished, fuse=mode == "e")
     inside = p["alpha"] & (warped != IGNORE)
     classes = [int(c) for c in np.unique(warped[inside])]
-    prompts = {c: ClassPrompt(interior_points(warped == c), warped == c, apply=True) for c in classes}
+    prompts = {c: carried_prompt(warped == c, family, True) for c in classes}
     if mode == "c":
         return empty, prompts
     pre = (sd.prelabels[prelabel][u].copy() if prelabel != "none"
@@ -240,7 +252,7 @@ def start_state(sd: ScanData, u: str, mode: str, finished: dict, propagated: dic
     for c in np.unique(pre[p["alpha"] & (pre != IGNORE)]):
         c = int(c)
         if c not in prompts:  # clicked later: prompted with its start mask
-            prompts[c] = ClassPrompt(interior_points(pre == c), pre == c, apply=False)
+            prompts[c] = carried_prompt(pre == c, family, False)
     return pre, prompts
 
 
@@ -276,10 +288,10 @@ def run_scan(sd: ScanData, engine, embs: dict, mode: str, budgets: tuple[int, ..
             maps[state["view"]] = lab_now
         # what the tool shows in the views not reached yet: with masks carried (c-e) the view
         # being labelled counts as it is now (the UI lifts every click at once)
-        live = maps if mode in ("c", "d", "e") else finished
+        live = dict(maps) if mode in ("c", "d", "e") else finished
         for u in sd.views:
             if u not in maps:  # not reached yet: its start map as of now
-                start, prompts = start_state(sd, u, mode, live, propagated, prelabel)
+                start, prompts = start_state(sd, u, mode, live, propagated, prelabel, engine.family)
                 maps[u] = simulate_view(engine, embs[u], sd.px[u]["alpha"], sd.px[u]["gt"], start,
                                         prompts, target=0.0, evidence=evidence(u)).labels
         return maps
@@ -310,7 +322,7 @@ def run_scan(sd: ScanData, engine, embs: dict, mode: str, budgets: tuple[int, ..
     while len(finished) < len(sd.views):
         v = next_view(sd, mode, finished, order)
         state["view"] = v
-        start, prompts = start_state(sd, v, mode, finished, propagated, prelabel)
+        start, prompts = start_state(sd, v, mode, finished, propagated, prelabel, engine.family)
         r = simulate_view(engine, embs[v], sd.px[v]["alpha"], sd.px[v]["gt"], start, prompts,
                           target=target, cap=CAP, on_click=on_click, thresholds=thresholds,
                           evidence=evidence(v))
