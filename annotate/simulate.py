@@ -151,8 +151,8 @@ class _Object:
             mask_input = mask_to_low_res(self.prompt.mask, emb, engine.family)
         try:
             sam = engine.family != "classical"
-            pred = engine.predict(emb, coords, labels, mask_input if sam else None, region,
-                                  box=self.prompt.box if sam else None)
+            box = {"box": self.prompt.box} if sam and self.prompt.box is not None else {}
+            pred = engine.predict(emb, coords, labels, mask_input if sam else None, region, **box)
         except cv2.error:
             # GrabCut asserts when a negative seed disc covers every positive seed (no
             # foreground samples left): the tool shows no new mask, the click still counted.

@@ -124,8 +124,9 @@ def test_lifted_mask_follows_its_source(models, toy):
     el = ann.chain_of("full_090", dict(ann.objects("full_090"))["22:0"])[0]
     lp = ann.lift_prompt("full_090", el)
     assert lp.mask_input is not None and lp.mask_input.shape == (256, 256) and (lp.mask_input > 0).any()
+    assert len(lp.points) == 1 and lp.box is not None  # SAM: one point, the box, the mask
     expect = eng.predict(ann.embedding("full_090"), lp.points, lp.labels, lp.mask_input,
-                         ann.pixels("full_090")["alpha"])
+                         ann.pixels("full_090")["alpha"], box=lp.box)
     np.testing.assert_array_equal(side, expect.mask(expect.best))
     # The source grows: the target follows.
     ann.click("full_000", 66.5, 52.5, True, "Upper_Clothing", propagate=False)
