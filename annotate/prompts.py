@@ -21,6 +21,9 @@ DEFAULT_N_VIEWS = 8
 # API, the UI's checkboxes): "lift" = the object's mask through the surface (lifting.py),
 # "points" = the click's 3D point (propagation.py). docs/label_effort.md has the measurements.
 DEFAULT_CARRY = "lift"
+# Marking a view done fills the other (not done) views' unlabelled pixels from it (it joins
+# their prior_from: the propagated-prior layer); reopening it takes it out again.
+DEFAULT_FILL = True
 _SCAN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 _PROMPT_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 STROKE_DECIMALS = 2  # stroke points are kept to 1/100 px: compact, and what is saved is what is drawn

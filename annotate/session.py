@@ -25,6 +25,7 @@ from .persistence import Persistence
 from .prompts import (
     ANNOTATION_DIR,
     DEFAULT_CARRY,
+    DEFAULT_FILL,
     DEFAULT_N_VIEWS,
     PROMPTS_FORMAT,
     PROMPTS_VERSION,
@@ -390,11 +391,25 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
             self._commit()
             return sid
 
-    def set_done(self, view: str, done: bool) -> None:
+    def set_done(self, view: str, done: bool, fill: bool | None = None) -> None:
+        """Mark a view done (locked against propagated prompts) or reopen it. With ``fill``
+        (default prompts.DEFAULT_FILL) a done view also fills the unlabelled pixels of every
+        view not done (it joins their ``prior_from``), and reopening it takes it out again; one
+        edit, one undo."""
+        fill = DEFAULT_FILL if fill is None else bool(fill)
         with self.lock:
             self.check_view(view)
             self._begin(view, "done" if done else "reopen")
             self._set(view, "done", None, bool(done))
+            if fill:
+                for other in self.views:
+                    if other == view:
+                        continue
+                    srcs = self.state["views"][other]["prior_from"]
+                    if done and not self.is_done(other) and view not in srcs:
+                        self._set(other, "prior_from", None, srcs + [view])
+                    elif not done and view in srcs:
+                        self._set(other, "prior_from", None, [s for s in srcs if s != view])
             self._commit()
 
     def set_prior_from(self, view: str, sources: list[str] | None = None) -> list[str]:

@@ -121,3 +121,29 @@ def test_click_without_flags_does_what_the_ui_does(tmp_path, monkeypatch, carry)
     assert out["propagated"], out
     assert all(("lift" in q) == (carry == "lift") for q in out["propagated"])
     assert not ann.click("full_000", 30.5, 36.5, True, "Torso", propagate=False)["propagated"]
+
+
+def test_done_view_fills_the_others_and_undo_takes_it_back(tmp_path):
+    import _annot_fixtures as F
+    from annotate.engines import ClassicalEngine
+    from annotate.session import Annotation
+    from hcdata.classes import IGNORE
+
+    scan = F.make_toy_scan(tmp_path / "r", size=64, azimuths=(0, 45, 180))
+    ann = Annotation(scan, ClassicalEngine(), views=["full_000", "full_045", "full_180"],
+                     autosave=False, prior=False)
+    ann.click("full_000", 32.5, 36.5, True, "Torso", propagate=False)
+    before = ann.labels("full_045").copy()
+    assert not (before == CLASS_ID["Torso"]).any()
+    ann.set_done("full_000", True)
+    assert ann.prompts()["views"]["full_045"]["prior_from"] == ["full_000"]
+    after = ann.labels("full_045")
+    # the torso the front labelled shows up in the 45° view, where that view saw nothing labelled
+    assert (after == CLASS_ID["Torso"]).sum() > 50 and (before[after == CLASS_ID["Torso"]] == IGNORE).all()
+    ann.undo("full_000")
+    assert ann.prompts()["views"]["full_045"]["prior_from"] == [] and not ann.is_done("full_000")
+    ann.redo("full_000")
+    ann.set_done("full_000", False)  # reopened: no longer a source
+    assert ann.prompts()["views"]["full_045"]["prior_from"] == []
+    ann.set_done("full_000", True, fill=False)
+    assert ann.prompts()["views"]["full_045"]["prior_from"] == []
