@@ -132,8 +132,9 @@ def mask_to_low_res(mask: np.ndarray, emb: Embedding, family: str) -> np.ndarray
 class _Object:
     """One class's prompt chain in a view."""
 
-    def __init__(self, prompt: ClassPrompt, cls: int = -1, evidence: np.ndarray | None = None):
-        self.prompt, self.cls, self.evidence = prompt, cls, evidence
+    def __init__(self, prompt: ClassPrompt, cls: int = -1, evidence: np.ndarray | None = None,
+                 choice: bool = True):
+        self.prompt, self.cls, self.evidence, self.choice = prompt, cls, evidence, choice
         self.clicks: list[Click] = []
         self.low: np.ndarray | None = None
         self.mask: np.ndarray | None = None
@@ -160,7 +161,7 @@ class _Object:
             if self.mask is None:
                 self.mask = np.zeros(region.shape, bool)
             return
-        if engine.family != "classical" and self.cls >= 0:
+        if engine.family != "classical" and self.cls >= 0 and self.choice:
             pred.best = choose(pred, self.cls, region, self.evidence)  # as annotate's session does
         self.mask = pred.mask(pred.best) & region
         if engine.family != "classical":
@@ -184,20 +185,22 @@ def compose(start: np.ndarray, alpha: np.ndarray, objects: dict[int, _Object]) -
 def simulate_view(engine: Engine, emb: Embedding, alpha: np.ndarray, gt: np.ndarray,
                   start: np.ndarray, prompts: dict[int, ClassPrompt] | None = None,
                   target: float = 0.85, cap: int = CAP, on_click=None,
-                  thresholds: tuple[float, ...] = (), evidence: np.ndarray | None = None) -> ViewResult:
+                  thresholds: tuple[float, ...] = (), evidence: np.ndarray | None = None,
+                  choice: bool = True) -> ViewResult:
     """Label one view: every ground-truth class (largest first) clicked until its IoU on the
     composed label map reaches ``target`` or ``cap`` clicks. ``gt`` uses IGNORE (255) for
     unknown pixels, which are not scored. ``on_click(cls, click, labels)`` is called after each
     click with the composed map (for propagation and budget snapshots). ``evidence``: the view's
     pre-label map, which the candidate choice reads (engines/choice.py), as annotate's session
-    reads its pre-label layer."""
+    reads its pre-label layer; ``choice=False``: SAM's own pick by predicted IoU (what a
+    per-image SAM tool shows)."""
     alpha = alpha.astype(bool)
     valid = alpha & (gt != IGNORE)
     prompts = dict(prompts or {})
     objects: dict[int, _Object] = {}
     for c, p in prompts.items():
         if p.apply:
-            ob = objects[c] = _Object(p, c, evidence)
+            ob = objects[c] = _Object(p, c, evidence, choice)
             ob.predict(engine, emb, alpha)
     lab = compose(start, alpha, objects)
     classes, counts = np.unique(gt[valid], return_counts=True)
@@ -221,7 +224,7 @@ def simulate_view(engine: Engine, emb: Embedding, alpha: np.ndarray, gt: np.ndar
             click = next_click(lab == c, g, valid)
             if click is None:
                 break
-            ob = objects.pop(c, None) or _Object(prompts.get(c, ClassPrompt()), c, evidence)
+            ob = objects.pop(c, None) or _Object(prompts.get(c, ClassPrompt()), c, evidence, choice)
             objects[c] = ob  # the class just clicked goes on top
             ob.clicks.append(click)
             ob.predict(engine, emb, alpha)

@@ -61,8 +61,9 @@ from annotate.surface import mask_box  # noqa: E402
 from hcdata.classes import CLASS_NAMES, IGNORE, NUM_CLASSES, body_prior_labels  # noqa: E402
 from hcdata.renders import load_scan  # noqa: E402
 
-MODES = ("a", "b", "c", "d", "e")
+MODES = ("a0", "a", "b", "c", "d", "e")  # a0: a with SAM's own candidate pick (per-image tools)
 IMPL = {  # which code each mode runs; (c)-(e) depend on whether hcdata.labels is there
+    "a0": "per view, no propagation, SAM's candidate by predicted IoU (a per-image SAM tool)",
     "a": "per view, no propagation",
     "b": "clicks lifted through depth (session.propagate_point)",
     "surface": {
@@ -232,7 +233,7 @@ def start_state(sd: ScanData, u: str, mode: str, finished: dict, propagated: dic
     """The view's start map and automatic prompts in a mode (module docstring)."""
     p = sd.px[u]
     empty = np.where(p["alpha"], IGNORE, 0).astype(np.uint8)
-    if mode == "a":
+    if mode in ("a", "a0"):
         return empty, {}
     if mode == "b":
         return empty, {c: ClassPrompt(points=list(pts), apply=True)
@@ -260,7 +261,7 @@ def next_view(sd: ScanData, mode: str, finished: dict, order: str) -> str:
     """The next view to label: in select_views order, or ("cover") the view whose scan pixels
     the finished views' labels reach least (mode a carries nothing: select_views order)."""
     todo = [v for v in sd.views if v not in finished]
-    if order == "select" or mode == "a" or not finished:
+    if order == "select" or mode in ("a", "a0") or not finished:
         return todo[0]
 
     def reached(u):
@@ -325,7 +326,7 @@ def run_scan(sd: ScanData, engine, embs: dict, mode: str, budgets: tuple[int, ..
         start, prompts = start_state(sd, v, mode, finished, propagated, prelabel, engine.family)
         r = simulate_view(engine, embs[v], sd.px[v]["alpha"], sd.px[v]["gt"], start, prompts,
                           target=target, cap=CAP, on_click=on_click, thresholds=thresholds,
-                          evidence=evidence(v))
+                          evidence=evidence(v), choice=mode != "a0")
         finished[v] = r.labels
         capped += len(r.capped)
         failures += r.engine_failures
@@ -581,10 +582,10 @@ def report(scans: list[dict], specs, modes, budgets, args, thresholds=(0.85, 0.9
 
 
 def print_table(ename: str, rows: list[dict], budgets, thresholds=(0.85, 0.90)) -> None:
-    base = next((r for r in rows if r["mode"] == "a"), None)
+    base = next((r for r in rows if r["mode"] == "a0"), None) or next((r for r in rows if r["mode"] == "a"), None)
     t0 = thresholds[0]
     print(f"\nengine: {ename}")
-    head = ["mode"] + [f"NoC@{round(t * 100)}" for t in thresholds] + [f"NoC@{round(t0 * 100)} / a",
+    head = ["mode"] + [f"NoC@{round(t * 100)}" for t in thresholds] + [f"NoC@{round(t0 * 100)} / {base['mode'] if base else 'a'}",
                                                                        "mIoU end", "capped classes"]
     head += [f"mIoU@{b}" for b in (0,) + tuple(budgets)] + ["CPU s"]
     print("| " + " | ".join(head) + " |")
