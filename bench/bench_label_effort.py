@@ -1,7 +1,12 @@
 """Annotation effort: simulated clicks to label synthetic humans, per-view tool vs propagation.
 
     PYTHONPATH=. .venv/bin/python bench/bench_label_effort.py [--scans 6] [--seed 11]
-        [--engines classical,sam] [--encoder E.onnx --decoder D.onnx] [--work DIR]
+        [--engines model|classical,sam] [--encoder E.onnx --decoder D.onnx] [--work DIR]
+        [--renders DIR] [--thresholds 0.85,0.9,0.95] [--order select|cover]
+
+Engine: the model `hcdata models get` installed (MobileSAM), when there is one; else the
+classical engine and the tests' tiny SAM-format model. ``--renders DIR``: label rendered scans
+that carry a gt_labels pass (other people's, e.g. the devdata avatars) instead of synthetic ones.
 
 Scans: ``hcdata synth`` humans (seed 11: the tests use 0, 4 and 7), rendered at 128² with the
 36-view rig; the 8 views ``annotate`` picks by default (annotate.prompts.select_views). Ground truth: the
@@ -9,9 +14,11 @@ Scans: ``hcdata synth`` humans (seed 11: the tests use 0, 4 and 7), rendered at 
 renderer's own face-id draw and the ``parts`` pass's nearest-corner rule (:func:`render_gt`).
 
 The annotator is annotate/simulate.py (RITM/SimpleClick protocol, 20 clicks per class per view).
-Views are labelled in the order select_views gives; in each, every ground-truth class, largest
-first. Modes (start map and automatic prompts of a view, from the views finished before it):
-  a  per view: nothing is carried between views (what a per-image tool gives);
+Views are labelled in the order select_views gives (``--order cover``: next the view the labels
+so far reach least); in each, every ground-truth class, largest first. Modes (start map and
+automatic prompts of a view, from the views finished before it):
+  a0 per view, SAM's own candidate (predicted IoU): a per-image SAM tool, the baseline;
+  a  per view: nothing is carried between views, annotate's candidate choice by class;
   b  3D click propagation as annotate does today: each click lifted through depth and added to
      the views not yet labelled that see its surface point (session.propagate_point rule);
   c  mask propagation: the finished views' labels carried into the next view - through the
