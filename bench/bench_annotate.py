@@ -95,7 +95,8 @@ def time_vit_b_encoder(sam, runs: int = 2) -> list[float]:
     return out
 
 
-def bench_decoder(name: str, enc, dec: Path | None, scan: Path, clicks: int, lift: bool = False) -> dict:
+def bench_decoder(name: str, enc, dec: Path | None, scan: Path, clicks: int, lift: bool = False,
+                  pace: float = 0.05) -> dict:
     """``enc``: an encoder path (with ``dec``) or an engine. ``lift``: clicks lift their mask into
     the other views (the UI default) instead of only the clicked view."""
     engine = enc if dec is None else OnnxSamEngine(enc, dec)
@@ -153,7 +154,7 @@ def bench_decoder(name: str, enc, dec: Path | None, scan: Path, clicks: int, lif
         data, dec_s = post(f"/view/{view}/click", body)
         dt = time.perf_counter() - t0
         post("/undo", {})  # untimed: the next click starts a fresh one-point prompt again
-        time.sleep(0.05)  # human pace: the autosave after each reply is done before the next click
+        time.sleep(pace)  # human pace: the autosave after each reply is done before the next click
         if i >= 3:
             http_s.append(dt)
             overhead.append(dt - dec_s)  # round trip minus this click's own decoder time
@@ -178,6 +179,8 @@ def main() -> None:
     ap.add_argument("--model", default="mobile-sam", help="installed model (hcdata models) to time "
                     "end to end; 'none' skips it")
     ap.add_argument("--no-vit-b", action="store_true", help="skip the random-weight ViT-B decoder")
+    ap.add_argument("--pace", type=float, default=0.05, help="seconds between a reply and the next "
+                    "click (the background writer composes the lifted views meanwhile)")
     args = ap.parse_args()
     import torch
 
@@ -202,7 +205,8 @@ def main() -> None:
                 print(f"model {args.model!r} not installed (hcdata models get {args.model}): its rows skipped")
             else:
                 rows.append(bench_decoder(args.model, real, None, scan, args.clicks))
-                rows.append(bench_decoder(args.model + " lift", real, None, scan, args.clicks, lift=True))
+                rows.append(bench_decoder(args.model + " lift", real, None, scan, args.clicks, lift=True,
+                                          pace=args.pace))
         print(f"{'decoder':18s} {'bare ms':>8s} {'predict':>8s} {'HTTP ms':>8s} {'HTTP p95':>8s} "
               f"{'HTTP/bare':>9s} {'overhead':>9s} {'ovh p90':>8s} {'reply KB':>9s} {'encode s':>8s}")
         for r in rows:
