@@ -18,6 +18,7 @@ from hcdata import format as fmt
 from hcdata.classes import CLASS_NAMES, IGNORE, PALETTE
 
 from . import consistency
+from .prompts import DEFAULT_CARRY
 from .propagation import _view_cos
 
 FUSED_DIR = "labels_fused"  # written by `hcdata labels fuse`: same encoding as labels/
@@ -61,6 +62,7 @@ def view_summary(ann, v: str, fresh: bool = True) -> dict:
 
 def view_state(ann, view: str) -> dict:
     """What the UI needs to draw one view."""
+    ann.focus(view)  # the background encoder takes this view (then its neighbours) next
     with ann.lock:
         lab = ann.labels(view)
         vs = ann.state["views"][view]
@@ -72,7 +74,7 @@ def view_state(ann, view: str) -> dict:
             "points": vs["points"], "strokes": len(vs["strokes"]), "done": vs["done"],
             "prior_from": vs["prior_from"], "objects": objects,
             "labels": pack(lab), "undo": undo, "redo": redo,
-            "unlabelled": unlabelled_regions(ann, view),
+            "unlabelled": unlabelled_regions(ann, view), "encoded": ann.encoded(view),
             "views": {v: view_summary(ann, v, fresh=v == view) for v in ann.views},
         }
 
@@ -135,4 +137,5 @@ def session_info(ann) -> dict:
                     for i, n in enumerate(CLASS_NAMES)],
         "progress": ann.progress, "prior": ann.use_prior, "depth_tol": ann.depth_tol,
         "fused": (Path(ann.scan_dir) / FUSED_DIR).is_dir(),
+        "defaults": {"carry": DEFAULT_CARRY},  # the UI's checkboxes start from the session's default
     }

@@ -268,7 +268,7 @@ class Handler(BaseHTTPRequestHandler):
                 extra = ann.click(view, body.get("x", 0), body.get("y", 0), _flag(body, "positive", True),
                                   body["class"], _int_field(body, "object", 0, 0, 999),
                                   propagate=_flag(body, "propagate", True), box=body.get("box"),
-                                  lift=_flag(body, "lift", False))
+                                  lift=None if body.get("lift") is None else _flag(body, "lift", False))
             elif action == "preview":
                 mask = ann.preview(view, body.get("x", 0), body.get("y", 0),
                                    _flag(body, "positive", True), body["class"],

@@ -24,6 +24,8 @@ from .lifting import Lifting
 from .persistence import Persistence
 from .prompts import (
     ANNOTATION_DIR,
+    DEFAULT_CARRY,
+    DEFAULT_FILL,
     DEFAULT_N_VIEWS,
     PROMPTS_FORMAT,
     PROMPTS_VERSION,
@@ -88,7 +90,8 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
         self._wake = threading.Event()
         self._stop = False
         self._last_edit = time.monotonic()
-        self.progress = {"encoded": 0, "total": 0, "error": None}
+        self.progress = {"encoded": 0, "total": 0, "error": None, "encoding": None, "ready": []}
+        self._focus: str | None = None  # the view the annotator looks at (focus())
         self._init_persistence()
         self.defer_prompt_save = False  # the server sets it and calls save_pending per reply
 
@@ -142,17 +145,46 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
             px["key"] = image_sha256(px["rgb"])
         return self.cache.get(px["rgb"], px["key"])
 
+    def encoded(self, view: str) -> bool:
+        """Whether the view's embedding is ready (memory or disk): a click will not wait."""
+        px = self.pixels(view)
+        if "key" not in px:
+            px["key"] = image_sha256(px["rgb"])
+        return self.cache.ready(px["key"])
+
+    def focus(self, view: str) -> None:
+        """The annotator looks at ``view``: the background encoder does it next, then the views
+        nearest to it (viewing directions), so the next view a user opens is likely ready."""
+        if view in self.views:
+            self._focus = view
+
+    def encode_order(self, focus: str | None) -> list[str]:
+        """Views in the order the background encoder takes them: ``focus`` (default the first
+        view), then by angle between viewing directions, nearest first."""
+        from .propagation import _view_cos
+
+        f = focus if focus in self.views else self.views[0]
+        cam = self.scan.camera(f)
+        return sorted(self.views, key=lambda v: (v != f, -_view_cos(cam, self.scan.camera(v)),
+                                                 self.views.index(v)))
+
     def encode_all(self) -> None:
-        """Encode every view once (the background job behind the UI's progress bar)."""
-        self.progress = {"encoded": 0, "total": len(self.views), "error": None}
-        for v in self.views:
-            if self._stop:
-                return
+        """Encode every view once, in the order the annotator needs them (encode_order after
+        every view: a view the user moves to jumps the queue). The UI shows ``progress``."""
+        self.progress = {"encoded": 0, "total": len(self.views), "error": None,
+                         "encoding": None, "ready": []}
+        todo = set(self.views)
+        while todo and not self._stop:
+            v = next(u for u in self.encode_order(self._focus) if u in todo)
+            todo.discard(v)
+            self.progress["encoding"] = v
             try:
                 self.embedding(v)
             except Exception as e:  # shown in the UI; clicks on that view will raise again
                 self.progress["error"] = f"{v}: {e}"
             self.progress["encoded"] += 1
+            self.progress["ready"] = [u for u in self.views if u not in todo]
+        self.progress["encoding"] = None
 
     # ------------------------------------------------------------ prompts file
     def load_prompts(self, data: dict, replace: bool = True) -> None:
@@ -244,12 +276,17 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
         return x, y, positive, box
 
     def click(self, view: str, x: float, y: float, positive: bool, cls, obj: int = 0,
-              propagate: bool = True, box=None, lift: bool = False) -> dict:
-        """Add a point (or a box, corners [x0, y0, x1, y1]); with ``propagate`` also to every
-        other view that sees its 3D point, except views marked done (locked until reopened).
-        With ``lift`` the object's mask is lifted through the surface instead: every other
-        (not done) view without prompts for the object gets a lifted entry (lifting.py)."""
+              propagate: bool = True, box=None, lift: bool | None = None) -> dict:
+        """Add a point (or a box, corners [x0, y0, x1, y1]) and carry it to the other views
+        (except views marked done: locked until reopened). Without flags it does what the UI
+        does by default (prompts.DEFAULT_CARRY). ``lift``: the object's mask is lifted through
+        the surface: every other (not done) view without prompts for the object gets a lifted
+        entry (lifting.py); else, with ``propagate``, the point goes to every view that sees its
+        3D point. ``propagate=False`` alone carries nothing."""
         from .undo import MISSING
+
+        if lift is None:
+            lift = bool(propagate) and DEFAULT_CARRY == "lift"
 
         cls = _class_id(cls)
         x, y = finite(x, "click x"), finite(y, "click y")
@@ -295,7 +332,7 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
             self.check_view(view)
             x, y, positive, box = self._checked_prompt(view, x, y, positive, box)
             pts = list(dict(self.objects(view)).get(self.object_key(cls, int(obj)), []))
-            pt = {"x": x, "y": y, "positive": bool(positive)}
+            pt = {"x": x, "y": y, "positive": bool(positive), "class": cls}
             if box is not None:
                 pt["box"] = box
             pred = self.predict_object(view, pts + [pt])
@@ -354,11 +391,25 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
             self._commit()
             return sid
 
-    def set_done(self, view: str, done: bool) -> None:
+    def set_done(self, view: str, done: bool, fill: bool | None = None) -> None:
+        """Mark a view done (locked against propagated prompts) or reopen it. With ``fill``
+        (default prompts.DEFAULT_FILL) a done view also fills the unlabelled pixels of every
+        view not done (it joins their ``prior_from``), and reopening it takes it out again; one
+        edit, one undo."""
+        fill = DEFAULT_FILL if fill is None else bool(fill)
         with self.lock:
             self.check_view(view)
             self._begin(view, "done" if done else "reopen")
             self._set(view, "done", None, bool(done))
+            if fill:
+                for other in self.views:
+                    if other == view:
+                        continue
+                    srcs = self.state["views"][other]["prior_from"]
+                    if done and not self.is_done(other) and view not in srcs:
+                        self._set(other, "prior_from", None, srcs + [view])
+                    elif not done and view in srcs:
+                        self._set(other, "prior_from", None, [s for s in srcs if s != view])
             self._commit()
 
     def set_prior_from(self, view: str, sources: list[str] | None = None) -> list[str]:

@@ -11,6 +11,7 @@ from annotate.cli import annotate_command
 from .cli_fit import fit_command
 from .cli_labels import labels_app
 from .cli_ingest import ingest_app
+from .cli_models import models_app
 from .cli_pack import pack_command, verify_command
 from .cli_report import report_command
 
@@ -135,6 +136,7 @@ app.command("report")(report_command)
 app.command("fit")(fit_command)
 app.add_typer(labels_app, name="labels")
 app.add_typer(ingest_app, name="ingest")
+app.add_typer(models_app, name="models")
 
 
 if __name__ == "__main__":  # pragma: no cover
