@@ -1,4 +1,4 @@
 """``python -m annotate --scan ID ...`` (same command as ``hcdata annotate``)."""
-from .cli import main
+from annotate.cli import main
 
 main()

@@ -51,11 +51,11 @@ def annotate_command(
     from hcdata.format import FormatError
     from hcdata.renders import list_scans
 
-    from . import consistency
-    from .engines import EngineError, make_engine
-    from .prelabel_sapiens import PrelabelError, SapiensSegmenter, prelabel_record, prelabel_views
-    from .prompts import loads_strict
-    from .session import Annotation, AnnotationError, resolve_scan_dir
+    from annotate.views import consistency
+    from annotate.engines import EngineError, make_engine
+    from annotate.prelabel.sapiens import PrelabelError, SapiensSegmenter, prelabel_record, prelabel_views
+    from annotate.state.prompts import loads_strict
+    from annotate.session import Annotation, AnnotationError, resolve_scan_dir
 
     def fail(e) -> None:
         typer.echo(f"error: {e}", err=True)
@@ -121,8 +121,8 @@ def annotate_command(
                 typer.echo(str(p))
         return
 
-    from .server import serve_background
-    from .workspace import Workspace
+    from annotate.web.server import serve_background
+    from annotate.web.workspace import Workspace
 
     try:
         first = open_session(resolve_scan_dir(renders, scan)) if scan is not None else None

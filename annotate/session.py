@@ -17,12 +17,12 @@ import numpy as np
 from hcdata.classes import CLASS_NAMES
 from hcdata.renders import load_scan
 
-from . import consistency
-from .compose import Composer, stroke_mask
-from .engines import Embedding, EmbeddingCache, Engine, image_sha256
-from .lifting import Lifting
-from .persistence import Persistence
-from .prompts import (
+from annotate.views import consistency
+from annotate.state.compose import Composer, stroke_mask
+from annotate.engines import Embedding, EmbeddingCache, Engine, image_sha256
+from annotate.views.lifting import Lifting
+from annotate.state.persistence import Persistence
+from annotate.state.prompts import (
     ANNOTATION_DIR,
     DEFAULT_CARRY,
     DEFAULT_FILL,
@@ -39,9 +39,9 @@ from .prompts import (
     select_views,
     stroke_points,
 )
-from .prompts import class_id as _class_id
-from .propagation import Propagation
-from .undo import Entry, History
+from annotate.state.prompts import class_id as _class_id
+from annotate.views.propagation import Propagation
+from annotate.state.undo import Entry, History
 
 IDLE_CAP_S = 120.0  # gaps longer than this between edits do not count as annotation time
 
@@ -161,7 +161,7 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
     def encode_order(self, focus: str | None) -> list[str]:
         """Views in the order the background encoder takes them: ``focus`` (default the first
         view), then by angle between viewing directions, nearest first."""
-        from .propagation import _view_cos
+        from annotate.views.propagation import _view_cos
 
         f = focus if focus in self.views else self.views[0]
         cam = self.scan.camera(f)
@@ -231,7 +231,7 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
         self._op(("remove", view, lst, index, item))
 
     def _set(self, view: str, field: str, key, value) -> None:
-        from .undo import MISSING
+        from annotate.state.undo import MISSING
 
         vs = self.state["views"][view]
         old = vs[field] if key is None else vs[field].get(key, MISSING)
@@ -283,7 +283,7 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
         the surface: every other (not done) view without prompts for the object gets a lifted
         entry (lifting.py); else, with ``propagate``, the point goes to every view that sees its
         3D point. ``propagate=False`` alone carries nothing."""
-        from .undo import MISSING
+        from annotate.state.undo import MISSING
 
         if lift is None:
             lift = bool(propagate) and DEFAULT_CARRY == "lift"

@@ -13,7 +13,7 @@ papers); a capped class counts the cap.
 :func:`simulate_view` runs that loop for every ground-truth class of a view on a label map
 composed like annotate's (docs/annotate.md, "Overlap priority"): a start map (empty, pre-labels
 or fused labels), then one mask per clicked class in order of its latest click, so the fix the
-annotator just made is on top. A class's mask comes from the engine (annotate.engine's
+annotator just made is on top. A class's mask comes from the engine (annotate.engines'
 ``predict``) fed with its automatic prompt points (propagated from other views; they cost no
 click), the simulated clicks, and as ``mask_input`` the class's known mask (first call) or the
 previous call's low-res logits (the chain SAM's own predictor uses).
@@ -27,8 +27,8 @@ import numpy as np
 
 from hcdata.classes import IGNORE
 
-from .engine import LONG_SIDE, LOW_RES, Embedding, Engine
-from .engines.choice import choose
+from annotate.engines import LONG_SIDE, LOW_RES, Embedding, Engine
+from annotate.engines.choice import choose
 
 CAP = 20  # clicks per class per view (NoC papers)
 MASK_LOGIT = 8.0  # magnitude of the logits a binary mask becomes as a mask prompt

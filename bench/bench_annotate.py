@@ -27,8 +27,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 import _annot_fixtures as F  # noqa: E402
 
-from annotate.engine import OnnxSamEngine  # noqa: E402
-from annotate.server import serve_background  # noqa: E402
+from annotate.engines import OnnxSamEngine  # noqa: E402
+from annotate.web.server import serve_background  # noqa: E402
 from annotate.session import Annotation  # noqa: E402
 
 

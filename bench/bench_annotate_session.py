@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 import _annot_fixtures as F  # noqa: E402
 
 from annotate.engines import OnnxSamEngine  # noqa: E402
-from annotate.server import serve_background  # noqa: E402
+from annotate.web.server import serve_background  # noqa: E402
 from annotate.session import Annotation  # noqa: E402
 
 AZIMUTHS = (0, 45, 90, 135, 180, 225, 270, 315)

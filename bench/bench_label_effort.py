@@ -9,7 +9,7 @@ classical engine and the tests' tiny SAM-format model. ``--renders DIR``: label 
 that carry a gt_labels pass (other people's, e.g. the devdata avatars) instead of synthetic ones.
 
 Scans: ``hcdata synth`` humans (seed 11: the tests use 0, 4 and 7), rendered at 128² with the
-36-view rig; the 8 views ``annotate`` picks by default (annotate.prompts.select_views). Ground truth: the
+36-view rig; the 8 views ``annotate`` picks by default (annotate.state.prompts.select_views). Ground truth: the
 ``gt_labels`` pass when the render has it, else drawn here from synth's ``gt_parts.npy`` with the
 renderer's own face-id draw and the ``parts`` pass's nearest-corner rule (:func:`render_gt`).
 
@@ -59,12 +59,12 @@ sys.path.insert(0, str(ROOT / "tests"))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("PYGLET_HEADLESS", "1")
 
-from annotate import consistency  # noqa: E402
-from annotate.engine import make_engine  # noqa: E402
-from annotate.prompts import select_views  # noqa: E402
-from annotate.propagation import _view_cos  # noqa: E402
+from annotate.views import consistency  # noqa: E402
+from annotate.engines import make_engine  # noqa: E402
+from annotate.state.prompts import select_views  # noqa: E402
+from annotate.views.propagation import _view_cos  # noqa: E402
 from annotate.simulate import CAP, ClassPrompt, Click, interior_points, simulate_view  # noqa: E402
-from annotate.surface import mask_box  # noqa: E402
+from annotate.views.surface import mask_box  # noqa: E402
 from hcdata.classes import CLASS_NAMES, IGNORE, NUM_CLASSES, body_prior_labels  # noqa: E402
 from hcdata.renders import load_scan  # noqa: E402
 
@@ -79,7 +79,7 @@ IMPL = {  # which code each mode runs; (c)-(e) depend on whether hcdata.labels i
         "e": "d + fusion: hcdata.labels.fuse_maps of the finished views as start labels",
     },
     "warp": {
-        "c": "masks warped through depth (annotate.consistency.warp_labels)",
+        "c": "masks warped through depth (annotate.views.consistency.warp_labels)",
         "d": "c + pre-labels",
         "e": "d + warped labels of all finished views as start labels (warp_labels)",
     },
@@ -228,7 +228,7 @@ def scan_miou(sd: ScanData, maps: dict[str, np.ndarray]) -> float:
 # ---------------------------------------------------------------- one simulated annotation
 def carried_prompt(m: np.ndarray, family: str, apply: bool) -> ClassPrompt:
     """A carried (or pre-labelled) class mask as its prompt, the way annotate's lifted entries
-    prompt the engine (annotate.surface.prompt_from_projection): SAM gets the interior-most
+    prompt the engine (annotate.views.surface.prompt_from_projection): SAM gets the interior-most
     point, the mask's box and the mask; the classical engine the interior points of its parts."""
     if family in ("sam", "sam2"):
         return ClassPrompt(interior_points(m, 1), m, apply=apply, box=mask_box(m))

@@ -25,8 +25,8 @@ def launch(p):
 def test_click_undo_switch_class_save(tmp_path):
     from playwright.sync_api import sync_playwright
 
-    from annotate.engine import OnnxSamEngine
-    from annotate.server import serve_background
+    from annotate.engines import OnnxSamEngine
+    from annotate.web.server import serve_background
     from annotate.session import Annotation
     from hcdata import format as fmt
     from hcdata.classes import CLASS_ID, PALETTE
@@ -102,8 +102,8 @@ def test_zoom_box_unlabelled_review_and_text_only(tmp_path):
     where the view disagrees with labels_fused; an error message with HTML stays text."""
     from playwright.sync_api import sync_playwright
 
-    from annotate.engine import OnnxSamEngine
-    from annotate.server import serve_background
+    from annotate.engines import OnnxSamEngine
+    from annotate.web.server import serve_background
     from annotate.session import Annotation
     from hcdata import format as fmt
     from hcdata.classes import CLASS_ID, IGNORE
@@ -195,8 +195,8 @@ def test_queue_search_live_shortcuts_undo_feedback_overview_preview(tmp_path):
     done views; hovering shows a preview mask."""
     from playwright.sync_api import sync_playwright
 
-    from annotate.engine import OnnxSamEngine
-    from annotate.server import serve_background
+    from annotate.engines import OnnxSamEngine
+    from annotate.web.server import serve_background
     from annotate.session import Annotation
     from hcdata.classes import CLASS_ID
 

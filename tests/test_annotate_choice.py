@@ -107,7 +107,9 @@ def test_background_encoder_takes_the_viewed_view_then_its_neighbours(tmp_path):
 @pytest.mark.parametrize("carry", ["lift", "points"])
 def test_click_without_flags_does_what_the_ui_does(tmp_path, monkeypatch, carry):
     import _annot_fixtures as F
-    from annotate import api, prompts, session
+    from annotate.web import api
+    from annotate.state import prompts
+    from annotate import session
     from annotate.engines import ClassicalEngine
     from annotate.session import Annotation
 

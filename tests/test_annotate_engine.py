@@ -11,8 +11,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import _annot_fixtures as F  # noqa: E402
 
-from annotate import consistency  # noqa: E402
-from annotate.engine import (ClassicalEngine, EmbeddingCache, EngineError, OnnxSamEngine,  # noqa: E402
+from annotate.views import consistency  # noqa: E402
+from annotate.engines import (ClassicalEngine, EmbeddingCache, EngineError, OnnxSamEngine,  # noqa: E402
                              PIXEL_MEAN, PIXEL_STD, make_engine)
 from annotate.session import Annotation, AnnotationError, resolve_scan_dir, select_views  # noqa: E402
 from hcdata.classes import CLASS_ID  # noqa: E402

@@ -12,7 +12,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import _annot_fixtures as F  # noqa: E402
 
-from annotate import surface  # noqa: E402
+from annotate.views import surface  # noqa: E402
 from annotate.engines import ClassicalEngine, OnnxSamEngine, resized_shape  # noqa: E402
 from annotate.session import Annotation  # noqa: E402
 from hcdata.classes import CLASS_ID  # noqa: E402

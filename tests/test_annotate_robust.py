@@ -18,9 +18,9 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import _annot_fixtures as F  # noqa: E402
 
-from annotate.api import disagreement, unlabelled_regions  # noqa: E402
+from annotate.web.api import disagreement, unlabelled_regions  # noqa: E402
 from annotate.engines import ClassicalEngine, OnnxSamEngine  # noqa: E402
-from annotate.prompts import AnnotationError  # noqa: E402
+from annotate.state.prompts import AnnotationError  # noqa: E402
 from annotate.session import Annotation  # noqa: E402
 from hcdata import format as fmt  # noqa: E402
 from hcdata.classes import CLASS_ID, IGNORE  # noqa: E402
@@ -234,12 +234,12 @@ def test_prompt_ids_and_from_views_are_validated(models, tmp_path):
 
 def test_page_inserts_data_as_text_only():
     """No HTML sinks in the page's script, no inline script or style the CSP would have to allow."""
-    js = "".join(p.read_text() for p in sorted((ROOT / "annotate" / "static").glob("*.js")))
+    js = "".join(p.read_text() for p in sorted((ROOT / "annotate" / "web" / "static").glob("*.js")))
     assert "function onDown" in js and "function setState" in js  # both scripts read
     for sink in ("innerHTML", "outerHTML", "insertAdjacentHTML", "document.write", "eval(",
                  "new Function"):
         assert sink not in js, sink
-    html = (ROOT / "annotate" / "static" / "index.html").read_text()
+    html = (ROOT / "annotate" / "web" / "static" / "index.html").read_text()
     assert not re.search(r"<script(?![^>]*\ssrc=)", html)
     assert not re.search(r"\son\w+\s*=|\sstyle\s*=", html)
 

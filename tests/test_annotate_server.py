@@ -17,8 +17,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import _annot_fixtures as F  # noqa: E402
 
-from annotate.engine import OnnxSamEngine  # noqa: E402
-from annotate.server import make_server, serve_background  # noqa: E402
+from annotate.engines import OnnxSamEngine  # noqa: E402
+from annotate.web.server import make_server, serve_background  # noqa: E402
 from annotate.session import Annotation  # noqa: E402
 from hcdata import format as fmt  # noqa: E402
 from hcdata.classes import CLASS_ID  # noqa: E402
@@ -299,7 +299,7 @@ def _post_raw(c, path, text):
 def test_renders_folder_workspace(tmp_path, models):
     """One server for a renders folder: every finished scan with a safe name, opened on demand;
     a scan whose meta.json has an unsafe camera name is refused with one line."""
-    from annotate.workspace import Workspace
+    from annotate.web.workspace import Workspace
 
     renders = tmp_path / "renders"
     F.make_toy_scan(renders, "a")

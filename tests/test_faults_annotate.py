@@ -28,7 +28,7 @@ _SERVER = textwrap.dedent("""
     sys.path.insert(0, sys.argv[2])
     from pathlib import Path
     from annotate.engines.classical import ClassicalEngine
-    from annotate.server import serve_background
+    from annotate.web.server import serve_background
     from annotate.session import Annotation
     if os.environ.get("SLOW_SAVE"):
         real = Annotation.save_prompts
@@ -137,7 +137,7 @@ def test_8_threads_kill_9_loses_no_acknowledged_edit(tmp_path):
 @pytest.fixture
 def served(tmp_path):
     from annotate.engines.classical import ClassicalEngine
-    from annotate.server import serve_background
+    from annotate.web.server import serve_background
     from annotate.session import Annotation
 
     scan = F.make_toy_scan(tmp_path / "renders")
@@ -230,7 +230,7 @@ def test_the_journal_stays_short_and_replays_what_prompts_json_lacks(tmp_path):
 
 def test_a_snapshot_under_a_stream_of_edits_keeps_only_the_newer_lines(tmp_path):
     from annotate.engines.classical import ClassicalEngine
-    from annotate.persistence import replay_journal
+    from annotate.state.persistence import replay_journal
     from annotate.session import Annotation
 
     scan = F.make_toy_scan(tmp_path / "renders")

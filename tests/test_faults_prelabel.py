@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from annotate.prelabel_sapiens import PrelabelError, SapiensSegmenter
+from annotate.prelabel.sapiens import PrelabelError, SapiensSegmenter
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning", "ignore::torch.jit.TracerWarning",
                                         "ignore::UserWarning")
@@ -87,7 +87,7 @@ def test_torch_file_failures_print_nothing_else(tmp_path):
     first (a subprocess: pytest's own log capture would hide them)."""
     junk = tmp_path / "junk.pt2"
     junk.write_bytes(b"\x00" * 5000)
-    code = ("import sys\nfrom annotate.prelabel_sapiens import SapiensSegmenter, PrelabelError\n"
+    code = ("import sys\nfrom annotate.prelabel.sapiens import SapiensSegmenter, PrelabelError\n"
             "try:\n    SapiensSegmenter.load(sys.argv[1])\nexcept PrelabelError as e:\n    print(e, file=sys.stderr)\n")
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]), OMP_NUM_THREADS="1")
     r = subprocess.run([sys.executable, "-c", code, str(junk)], env=env, capture_output=True, text=True, timeout=120)

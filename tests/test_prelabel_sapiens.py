@@ -19,7 +19,7 @@ from hcdata import format as fmt
 from hcdata.classes import PALETTE, CLASS_ID
 from hcdata.renders import list_scans, load_scan
 
-from annotate.prelabel_sapiens import Letterbox, PrelabelError, SapiensSegmenter, preprocess
+from annotate.prelabel.sapiens import Letterbox, PrelabelError, SapiensSegmenter, preprocess
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning", "ignore::torch.jit.TracerWarning")
 

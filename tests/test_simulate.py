@@ -12,7 +12,7 @@ import types
 import numpy as np
 import pytest
 
-from annotate.engine import Embedding, OnnxSamEngine, Prediction
+from annotate.engines import Embedding, OnnxSamEngine, Prediction
 from annotate.simulate import (
     ClassPrompt,
     Click,

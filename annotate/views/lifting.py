@@ -1,5 +1,5 @@
 """Prompts lifted through the scan surface (issue 10): a view's mask or brush stroke, as prompts
-and layers of the other views (annotate/surface.py does the geometry).
+and layers of the other views (annotate/views/surface.py does the geometry).
 
 A lifted entry names its source and nothing else: ``{"lift": {"view": S}, "class", "object"}`` in
 a target's points (first of its object) or ``{"lift": {"view": S, "stroke": id}, "class"}`` in
@@ -13,8 +13,8 @@ import hashlib
 
 import numpy as np
 
-from . import surface
-from .compose import _LRU, _packed, _unpacked, prompt_chain
+from annotate.views import surface
+from annotate.state.compose import _LRU, _packed, _unpacked, prompt_chain
 
 
 class Lifting:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import consistency
+from annotate.views import consistency
 
 
 class Propagation:

@@ -18,8 +18,8 @@ import numpy as np
 
 from hcdata.classes import IGNORE, body_prior_labels
 
-from .engines import Prediction
-from .engines.choice import choose
+from annotate.engines import Prediction
+from annotate.engines.choice import choose
 
 
 class _LRU(OrderedDict):
@@ -269,7 +269,7 @@ class Composer:
         else the garment-aware prior pass, else the body part map (255 where none says)."""
         px = self.pixels(view)
         if "base" not in px:
-            if self.use_prior and view in self.prelabels:  # a model's map (annotate/prelabel_sapiens.py)
+            if self.use_prior and view in self.prelabels:  # a model's map (annotate/prelabel/sapiens.py)
                 px["base"] = self.prelabels[view].copy()
             elif self.use_prior and px["parts"] is not None:
                 px["base"] = body_prior_labels(px["alpha"], px["parts"], px.get("prior"))

@@ -13,7 +13,7 @@ from pathlib import Path
 from hcdata import format as fmt
 from hcdata.renders import SAFE_NAME, list_scans
 
-from .prompts import AnnotationError, resolve_scan_dir
+from annotate.state.prompts import AnnotationError, resolve_scan_dir
 
 MAX_OPEN = 3
 

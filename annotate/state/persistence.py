@@ -20,7 +20,7 @@ from pathlib import Path
 from hcdata import format as fmt
 from hcdata import publish
 
-from .prompts import AnnotationError, dumps_strict, loads_strict
+from annotate.state.prompts import AnnotationError, dumps_strict, loads_strict
 
 JOURNAL_FILE = "prompts.journal"
 

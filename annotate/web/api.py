@@ -17,9 +17,9 @@ import numpy as np
 from hcdata import format as fmt
 from hcdata.classes import CLASS_NAMES, IGNORE, PALETTE
 
-from . import consistency
-from .prompts import DEFAULT_CARRY
-from .propagation import _view_cos
+from annotate.views import consistency
+from annotate.state.prompts import DEFAULT_CARRY
+from annotate.views.propagation import _view_cos
 
 FUSED_DIR = "labels_fused"  # written by `hcdata labels fuse`: same encoding as labels/
 FUSION_FILE = "fusion.json"

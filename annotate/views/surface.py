@@ -29,8 +29,8 @@ from hcdata.labels.surface import open_surface
 from hcdata.labels.surface import propagate_mask as _propagate_faces
 from hcdata.labels.surface import sample_points as _sample_points
 
-from .consistency import DEPTH_TOL, warp_labels
-from .engines.base import LONG_SIDE, LOW_RES, resized_shape
+from annotate.views.consistency import DEPTH_TOL, warp_labels
+from annotate.engines.base import LONG_SIDE, LOW_RES, resized_shape
 
 MIN_PIXELS = 12  # a projected mask smaller than this gives no prompt (a few grazing pixels)
 LOGIT = 10.0

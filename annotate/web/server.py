@@ -2,7 +2,7 @@
 
 Binds 127.0.0.1 only. Serves the scans of one renders folder (or one scan); every path is
 matched segment by segment against those scan ids and their view names, so nothing outside the
-scan folders (and annotate/static) is read, and writes go only to labels/ and annotation/
+scan folders (and annotate/web/static) is read, and writes go only to labels/ and annotation/
 through the Annotation objects. Every reply forbids framing (CSP frame-ancestors 'none',
 X-Frame-Options DENY) and the page may run only its own script (CSP script-src 'self').
 
@@ -36,10 +36,10 @@ from pathlib import Path
 
 from hcdata import format as fmt
 
-from .api import pack, review_state, session_info, view_state, view_summary
-from .engines import EngineError
-from .session import Annotation, AnnotationError
-from .workspace import Workspace
+from annotate.web.api import pack, review_state, session_info, view_state, view_summary
+from annotate.engines import EngineError
+from annotate.session import Annotation, AnnotationError
+from annotate.web.workspace import Workspace
 
 STATIC_DIR = Path(__file__).parent / "static"
 HOST = "127.0.0.1"
