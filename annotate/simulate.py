@@ -27,11 +27,11 @@ import numpy as np
 
 from hcdata.classes import IGNORE
 
-from annotate.engines import LONG_SIDE, LOW_RES, Embedding, Engine
+from annotate.engines import Embedding, Engine
 from annotate.engines.choice import choose
+from annotate.views.surface import mask_input_logits
 
 CAP = 20  # clicks per class per view (NoC papers)
-MASK_LOGIT = 8.0  # magnitude of the logits a binary mask becomes as a mask prompt
 
 
 @dataclass
@@ -114,21 +114,6 @@ def interior_points(mask: np.ndarray, n: int = 3, min_area: int = 4) -> list[Cli
     return out
 
 
-def mask_to_low_res(mask: np.ndarray, emb: Embedding, family: str) -> np.ndarray:
-    """An H×W boolean mask as the 256² logits SAM takes as ``mask_input``: SAM's low-res frame
-    covers the resized image in the top-left of the padded 1024² input; SAM2's covers the image
-    stretched to 1024²."""
-    out = np.full((LOW_RES, LOW_RES), -MASK_LOGIT, np.float32)
-    m = mask.astype(np.float32)
-    if family == "sam2":
-        rh = rw = LOW_RES
-    else:
-        rh, rw = (max(1, round(s * LOW_RES / LONG_SIDE)) for s in emb.resized)
-    small = cv2.resize(m, (rw, rh), interpolation=cv2.INTER_LINEAR)
-    out[:rh, :rw] = np.where(small >= 0.5, MASK_LOGIT, -MASK_LOGIT)
-    return out
-
-
 class _Object:
     """One class's prompt chain in a view."""
 
@@ -149,7 +134,7 @@ class _Object:
         labels = np.array([1.0 if p.positive else 0.0 for p in pts], np.float32)
         mask_input = self.low
         if mask_input is None and self.prompt.mask is not None and engine.family in ("sam", "sam2"):
-            mask_input = mask_to_low_res(self.prompt.mask, emb, engine.family)
+            mask_input = mask_input_logits(self.prompt.mask, np.ones_like(self.prompt.mask, bool), engine.family)
         try:
             sam = engine.family != "classical"
             box = {"box": self.prompt.box} if sam and self.prompt.box is not None else {}

@@ -18,7 +18,6 @@ from annotate.simulate import (
     Click,
     interior_points,
     iou,
-    mask_to_low_res,
     next_click,
     simulate_view,
 )
@@ -153,12 +152,14 @@ def test_prompts_applied_before_clicks_and_cost_nothing():
 
 
 def test_mask_prompt_round_trips_through_sam_frame():
+    from annotate.views.surface import mask_input_logits
+
     # mask -> 256² logits -> the engine's own low-res-to-image warp gives the mask back.
     h, w = 96, 128
     m = np.zeros((h, w), bool)
     m[20:70, 30:90] = True
     emb = Embedding({}, (h, w), (768, 1024))
-    low = mask_to_low_res(m, emb, "sam")
+    low = mask_input_logits(m, np.ones_like(m), "sam")
     back = OnnxSamEngine._low_res_to_image(types.SimpleNamespace(family="sam"), low, emb) > 0
     assert iou(back, m) > 0.97
     assert (low[192:] < 0).all()  # padding rows below the resized image stay background
