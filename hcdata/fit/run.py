@@ -260,27 +260,11 @@ def _died(args) -> FitScanResult:
 
 def fit_all(sources: list, opts: FitOptions, workers: int = 1, force: bool = False, on_result=None):
     """Fit every source (see fit_one); ``on_result(result, done, total)`` as results arrive."""
-    results: list[FitScanResult] = []
-    tasks = [(s, opts, force) for s in sources]
-    total = len(tasks)
-    if workers <= 1 or len(tasks) <= 1:
-        _worker_init(opts.size)
-        try:
-            for t in tasks:
-                results.append(_fit_task(t))
-                if on_result:
-                    on_result(results[-1], len(results), total)
-        finally:
-            _RENDERER.close()
-        return results
-    from hcdata.render.pool import imap_tolerant
+    from hcdata.render.pool import run_tasks
 
-    n = min(workers, len(tasks))
-    for r in imap_tolerant(_fit_task, tasks, n, _worker_init, (opts.size, max(1, (os.cpu_count() or 1) // n)), _died):
-        results.append(r)
-        if on_result:
-            on_result(r, len(results), total)
-    return results
+    tasks = [(s, opts, force) for s in sources]
+    return run_tasks(_fit_task, tasks, workers, _worker_init, (opts.size,), _died,
+                     lambda: _RENDERER.close(), on_result)[0]
 
 
 def options_json(opts: FitOptions) -> dict:

@@ -68,34 +68,11 @@ def ingest_all(frames: list[CaptureFrame], out_root: Path, opts: IngestOptions, 
     if on_result:
         for k, r in enumerate(results):
             on_result(r, k + 1, total)
-    tasks = [(f, out_root, opts) for f in todo]
-    fatal = None
-    if workers <= 1 or len(tasks) <= 1:
-        if tasks:
-            _init(opts.size)
-            try:
-                for t in tasks:
-                    results.append(_guarded(t))
-                    if on_result:
-                        on_result(results[-1], len(results), total)
-                    if results[-1].fatal:
-                        fatal = results[-1]
-                        break
-            finally:
-                _RENDERER.close()
-    else:
-        from hcdata.render.pool import imap_tolerant
+    from hcdata.render.pool import run_tasks
 
-        n = min(workers, len(tasks))
-        stream = imap_tolerant(_guarded, tasks, n, _init, (opts.size, max(1, (os.cpu_count() or 1) // n)), _died)
-        for r in stream:
-            results.append(r)
-            if on_result:
-                on_result(r, len(results), total)
-            if r.fatal:
-                fatal = r
-                stream.close()
-                break
+    tasks = [(f, out_root, opts) for f in todo]
+    results, fatal = run_tasks(_guarded, tasks, workers, _init, (opts.size,), _died,
+                               lambda: _RENDERER.close(), on_result, results, total)
     _write_failures(out_root, frames, results)
     if fatal is not None:
         raise OSError(f"{fatal.reason}; stopped (a rerun skips finished entries)")

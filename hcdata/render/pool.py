@@ -53,3 +53,41 @@ def imap_tolerant(fn: Callable, tasks: Iterable, workers: int, initializer: Call
                 except BrokenProcessPool:
                     r = dead(t)
             yield r
+
+
+def run_tasks(fn: Callable, tasks: list, workers: int, initializer: Callable, initargs: tuple,
+              dead: Callable, close: Callable[[], None], on_result: Callable | None = None,
+              results: list | None = None, total: int | None = None) -> tuple[list, object]:
+    """Run ``fn`` over ``tasks``: here (one worker or one task: ``initializer(*initargs)``, then
+    ``close()``) or in :func:`imap_tolerant` (each worker gets ``(*initargs, threads)``, the
+    cores shared among them). Results are appended to ``results`` as they finish and passed to
+    ``on_result(result, done, total)``; the first with a true ``fatal`` stops the run (tasks in
+    flight finish, no new one starts). Returns (results, that fatal result or None)."""
+    results = [] if results is None else results
+    total = len(tasks) if total is None else total
+
+    def take(r) -> bool:
+        results.append(r)
+        if on_result:
+            on_result(r, len(results), total)
+        return bool(getattr(r, "fatal", False))
+
+    if not tasks:
+        return results, None
+    if workers <= 1 or len(tasks) <= 1:
+        initializer(*initargs)
+        try:
+            for t in tasks:
+                r = fn(t)
+                if take(r):
+                    return results, r
+        finally:
+            close()
+        return results, None
+    n = min(workers, len(tasks))
+    stream = imap_tolerant(fn, tasks, n, initializer, (*initargs, max(1, (mp.cpu_count() or 1) // n)), dead)
+    for r in stream:
+        if take(r):
+            stream.close()  # waits for the tasks in flight; starts no more
+            return results, r
+    return results, None

@@ -337,35 +337,11 @@ def render_all(sources: list, out_root: Path, opts: RenderOptions, workers: int 
     if on_result:
         for r in results:
             on_result(r, len(results), total)
-    size = (opts.rig.width, opts.rig.height)
-    tasks = [(s, out_root, opts) for s in todo]
-    fatal = None
-    if workers <= 1 or len(tasks) <= 1:
-        _worker_init(*size)
-        try:
-            for t in tasks:
-                results.append(_render_guarded(t))
-                if on_result:
-                    on_result(results[-1], len(results), total)
-                if results[-1].fatal:
-                    fatal = results[-1]
-                    break
-        finally:
-            _WORKER_RENDERER.close()
-    elif tasks:
-        from .pool import imap_tolerant
+    from .pool import run_tasks
 
-        n = min(workers, len(tasks))
-        gl_threads = max(1, (os.cpu_count() or 1) // n)
-        stream = imap_tolerant(_render_guarded, tasks, n, _worker_init, (*size, gl_threads), _worker_died)
-        for r in stream:
-            results.append(r)
-            if on_result:
-                on_result(r, len(results), total)
-            if r.fatal:
-                fatal = r
-                stream.close()  # waits for the scans in flight; starts no more
-                break
+    tasks = [(s, out_root, opts) for s in todo]
+    results, fatal = run_tasks(_render_guarded, tasks, workers, _worker_init, (opts.rig.width, opts.rig.height),
+                               _worker_died, lambda: _WORKER_RENDERER.close(), on_result, results, total)
     note = _write_failures(out_root, sources, results)
     if fatal is not None:
         done = sum(r.status == "rendered" for r in results)
