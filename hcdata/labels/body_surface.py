@@ -20,10 +20,10 @@ from scipy.spatial import cKDTree
 
 from hcdata import format as fmt
 from hcdata.classes import IGNORE
-from hcdata.geometry import pixel_rays, unproject_depth
+from hcdata.geometry import unproject_depth
 from hcdata.renders import RenderedScan
 
-from .surface import MIN_WEIGHT, LabelsError
+from .surface import LabelsError, view_weights
 
 
 @dataclass
@@ -56,12 +56,7 @@ class BodySurface:
 
     def pixel_weights(self, view: str) -> np.ndarray:
         """|cos(ray, body normal)| (floored) where a vertex was assigned, 0 elsewhere."""
-        ids = self.face_ids(view)
-        cam = self.scan.camera(view)
-        rays = pixel_rays(cam.K, cam.width, cam.height) @ cam.w2c[:3, :3]
-        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-        cos = np.abs(np.einsum("hwc,hwc->hw", rays, self.scan.read(view, "body_normal")))
-        return np.where(ids > 0, np.maximum(cos, MIN_WEIGHT), 0.0).astype(np.float32)
+        return view_weights(self.scan, view, self.face_ids(view), "body_normal")
 
     @cached_property
     def adjacency(self) -> sparse.csr_matrix:

@@ -28,6 +28,17 @@ from hcdata.renders import RenderedScan
 MIN_WEIGHT = 0.05
 
 
+
+def view_weights(scan, view: str, ids: np.ndarray, normal_pass: str) -> np.ndarray:
+    """H×W float32 vote weight of a view: |cos(ray, normal)| from the world-space normal pass
+    ``normal_pass`` where ``ids`` > 0 (floored at MIN_WEIGHT: grazing pixels still vote), 0
+    elsewhere."""
+    cam = scan.camera(view)
+    rays = pixel_rays(cam.K, cam.width, cam.height) @ cam.w2c[:3, :3]  # camera -> world dirs
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    cos = np.abs(np.einsum("hwc,hwc->hw", rays, scan.read(view, normal_pass)))
+    return np.where(ids > 0, np.maximum(cos, MIN_WEIGHT), 0.0).astype(np.float32)
+
 class LabelsError(ValueError):
     """A scan or label file that label fusion cannot use (one line naming the file)."""
 
@@ -59,11 +70,7 @@ class ScanSurface:
         ids = self.face_ids(view)
         if "normal" not in self.scan.passes:
             return (ids > 0).astype(np.float32)
-        cam = self.scan.camera(view)
-        rays = pixel_rays(cam.K, cam.width, cam.height) @ cam.w2c[:3, :3]  # camera -> world dirs
-        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-        cos = np.abs(np.einsum("hwc,hwc->hw", rays, self.scan.read(view, "normal")))
-        return np.where(ids > 0, np.maximum(cos, MIN_WEIGHT), 0.0).astype(np.float32)
+        return view_weights(self.scan, view, ids, "normal")
 
     @cached_property
     def adjacency(self) -> sparse.csr_matrix:
