@@ -231,18 +231,13 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
         self._op(("remove", view, lst, index, item))
 
     def _set(self, view: str, field: str, key, value) -> None:
-        from annotate.state.undo import MISSING
+        from annotate.state.undo import get_field, set_field
 
         vs = self.state["views"][view]
-        old = vs[field] if key is None else vs[field].get(key, MISSING)
+        old = get_field(vs, field, key)
         if old == value:
             return
-        if key is None:
-            vs[field] = value
-        elif value is MISSING:
-            vs[field].pop(key, None)
-        else:
-            vs[field][key] = value
+        set_field(vs, field, key, value)
         self._op(("set", view, field, key, old, value))
 
     def _commit(self) -> list[str]:

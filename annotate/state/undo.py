@@ -31,11 +31,13 @@ class Entry:
         return list(dict.fromkeys(op[1] for op in self.ops))
 
 
-def _get(vs: dict, fld: str, key):
+def get_field(vs: dict, fld: str, key):
+    """``vs[fld]``, or ``vs[fld][key]`` (MISSING when absent) when a key is given."""
     return vs[fld] if key is None else vs[fld].get(key, MISSING)
 
 
-def _set(vs: dict, fld: str, key, value) -> None:
+def set_field(vs: dict, fld: str, key, value) -> None:
+    """The inverse of :func:`get_field`: MISSING removes the key."""
     if key is None:
         vs[fld] = value
     elif value is MISSING:
@@ -51,9 +53,9 @@ def apply(views: dict, op, forward: bool) -> bool:
     if kind == "set":
         _k, _v, fld, key, old, new = op
         want, put = (old, new) if forward else (new, old)
-        if _get(vs, fld, key) != want:
+        if get_field(vs, fld, key) != want:
             return False
-        _set(vs, fld, key, put)
+        set_field(vs, fld, key, put)
         return True
     lst = vs[op[2]]
     item = op[-1]
