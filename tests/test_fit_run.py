@@ -164,6 +164,12 @@ def test_pack_counts_scans_without_body_or_labels(tmp_path):
     assert rep.no_body == ["h1"] and sorted(rep.no_labels) == ["h0", "h1"]
     text = "\n".join(rep.lines())
     assert "1 of 2 packed scans have no body prior" in text and "2 of 2 packed scans have no labelled pixel" in text
+    # the manifest says where each body came from (the fit report beside body_fit.obj names the model)
+    bodies = {sid: e["body"] for sid, e in json.loads((tmp_path / "shards" / "index.json").read_text())["scans"].items()}
+    assert bodies["h1"] == {"origin": "none"}
+    fit_rep = json.loads((tmp_path / "scans" / "h0" / FIT_REPORT_FILE).read_text())
+    assert bodies["h0"]["origin"] == "hcdata fit" and bodies["h0"]["model"] == fit_rep["model"]
+    assert bodies["h0"]["scan_to_body_median"] >= 0 and bodies["h0"]["misaligned"] is False
 
 
 def test_annotate_auto_without_a_body_says_what_to_run(tmp_path):

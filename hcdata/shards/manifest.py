@@ -6,6 +6,7 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import json
+import math
 import os
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -75,10 +76,33 @@ def entry_layout(meta: dict) -> str:
     return str((meta.get("source") or {}).get("layout") or "")
 
 
+def body_record(meta: dict) -> dict:
+    """Where an entry's body came from and how well it sits, from its meta.json ``body``
+    (docs/format.md; values type-checked, the file is data): ``origin`` none | supplied |
+    hcdata fit, the fit's ``model`` and ``model_version``, ``scan_to_body`` median / p95
+    (normalized units), ``misaligned``."""
+    b = meta.get("body")
+    if not isinstance(b, dict) or not b:
+        return {"origin": "none"}
+
+    def text(v):
+        return v[:64] if isinstance(v, str) else None
+
+    def num(v):
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+
+    s2b = b.get("scan_to_body") if isinstance(b.get("scan_to_body"), dict) else {}
+    out = {"origin": text(b.get("origin")) or "supplied", "kind": text(b.get("kind")),
+           "model": text(b.get("model")), "model_version": text(b.get("model_version")),
+           "scan_to_body_median": num(s2b.get("median")), "scan_to_body_p95": num(s2b.get("p95")),
+           "misaligned": b.get("misaligned") is True}
+    return {k: v for k, v in out.items() if v is not None}
+
+
 def scan_entry(s: LoadedScan, shard: str) -> dict:
     return {"shard": shard, "split": None, "views": s.views, "tiers": s.tiers, "n_views": len(s.views),
             "height": s.height, "width": s.width, "passes": s.passes, "labelled_views": s.labelled,
-            "label_source": s.label_source, "layout": entry_layout(s.meta),
+            "label_source": s.label_source, "layout": entry_layout(s.meta), "body": body_record(s.meta),
             "rig": rig_id(s.meta.get("rig")), "source_digest": source_digest(s.sources),
             "packed_at": fmt.utc_now()}
 
