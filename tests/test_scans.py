@@ -251,3 +251,17 @@ def test_discover_generic(tmp_path, man):
 def test_discover_missing_root(tmp_path):
     with pytest.raises(ScanError):
         discover_scans(tmp_path / "nothing")
+
+
+def test_a_side_json_that_is_not_named_like_a_fit_is_not_a_body(tmp_path):
+    """A scan folder with its mesh and a labels.json / metadata.json: no body (those are not
+    SMPL-X params); a file named like a fit still is one."""
+    d = tmp_path / "s1"
+    d.mkdir()
+    (d / "mesh.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    (d / "labels.json").write_text("{}")
+    (s,) = discover_scans(tmp_path)
+    assert s.error is None and s.body_path is None
+    (d / "smplx_param.json").write_text("{}")
+    (s,) = discover_scans(tmp_path)
+    assert s.error is None and s.body_path == d / "smplx_param.json"

@@ -10,7 +10,8 @@ Layouts (docs/body.md has the details):
            ``model`` folder)
   2k2k     ``<id>/<id>.ply`` + an SMPL-X ``.json`` in the same folder or a parallel folder
   generic  ``<id>/`` holding exactly one mesh (obj/ply/glb/gltf/off/stl) and optionally a body
-           file (params .pkl/.json/.npz, or a body mesh named body.*, smpl*.*, smplx*.*)
+           file (params .pkl/.json/.npz named like a fit — smpl*, body*, *param*, *fit*, or the
+           scan's id or mesh stem —, or a body mesh named body.*, smpl*.*, smplx*.*)
 
 In every layout a scan folder may also hold ``body_fit.obj`` + ``body_fit.json``, written by
 `hcdata fit`: the fitted body is used when the scan has no other body (a supplied fit wins), and
@@ -117,9 +118,9 @@ def _generic(scan_dir: Path, body_dirs: list[Path]) -> ScanSource:
         return ScanSource(sid, "generic", None,
                           error=f"{scan_dir}: ambiguous, {len(scan_meshes)} meshes ({names}); keep one")
     mesh = scan_meshes[0]
-    params = _param_files(scan_dir)
-    if len(params) > 1:  # several side files: only the ones named like a body fit count
-        params = [p for p in params if _PARAMS_HINT_RE.search(p.stem)]
+    # Side files count as body params only when named like a fit (smplx_param.pkl, body.json,
+    # <id>.npz): a scan folder also holds labels.json, metadata.json, ... that are not bodies.
+    params = [p for p in _param_files(scan_dir) if _PARAMS_HINT_RE.search(p.stem) or p.stem in (sid, mesh.stem)]
     cands = [(p, _kind_from_name(p)) for p in params] + [(p, "mesh") for p in body_meshes
                                                          if p.name != FIT_BODY_FILE]
     if len(cands) > 1:
