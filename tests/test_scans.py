@@ -265,3 +265,21 @@ def test_a_side_json_that_is_not_named_like_a_fit_is_not_a_body(tmp_path):
     (d / "smplx_param.json").write_text("{}")
     (s,) = discover_scans(tmp_path)
     assert s.error is None and s.body_path == d / "smplx_param.json"
+
+
+def test_a_scan_made_of_symlinks_keeps_its_texture(man, tmp_path):
+    """Dataset folders are often assembled from symlinks; the texture must still load (trimesh 5
+    refuses assets whose resolved path leaves the folder), while an mtl naming ../ stays refused."""
+    src = write_textured_obj(man, tmp_path / "store" / "s1", "s1")
+    linked = tmp_path / "scans" / "s1"
+    linked.mkdir(parents=True)
+    for f in src.parent.iterdir():
+        (linked / f.name).symlink_to(f)
+    direct, via_links = load_scan_mesh(src), load_scan_mesh(linked / "s1.obj")
+    assert direct.texture is not None and direct.texture.shape == (64, 96, 3)
+    np.testing.assert_array_equal(via_links.texture, direct.texture)
+
+    from hcdata.scans.mesh import _ScanFolderResolver
+
+    with pytest.raises(ValueError):
+        _ScanFolderResolver(linked / "s1.obj").absolute("../../store/s1/material0.png")

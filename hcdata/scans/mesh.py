@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 import trimesh
@@ -73,6 +73,19 @@ def _check_image(path: Path, image: Path) -> None:
         raise ScanError(path, f"texture {image.name} is corrupt or truncated ({type(e).__name__}: {e})") from None
 
 
+class _ScanFolderResolver(trimesh.resolvers.FilePathResolver):
+    """Assets (mtl, textures) named inside the scan folder, followed through symlinks. trimesh 5
+    refuses an asset whose *resolved* path leaves the folder, so a scan whose files are symlinks
+    (a common way to assemble a dataset folder) silently lost its textures; the name itself is
+    still checked: no absolute path, no '..'."""
+
+    def absolute(self, name: str) -> Path:
+        rel = PurePosixPath(name.strip().replace("\\", "/"))
+        if rel.is_absolute() or ".." in rel.parts:
+            raise ValueError(f"{name!r} names a file outside the scan folder")
+        return Path(self.parent) / rel
+
+
 def _read_obj(path: Path):
     """trimesh.load, but an OBJ that is not UTF-8 (a Latin-1 comment or name) is read as Latin-1
     instead of failing on trimesh's optional charset_normalizer import; None = load normally."""
@@ -84,8 +97,7 @@ def _read_obj(path: Path):
         pass
     import io
     text = raw.decode("latin-1").encode("utf-8")
-    return trimesh.load(io.BytesIO(text), file_type="obj", process=False,
-                        resolver=trimesh.resolvers.FilePathResolver(path))
+    return trimesh.load(io.BytesIO(text), file_type="obj", process=False, resolver=_ScanFolderResolver(path))
 
 
 def _image_rgb(img, factor=None) -> np.ndarray:
@@ -163,7 +175,7 @@ def load_scan_mesh(path: str | Path) -> ScanMesh:
     try:
         loaded = _read_obj(path) if path.suffix.lower() == ".obj" else None
         if loaded is None:
-            loaded = trimesh.load(path, process=False)
+            loaded = trimesh.load(path, process=False, resolver=_ScanFolderResolver(path))
     except Exception as e:  # trimesh raises many types for broken files
         raise ScanError(path, f"unreadable mesh ({type(e).__name__}: {e})") from None
     if isinstance(loaded, trimesh.Scene):
