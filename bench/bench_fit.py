@@ -183,20 +183,8 @@ def devdata(args, work: Path) -> None:
         for f in d.iterdir():
             if f.suffix in (".obj", ".mtl", ".png"):
                 shutil.copy(f, out / f.name)
-        # Per-face labels in the file's f-line order reach the loaded mesh scrambled for this
-        # multi-material OBJ (the loader regroups it), so match each loaded triangle to the file
-        # triangle with the same centroid and store the labels in the loaded order.
-        from scipy.spatial import cKDTree
-
-        from hcdata.body import read_obj_vertices_faces
-        from hcdata.scans import load_scan_mesh
-
-        fv, ff = read_obj_vertices_faces(out / "mesh.obj")
-        m = load_scan_mesh(out / "mesh.obj")
-        dist, idx = cKDTree(fv[ff].mean(1)).query(np.asarray(m.vertices)[m.faces].mean(1))
-        lab = np.load(d / "face_labels_sapiens28.npy")[idx]
-        lab[dist > 1e-6] = 255
-        np.save(out / "mesh.labels.npy", lab.astype(np.uint8))
+        # per-triangle ground truth in the order of the f lines (hcdata/render/gt_labels.py)
+        shutil.copy(d / "face_labels_sapiens28.npy", out / "mesh.labels.npy")
     res, wall = fit(dev, args.model, args.workers)
     render(dev, work / "r_dev", args.size, args.workers)
     cmd = [sys.executable, "-m", "hcdata", "annotate", "--renders", str(work / "r_dev"), "--auto"]
