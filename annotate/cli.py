@@ -82,7 +82,7 @@ def annotate_command(
         engine = make_engine(encoder, decoder, models, threads, model=model, classical=classical)
         if prelabel is not None and no_prior:
             raise PrelabelError("--prelabel and --no-prior exclude each other")
-        model = SapiensSegmenter.load(prelabel, threads) if prelabel is not None else None
+        segmenter = SapiensSegmenter.load(prelabel, threads) if prelabel is not None else None
     except (AnnotationError, EngineError, FormatError, PrelabelError) as e:
         fail(e)
 
@@ -90,10 +90,10 @@ def annotate_command(
         ann = Annotation(scan_dir, engine, views=views, cache_dir=cache, prior=not no_prior,
                          depth_tol=consistency.DEPTH_TOL if depth_tol is None else depth_tol,
                          autosave=not headless, resume=not (fresh or auto))
-        if model is not None:
-            ann.prelabels = prelabel_views(model, ann.scan, ann.views)
+        if segmenter is not None:
+            ann.prelabels = prelabel_views(segmenter, ann.scan, ann.views)
         ann.record["label_source"] = "auto" if auto else "manual"
-        ann.record["prelabel"] = prelabel_record(ann.scan.passes, not no_prior, model)
+        ann.record["prelabel"] = prelabel_record(ann.scan.passes, not no_prior, segmenter)
         return ann
 
     typer.echo(f"engine: {engine.name}  ({engine.source})", err=True)
