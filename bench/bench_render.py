@@ -65,14 +65,14 @@ def time_ours(src, opts, out) -> float:
 def naive_ms_per_view(src, opts, out, n_views: int) -> float:
     """Same work per view, but the renderer is created and destroyed for each view."""
     from hcdata.body import load_body
-    from hcdata.render.run import _body_surface, _scan_surface, normalization_for
+    from hcdata.render.run import _scan_surface, body_surface, normalization_for
     from hcdata.render.rig import build_cameras
 
     sm = load_scan_mesh(src.mesh_path)
     norm = normalization_for(sm.vertices)
     scan, _ = _scan_surface(sm, norm)
     body_n = load_body(src.body_path).transformed(norm.matrix)
-    body = _body_surface(body_n)
+    body = body_surface(body_n)
     cams = build_cameras(opts.rig, scan.vertices)[:n_views]
     passes = opts.resolved_passes(True)
     t, c0 = time.perf_counter(), time.process_time()
@@ -92,13 +92,13 @@ def naive_ms_per_view(src, opts, out, n_views: int) -> float:
 
 def gl_only_ms_per_view(src, opts) -> float:
     from hcdata.body import load_body
-    from hcdata.render.run import _body_surface, _scan_surface, normalization_for
+    from hcdata.render.run import _scan_surface, body_surface, normalization_for
     from hcdata.render.rig import build_cameras
 
     sm = load_scan_mesh(src.mesh_path)
     norm = normalization_for(sm.vertices)
     scan, _ = _scan_surface(sm, norm)
-    body = _body_surface(load_body(src.body_path).transformed(norm.matrix))
+    body = body_surface(load_body(src.body_path).transformed(norm.matrix))
     cams = build_cameras(opts.rig, scan.vertices)
     with FaceIdRenderer(opts.rig.width, opts.rig.height) as r:
         r.set_mesh("scan", scan.vertices, scan.faces, False)

@@ -165,7 +165,7 @@ def render_labels(surf: ScanSurface, labels: np.ndarray, view: str, background: 
 
 
 def propagate_mask(scan: RenderedScan, view: str, mask: np.ndarray, targets: list[str] | None = None,
-                   n_points: int = 3, min_share: float = 0.5, rings: int = 2, seed: int = 0,
+                   n_points: int = 3, min_share: float = 0.5, rings: int = 2,
                    surf: ScanSurface | None = None, min_pixels: int = 1) -> dict[str, dict]:
     """A mask in one view -> the triangles it covers -> their mask and prompt points in each target.
 
@@ -177,7 +177,7 @@ def propagate_mask(scan: RenderedScan, view: str, mask: np.ndarray, targets: lis
     ``{"mask": H×W bool, "seen": H×W bool (target pixels on triangles ``view`` saw, in the mask
     or not), "points": k×2 float (x, y) pixel centres}``; points are :func:`sample_points` of
     the mask (the first the interior-most pixel). ``surf``: an open ScanSurface to reuse (its
-    per-view ids are cached); ``seed`` is kept for callers, the points are deterministic.
+    per-view ids are cached). The points are deterministic.
     """
     surf = surf if surf is not None else open_surface(scan)
     ids = surf.face_ids(view)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hcdata import __version__, format as fmt, geometry
+from hcdata.body.load import body_origin
 from hcdata.renders import Camera, Normalization
 
 from . import shading
@@ -75,15 +76,6 @@ def _scan_surface(scan_mesh, norm: Normalization) -> tuple[shading.Surface, bool
 
 def body_surface(body) -> shading.Surface:
     return shading.Surface.from_arrays(body.vertices, body.faces, vertex_labels=np.asarray(body.parts, np.uint8))
-
-
-_body_surface = body_surface  # the name bench/bench_render.py imports
-
-
-def _body_origin(path) -> dict:
-    from hcdata.body.load import body_origin
-
-    return body_origin(path)
 
 
 def _load_body(source, opts: RenderOptions):
@@ -167,10 +159,11 @@ def _render_claimed(source, out_root: Path, opts: RenderOptions, renderer) -> Sc
         if dist.get("misaligned"):
             warnings.append(f"body fit looks misaligned: scan-to-body distance median "
                             f"{dist['median']:.3f}, p95 {dist['p95']:.3f} (normalized units)")
+        origin = body_origin(source.body_path)  # reads the fit report once; meta and source both show it
         body_meta = {"kind": body.kind, "topology": body.topology, "n_vertices": int(len(body.vertices)),
                      "scan_to_body": {k: float(v) for k, v in dist.items() if k != "misaligned"},
                      "misaligned": bool(dist.get("misaligned", False)),
-                     **_body_origin(source.body_path),
+                     **origin,
                      "joints": {k: np.asarray(v).tolist() for k, v in joints.items()}}
     body_surf = body_surface(body) if body is not None else None
     gt_path = find_gt_file(source.mesh_path)
@@ -224,7 +217,7 @@ def _render_claimed(source, out_root: Path, opts: RenderOptions, renderer) -> Sc
                 "mesh_sha256": fmt.sha256_file(Path(source.mesh_path)),
                 "body": None if body is None else {
                     "kind": body.kind, "path": str(source.body_path),
-                    "sha256": fmt.sha256_file(Path(source.body_path)), **_body_origin(source.body_path)},
+                    "sha256": fmt.sha256_file(Path(source.body_path)), **origin},
                 "gt_labels": None if gt_path is None else {
                     "path": str(gt_path), "sha256": fmt.sha256_file(gt_path)},
             },
