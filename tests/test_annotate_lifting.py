@@ -152,3 +152,31 @@ def test_lifted_brush_stroke_paints_the_same_surface(toy):
     assert not (ann.labels("full_180") == CLASS_ID["Apparel"]).any()
     ann.undo("full_000")  # one edit: the stroke and its lifted copies
     assert not (ann.labels("full_090") == CLASS_ID["Apparel"]).any()
+
+
+def test_lifted_mask_keeps_sams_answer_only_where_it_agrees_with_the_projection():
+    """SAM's answer to a lifted prompt against the projected mask: kept at IoU >= LIFT_AGREE,
+    else the projection is the mask (a foot lifted into a view where SAM answers with the shoe);
+    the projection is one more candidate either way, with the lifted mask prompt as its logits."""
+    from annotate.engines import Prediction
+    from annotate.state.compose import LIFT_AGREE, with_projection
+
+    region = np.ones((20, 20), bool)
+    proj = np.zeros((20, 20), bool)
+    proj[5:15, 5:15] = True  # 100 px
+    lp = surface.MaskPrompt(np.array([[10.5, 10.5]]), np.ones(1, np.float32), proj, region,
+                            np.full((256, 256), 7.0, np.float32))
+
+    def pred_with(mask):
+        return Prediction([np.zeros_like(mask), mask], [0.1, 0.9], np.zeros((2, 256, 256), np.float32), 1)
+
+    close = proj.copy()
+    close[5:15, 15:17] = True  # IoU 100/120
+    shoe = np.zeros((20, 20), bool)
+    shoe[0:20, 0:10] = True  # IoU 50/250 with the projection
+    assert 100 / 120 >= LIFT_AGREE > 50 / 250
+    kept = with_projection(pred_with(close), lp, region)
+    assert kept.best == 1 and kept.n == 3 and np.array_equal(kept.mask(2), proj)
+    swapped = with_projection(pred_with(shoe), lp, region)
+    assert swapped.best == 2 and np.array_equal(swapped.mask(swapped.best), proj)
+    assert (swapped.low_res[2] == 7.0).all()  # a click there continues from the lifted prompt

@@ -108,6 +108,26 @@ def chain_inputs(chain: tuple, lifted=None) -> tuple[np.ndarray, np.ndarray, np.
     return coords, labels, box
 
 
+# A lifted object's mask in a view nobody has clicked yet: SAM decodes the projected mask's
+# prompt, and its answer is kept only where it agrees with the projection (IoU at least this);
+# else the projection itself is the mask. Small parts (a foot, an ankle of skin) come back from
+# SAM as the shoe or the whole leg, and the annotator never sees the views they land in.
+LIFT_AGREE = 0.5
+
+
+def with_projection(pred: Prediction, lp, region: np.ndarray) -> Prediction:
+    """``pred`` (SAM's answer to a lifted prompt ``lp``) with the projected mask itself as one
+    more candidate, the chosen one when SAM's choice disagrees with it (IoU < LIFT_AGREE); the
+    "next mask" key cycles through it too."""
+    proj = lp.mask & region
+    m = pred.mask(pred.best)
+    agree = int((m & proj).sum()) / max(int((m | proj).sum()), 1)
+    n = pred.n
+    low = np.concatenate([pred.low_res, lp.mask_input[None].astype(pred.low_res.dtype)], 0)
+    return Prediction(None, np.append(pred.scores, 0.0), low, pred.best if agree >= LIFT_AGREE else n,
+                      make=lambda i: proj if i == n else pred.mask(i), n=n + 1)
+
+
 class ObjectMasks:
     """One object's result for its current chain: candidate count, SAM's pick, and the candidate
     masks made so far, bit-packed (an object costs H·W/8 bytes, not a K×H×W prediction)."""
@@ -202,6 +222,8 @@ class Composer:
             # the candidate the class means (engines/choice.py); the chain continues from it
             pred.best = choose(pred, int(pts[0]["class"]), region,
                                self.base_labels(view) if self.use_prior else None)
+            if i == 0 and chain[0][0] == "lift":
+                pred = with_projection(pred, lifted(chain[0]), region)
             low = pred.low_res[pred.best].copy()  # not a view: it would pin all K candidates
             self._low.put((view, chain[: i + 1]), low)
         return pred
