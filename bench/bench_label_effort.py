@@ -64,6 +64,8 @@ from annotate.engines import make_engine  # noqa: E402
 from annotate.state.prompts import select_views  # noqa: E402
 from annotate.views.propagation import _view_cos  # noqa: E402
 from annotate.simulate import CAP, ClassPrompt, Click, interior_points, simulate_view  # noqa: E402
+from annotate.simulate_session import Truth, miou  # noqa: E402
+from annotate.simulate_session import confusion as scan_confusion  # noqa: E402
 from annotate.views.surface import mask_box  # noqa: E402
 from hcdata.classes import CLASS_NAMES, IGNORE, NUM_CLASSES, body_prior_labels  # noqa: E402
 from hcdata.renders import load_scan  # noqa: E402
@@ -214,15 +216,7 @@ class ScanData:
 
 def scan_miou(sd: ScanData, maps: dict[str, np.ndarray]) -> float:
     """Mean over the scan's ground-truth classes of IoU pooled over its views (scan pixels)."""
-    conf = np.zeros((NUM_CLASSES, 256), np.int64)
-    for v in sd.views:
-        p = sd.px[v]
-        g, m = p["gt"][p["valid"]].astype(np.int64), maps[v][p["valid"]].astype(np.int64)
-        conf += np.bincount(g * 256 + m, minlength=NUM_CLASSES * 256).reshape(NUM_CLASSES, 256)
-    present = np.flatnonzero(conf.sum(1))
-    inter = conf[present, present]
-    union = conf[present].sum(1) + conf[:, present].sum(0) - inter
-    return float(np.mean(inter / union))
+    return miou(confusion(sd, maps))
 
 
 # ---------------------------------------------------------------- one simulated annotation
@@ -404,12 +398,8 @@ def make_engines(specs: list[tuple[str, str | None, str | None]], threads: int =
 
 
 def confusion(sd: ScanData, maps: dict[str, np.ndarray]) -> np.ndarray:
-    conf = np.zeros((NUM_CLASSES, 256), np.int64)
-    for v in sd.views:
-        p = sd.px[v]
-        g, m = p["gt"][p["valid"]].astype(np.int64), maps[v][p["valid"]].astype(np.int64)
-        conf += np.bincount(g * 256 + m, minlength=NUM_CLASSES * 256).reshape(NUM_CLASSES, 256)
-    return conf
+    return scan_confusion(Truth({v: sd.px[v]["gt"] for v in sd.views},
+                                {v: sd.px[v]["valid"] for v in sd.views}), maps)
 
 
 def bench_scan(job) -> dict:

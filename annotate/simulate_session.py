@@ -1,0 +1,215 @@
+"""A simulated annotator that labels a whole scan through the real session (:class:`Annotation`).
+
+annotate/simulate.py is the per-object protocol of the interactive-segmentation papers (RITM:
+every class of every view clicked to an IoU target, view after view). A person labelling a scan
+in this tool works differently: all 8 views are on screen, each click is carried into the other
+views (the tool's defaults: the clicked object's mask lifted through the scan surface and decoded
+there by SAM), and they click where the scan is most wrong until it is good enough. This module
+is that annotator, measured the way the effort goal is stated: clicks per scan until the scan's
+mIoU over its views reaches a target.
+
+The next click (:func:`next_scan_click`): over every view, every ground-truth class g and every
+8-connected region of pixels that are g in the ground truth but not in the label map, the
+region's gain in scan mIoU if it were fixed is computed exactly from the pooled confusion matrix
+(g gains the region's pixels; each class the map shows there loses them as false positives). The
+largest gain wins (ties: view order, then class id, then the region's first pixel); the click
+lands on the region's interior-most pixel (exact Euclidean distance transform, the RITM rule). It
+is a positive click for g, unless a mask of the class shown there lies above g's mask in that
+view's overlap order (a positive g would be hidden under it): then a negative click for that
+class. A click the annotator already made (same view, class, sign, within a pixel) is not
+repeated: the next best region is taken, as a person moves on when a click did not help.
+
+Everything goes through ``Annotation.click``, with no flags by default, i.e. the UI's defaults
+(prompts.DEFAULT_CARRY); ``propagate=False`` makes a per-image tool (nothing reaches other views).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from hcdata.classes import IGNORE, NUM_CLASSES
+
+CAP = 60  # clicks per scan (the cap the effort goal's first measurement used)
+GIVE_UP = 2  # undone clicks on a class before the annotator stops clicking it (brush work)
+
+
+@dataclass
+class Truth:
+    """Ground truth of a scan's views: class maps (IGNORE = not scored) and the scored pixels."""
+
+    gt: dict[str, np.ndarray]
+    valid: dict[str, np.ndarray]
+
+    @classmethod
+    def from_maps(cls, gt: dict[str, np.ndarray], alpha: dict[str, np.ndarray]) -> "Truth":
+        g = {v: np.where(alpha[v], m, IGNORE).astype(np.uint8) for v, m in gt.items()}
+        return cls(g, {v: alpha[v].astype(bool) & (g[v] != IGNORE) for v in g})
+
+
+def confusion(truth: Truth, maps: dict[str, np.ndarray]) -> np.ndarray:
+    """NUM_CLASSES × 256 pixel counts (ground truth × label map) pooled over the views."""
+    conf = np.zeros((NUM_CLASSES, 256), np.int64)
+    for v, g in truth.gt.items():
+        ok = truth.valid[v]
+        conf += np.bincount(g[ok].astype(np.int64) * 256 + maps[v][ok],
+                            minlength=NUM_CLASSES * 256).reshape(NUM_CLASSES, 256)
+    return conf
+
+
+def miou(conf: np.ndarray) -> float:
+    """Mean over the classes present in the ground truth of their pooled IoU."""
+    present = np.flatnonzero(conf.sum(1))
+    inter = conf[present, present].astype(np.float64)
+    union = conf[present].sum(1) + conf[:, present].sum(0) - inter
+    return float(np.mean(inter / union)) if len(present) else 1.0
+
+
+@dataclass
+class ScanClick:
+    view: str
+    x: float
+    y: float
+    positive: bool
+    cls: int
+    gain: float  # the region's exact gain in scan mIoU, were it fixed
+    undone: bool = False  # the click lowered the scan mIoU and the annotator undid it
+
+
+def _error_mask(truth: Truth, maps: dict[str, np.ndarray], view: str, g: int) -> np.ndarray:
+    return truth.valid[view] & (truth.gt[view] == g) & (maps[view] != g)
+
+
+def _regions(conf: np.ndarray, err_of, classes) -> list[tuple[float, int, int, tuple[int, int]]]:
+    """(gain in scan mIoU, class g, region index, first pixel) per error region of one view:
+    ``err_of(g)`` is the view's mask of pixels that are g but not shown as g."""
+    present = conf.sum(1) > 0
+    inter = np.diag(conf[:, :NUM_CLASSES]).astype(np.float64)
+    union = (conf.sum(1) + conf[:, :NUM_CLASSES].sum(0) - inter).astype(np.float64)
+    safe = np.where(union > 0, union, 1.0)
+    out = []
+    for g in classes:
+        err, lab = err_of(g)
+        n, comp, stats, _ = cv2.connectedComponentsWithStats(err.astype(np.uint8), connectivity=8)
+        if n <= 1:
+            continue
+        inside = comp > 0
+        shown = np.bincount(comp[inside].astype(np.int64) * 256 + lab[inside],
+                            minlength=n * 256).reshape(n, 256)[1:, :NUM_CLASSES].astype(np.float64)
+        area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
+        gain = area / safe[g]
+        # each class c shown there loses its pixels there as false positives
+        lose = np.where(present & (union > 0), inter / np.maximum(safe - shown, 1.0) - inter / safe, 0.0)
+        gain += lose.sum(1)
+        gain /= present.sum()
+        for k in range(n - 1):
+            out.append((float(gain[k]), int(g), k + 1,
+                        (int(stats[k + 1, cv2.CC_STAT_TOP]), int(stats[k + 1, cv2.CC_STAT_LEFT]))))
+    return out
+
+
+def interior_point(region: np.ndarray) -> tuple[float, float]:
+    """The region's interior-most pixel centre (image border counts as boundary)."""
+    padded = np.pad(region.astype(np.uint8), 1)
+    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    iy, ix = np.unravel_index(int(np.argmax(dist)), dist.shape)
+    return ix + 0.5, iy + 0.5
+
+
+def next_scan_click(ann, truth: Truth, maps: dict[str, np.ndarray], made=(), skip=()) -> ScanClick | None:
+    """The annotator's next click on the scan (module docstring); None when nothing is wrong.
+    ``made``: (view, cls, positive, x, y) of the clicks made so far, which are not repeated."""
+    conf = confusion(truth, maps)
+    cands = []
+    for vi, v in enumerate(ann.views):
+        wrong = truth.valid[v] & (truth.gt[v] != maps[v])
+        classes = [int(g) for g in np.unique(truth.gt[v][wrong]) if int(g) not in skip]
+        for gain, g, k, first in _regions(conf, lambda g, v=v: (_error_mask(truth, maps, v, g), maps[v]),
+                                          classes):
+            cands.append((-gain, vi, g, first, k))
+    cands.sort(key=lambda t: t[:4])
+    for neg_gain, vi, g, _first, k in cands:
+        v = ann.views[vi]
+        _n, comp, _s, _c = cv2.connectedComponentsWithStats(
+            _error_mask(truth, maps, v, g).astype(np.uint8), connectivity=8)
+        x, y = interior_point(comp == k)
+        cls, positive = g, True
+        over = _covering_mask_above(ann, v, g, int(x), int(y))
+        if over is not None:
+            cls, positive = over, False
+        if cls in skip:
+            continue
+        if any(m[0] == v and m[1] == cls and m[2] == positive and abs(m[3] - x) <= 1
+               and abs(m[4] - y) <= 1 for m in made):
+            continue
+        return ScanClick(v, x, y, positive, int(cls), -neg_gain)
+    return None
+
+
+def _covering_mask_above(ann, view: str, g: int, ix: int, iy: int) -> int | None:
+    """The class of a mask covering (ix, iy) that lies above class g's mask in the view's
+    overlap order (later objects win), or None: a positive click for g would show there."""
+    order = [k for k, _pts in ann.objects(view)]
+    gkey = ann.object_key(g)
+    if gkey not in order:
+        return None  # g's first point now: its object goes on top
+    top = None
+    for key, cls, crop, _i, _n in ann.mask_crops(view):
+        if order.index(key) > order.index(gkey):
+            h, w = crop.m.shape
+            if crop.y0 <= iy < crop.y0 + h and crop.x0 <= ix < crop.x0 + w and crop.m[iy - crop.y0, ix - crop.x0]:
+                top = cls
+    return top
+
+
+@dataclass
+class SessionRun:
+    curve: list[float]  # scan mIoU after 0, 1, 2, ... clicks
+    clicks: list[ScanClick] = field(default_factory=list)
+    seconds_per_click: list[float] = field(default_factory=list)  # click + relabel of all views
+
+    def noc(self, target: float, cap: int) -> int:
+        """Clicks until the scan mIoU first reached ``target`` (``cap`` when it never did)."""
+        return next((i for i, m in enumerate(self.curve) if m >= target), cap)
+
+    def at(self, budget: int) -> float:
+        return self.curve[min(budget, len(self.curve) - 1)]
+
+
+def simulate_session(ann, truth: Truth, target: float = 0.85, cap: int = CAP,
+                     click_kwargs: dict | None = None, undo: bool = True, on_click=None) -> SessionRun:
+    """Click the scan until its mIoU over ``ann.views`` reaches ``target`` or ``cap`` clicks.
+    ``click_kwargs`` go to every ``ann.click`` (none: the UI's defaults; ``propagate=False``:
+    nothing carried, a per-image tool)."""
+    maps = {v: ann.labels(v) for v in ann.views}
+    run = SessionRun([miou(confusion(truth, maps))])
+    made: list[tuple] = []
+    undone: dict[int, int] = {}  # class -> clicks on it that were undone
+    while run.curve[-1] < target and len(run.clicks) < cap:
+        skip = {c for c, n in undone.items() if n >= GIVE_UP}
+        c = next_scan_click(ann, truth, maps, made, skip)
+        if c is None:
+            break
+        t0 = time.perf_counter()
+        ann.click(c.view, c.x, c.y, c.positive, c.cls, **(click_kwargs or {}))
+        new = {v: ann.labels(v) for v in ann.views}
+        run.seconds_per_click.append(time.perf_counter() - t0)
+        made.append((c.view, c.cls, c.positive, c.x, c.y))
+        run.clicks.append(c)
+        score = miou(confusion(truth, new))
+        if undo and score < run.curve[-1]:
+            ann.undo(c.view)  # the click still counts; the undo key costs none
+            undone[c.cls] = undone.get(c.cls, 0) + 1
+            c.undone = True
+        else:
+            maps = new
+            run.curve.append(score)
+            if on_click is not None:
+                on_click(c, run.curve[-1])
+            continue
+        run.curve.append(run.curve[-1])
+        if on_click is not None:
+            on_click(c, run.curve[-1])
+    return run

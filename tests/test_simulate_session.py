@@ -1,0 +1,198 @@
+"""The scan-level annotator (annotate/simulate_session.py): its gains against the mIoU recomputed
+from scratch, its click rule on masks with known interior points, and a run through the real
+session on the toy scan."""
+from __future__ import annotations
+
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import _annot_fixtures as F  # noqa: E402
+
+from annotate.engines import OnnxSamEngine  # noqa: E402
+from annotate.session import Annotation  # noqa: E402
+from annotate.simulate_session import (  # noqa: E402
+    Truth,
+    _regions,
+    confusion,
+    miou,
+    next_scan_click,
+    simulate_session,
+)
+from hcdata.classes import CLASS_ID, IGNORE  # noqa: E402
+
+
+def miou_by_hand(gt: dict, maps: dict) -> float:
+    """Mean over ground-truth classes of |gt ∩ map| / |gt ∪ map|, pixels of all views pooled."""
+    g = np.concatenate([m[m != IGNORE] for m in gt.values()])
+    p = np.concatenate([maps[v][gt[v] != IGNORE] for v in gt])
+    return float(np.mean([((g == c) & (p == c)).sum() / ((g == c) | (p == c)).sum() for c in np.unique(g)]))
+
+
+def blobs(rng, shape, classes, n=12):
+    m = np.full(shape, classes[0], np.uint8)
+    for _ in range(n):
+        y, x = rng.integers(0, shape[0]), rng.integers(0, shape[1])
+        h, w = rng.integers(1, 7, size=2)
+        m[y:y + h, x:x + w] = rng.choice(classes)
+    return m
+
+
+def test_region_gain_is_the_exact_change_of_scan_miou():
+    rng = np.random.default_rng(5)
+    shape = (24, 30)
+    gt = {v: blobs(rng, shape, [1, 2, 3, 4]) for v in ("a", "b")}
+    gt["a"][:3] = IGNORE  # not scored
+    maps = {v: blobs(rng, shape, [1, 2, 3, 5, IGNORE]) for v in gt}  # 5: a class not in the truth
+    truth = Truth(gt, {v: gt[v] != IGNORE for v in gt})
+    conf = confusion(truth, maps)
+    assert miou(conf) == pytest.approx(miou_by_hand(gt, maps), abs=1e-12)
+    import cv2
+
+    checked = 0
+    for v in gt:
+        err = lambda g, v=v: (truth.valid[v] & (gt[v] == g) & (maps[v] != g), maps[v])  # noqa: E731
+        for gain, g, k, _first in _regions(conf, err, [1, 2, 3, 4]):
+            _n, comp, _s, _c = cv2.connectedComponentsWithStats(err(g)[0].astype(np.uint8), connectivity=8)
+            fixed = dict(maps)
+            fixed[v] = np.where(comp == k, g, maps[v]).astype(np.uint8)
+            assert gain == pytest.approx(miou_by_hand(gt, fixed) - miou_by_hand(gt, maps), abs=1e-12)
+            checked += 1
+    assert checked > 20
+
+
+class FakeAnn:
+    """What next_scan_click reads of a session: the views and the objects' overlap order."""
+
+    def __init__(self, views, crops=()):
+        self.views, self._crops = views, list(crops)
+
+    def objects(self, view):
+        return [(k, []) for k, _c, _crop in self._crops]
+
+    @staticmethod
+    def object_key(cls, obj=0):
+        return f"{cls}:{obj}"
+
+    def mask_crops(self, view):
+        return [(k, c, crop, 0, 1) for k, c, crop in self._crops]
+
+
+def test_click_goes_where_the_scan_gains_most_at_the_interior_most_pixel():
+    # Class 1 is large (a 7×7 miss of it gains little), class 2 small (its 3×3 miss is most
+    # of it): mean IoU favours the small class; the click lands on the 3×3 square's centre.
+    gt = np.full((20, 20), 1, np.uint8)
+    gt[2:5, 12:15] = 2  # class 2: 9 pixels, all shown as 1
+    gt[15:18, 2:5] = 2  # and 9 more, shown right
+    lab = gt.copy()
+    lab[2:5, 12:15] = 1
+    lab[8:15, 2:9] = 3  # a 7×7 patch of class 1 shown as 3 (a class not in the truth)
+    truth = Truth({"v": gt}, {"v": np.ones_like(gt, bool)})
+    c = next_scan_click(FakeAnn(["v"]), truth, {"v": lab})
+    # by hand: class 1 has 382 pixels, 333 of them shown as 1, and 9 pixels of class 2 shown
+    # as 1 (IoU 333/391); class 2 IoU 9/18. Fixing the 3×3: class 2 -> 1, class 1 -> 333/382.
+    # Fixing the 7×7: class 1 -> 382/391 (0.125, against 0.52 for the 3×3; mean over 2 classes)
+    assert (c.view, c.x, c.y, c.positive, c.cls) == ("v", 13.5, 3.5, True, 2)
+    assert c.gain == pytest.approx((0.5 + 333 / 382 - 333 / 391) / 2, abs=1e-12)
+    again = next_scan_click(FakeAnn(["v"]), truth, {"v": lab}, made=[("v", 2, True, 13.5, 3.5)])
+    assert (again.x, again.y, again.cls) == (5.5, 11.5, 1)  # the click is not repeated
+
+
+def test_a_mask_above_the_class_gets_a_negative_click():
+    from annotate.state.compose import Crop
+
+    gt = np.full((12, 12), 1, np.uint8)
+    gt[:, 6:] = 2
+    lab = gt.copy()
+    lab[3:8, 1:6] = 2  # class 2's mask spills over class 1: a 5×5 square, centre (5, 3)
+    spill = np.zeros_like(gt, bool)
+    spill[3:8, 1:12] = True
+    ann = FakeAnn(["v"], [("1:0", 1, Crop(gt == 1)), ("2:0", 2, Crop(spill))])  # 2 lies above 1
+    truth = Truth({"v": gt}, {"v": np.ones_like(gt, bool)})
+    c = next_scan_click(ann, truth, {"v": lab})
+    assert (c.x, c.y, c.positive, c.cls) == (3.5, 5.5, False, 2)
+    below = FakeAnn(["v"], [("2:0", 2, Crop(spill)), ("1:0", 1, Crop(gt == 1))])
+    c = next_scan_click(below, truth, {"v": lab})  # 1 lies above 2: a positive 1 shows
+    assert (c.positive, c.cls) == (True, 1)
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    return F.export_tiny_sam(tmp_path_factory.mktemp("m"))
+
+
+def toy_truth(ann):
+    gt, alpha = {}, {}
+    for v in ann.views:
+        parts = ann.pixels(v)["parts"]
+        alpha[v] = ann.pixels(v)["alpha"]
+        gt[v] = np.where(parts == 255, CLASS_ID["Hair"], parts).astype(np.uint8)  # the hat: hair
+    return Truth.from_maps(gt, alpha)
+
+
+@pytest.mark.parametrize("undo", [True, False])
+def test_session_run_through_the_real_tool(models, tmp_path, undo):
+    scan = F.make_toy_scan(tmp_path / "renders", size=64, azimuths=(0, 90, 180, 270))
+    ann = Annotation(scan, OnnxSamEngine(*models), autosave=False, prior=False, resume=False)
+    truth = toy_truth(ann)
+    seen = []
+
+    def on_click(c, score):
+        seen.append((c, score, [dict(ann.objects(v)) for v in ann.views]))
+
+    run = simulate_session(ann, truth, target=0.99, cap=12, undo=undo, on_click=on_click)
+    assert len(run.clicks) == len(run.curve) - 1 == len(seen) > 0
+    assert run.curve[-1] > run.curve[0] + 0.2
+    # The curve is the scan mIoU of what the tool shows, recomputed here from the label maps.
+    assert run.curve[-1] == pytest.approx(miou_by_hand(truth.gt, {v: ann.labels(v) for v in ann.views}))
+    if undo:
+        assert all(b >= a for a, b in zip(run.curve, run.curve[1:]))  # a worse click was undone
+        for i, c in enumerate(run.clicks):
+            if c.undone:  # the prompts are back to what they were before the click
+                before = seen[i - 1][2] if i else [{} for _ in ann.views]
+                assert seen[i][2] == before
+    assert run.noc(0.0, 12) == 0 and run.noc(1.01, 12) == 12
+
+
+class OverreachingSession(FakeAnn):
+    """A session whose every click paints columns 3.. (SAM taking the whole garment for a
+    button), with undo."""
+
+    def __init__(self, start):
+        super().__init__(["v"])
+        self.stack = [start]
+
+    def labels(self, view):
+        return self.stack[-1]
+
+    def click(self, view, x, y, positive, cls, **kw):
+        lab = self.stack[-1].copy()
+        lab[:, 3:] = cls
+        self.stack.append(lab)
+
+    def undo(self, view=None):
+        self.stack.pop()
+
+
+def test_a_click_that_makes_the_scan_worse_is_undone_and_the_class_given_up():
+    from annotate.simulate_session import GIVE_UP
+
+    gt = np.full((12, 12), 1, np.uint8)
+    for y in (0, 4, 8):
+        gt[y:y + 3, 8:11] = 2  # three 3×3 of class 2; the tool answers any click with 108 pixels
+    truth = Truth({"v": gt}, {"v": np.ones_like(gt, bool)})
+    start = np.ones_like(gt)
+    s = OverreachingSession(start)
+    run = simulate_session(s, truth, target=0.99, cap=10)
+    base = (117 / 144 + 0) / 2
+    assert run.curve == pytest.approx([base] * (GIVE_UP + 1))  # each try counted, none kept
+    assert [c.undone for c in run.clicks] == [True] * GIVE_UP and len(s.stack) == 1
+    assert run.noc(0.9, 10) == 10
+    s = OverreachingSession(start)
+    run = simulate_session(s, truth, target=0.99, cap=3, undo=False)
+    worse = (36 / 117 + 27 / 108) / 2
+    assert run.curve[1] == pytest.approx(worse) and len(run.clicks) == 3
