@@ -17,7 +17,10 @@ lands on the region's interior-most pixel (exact Euclidean distance transform, t
 is a positive click for g, unless a mask of the class shown there lies above g's mask in that
 view's overlap order (a positive g would be hidden under it): then a negative click for that
 class. A click the annotator already made (same view, class, sign, within a pixel) is not
-repeated: the next best region is taken, as a person moves on when a click did not help.
+repeated: the next best region is taken, as a person moves on when a click did not help. A
+click that lowered the scan mIoU is undone (Ctrl+Z; the click still counts), and after
+``GIVE_UP`` undone clicks on a class the annotator stops clicking it (what is left there is
+brush work); :func:`simulate_session` with ``undo=False`` keeps every click.
 
 Everything goes through ``Annotation.click``, with no flags by default, i.e. the UI's defaults
 (prompts.DEFAULT_CARRY); ``propagate=False`` makes a per-image tool (nothing reaches other views).
