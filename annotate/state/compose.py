@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections import OrderedDict
 
 import cv2
+
 import numpy as np
 
 from hcdata.classes import IGNORE, body_prior_labels
@@ -358,17 +359,67 @@ class Composer:
             self._dirty.add(v)
 
 
-def stroke_mask(stroke: dict, shape) -> np.ndarray:
-    """Pixels whose centres lie within ``radius`` of the stroke's polyline."""
+MARGIN = 2.0  # px: more than cv2's drawing is off by (half a pixel of bias, rounded thickness)
+
+
+def _cv2_stroke(pts: np.ndarray, r: float, shape) -> np.ndarray:
+    """cv2's fixed-point thick polyline + round caps: fast, within about a pixel of exact."""
     m = np.zeros(shape, np.uint8)
-    pts = np.asarray(stroke["points"], np.float64) - 0.5  # to pixel-index frame for cv2
-    r = float(stroke["radius"])
-    sh = 4  # cv2 sub-pixel shift bits
-    P = np.round(pts * (1 << sh)).astype(np.int32)
-    if len(P) == 1:
-        cv2.circle(m, tuple(P[0]), int(round(r * (1 << sh))), 1, -1, cv2.LINE_8, sh)
-    else:
+    sh = 4  # sub-pixel shift bits
+    P = np.round((pts - 0.5) * (1 << sh)).astype(np.int32)  # to the pixel-index frame
+    rr = max(int(round(r * (1 << sh))), 0)
+    if len(P) > 1:
         cv2.polylines(m, [P.reshape(-1, 1, 2)], False, 1, max(1, int(round(2 * r))), cv2.LINE_8, sh)
-        for p in (P[0], P[-1]):
-            cv2.circle(m, tuple(p), int(round(r * (1 << sh))), 1, -1, cv2.LINE_8, sh)
+    for p in P:
+        cv2.circle(m, tuple(int(v) for v in p), rr, 1, -1, cv2.LINE_8, sh)
     return m.astype(bool)
+
+
+def _within(px: np.ndarray, pts: np.ndarray, r: float) -> np.ndarray:
+    """For pixel centres px (N×2): within r of the polyline pts (exact point-segment distance)."""
+    a = pts[:-1] if len(pts) > 1 else pts
+    d = (pts[1:] - pts[:-1]) if len(pts) > 1 else np.zeros_like(pts)
+    n2 = (d * d).sum(1)
+    out = np.zeros(len(px), bool)
+    for i in range(0, len(px), 4096):
+        c = px[i:i + 4096, None, :] - a[None]  # N×S×2
+        t = np.clip((c * d[None]).sum(-1) / np.where(n2 > 0, n2, 1.0), 0.0, 1.0)
+        e = c - t[..., None] * d[None]
+        out[i:i + 4096] = ((e * e).sum(-1) <= r * r).any(1)
+    return out
+
+
+def _exact_windows(pts: np.ndarray, r: float, shape) -> np.ndarray:
+    """stroke_mask by the exact distance in a window around each segment."""
+    h, w = shape
+    m = np.zeros(shape, bool)
+    segs = zip(pts[:-1], pts[1:]) if len(pts) > 1 else [(pts[0], pts[0])]
+    for a, b in segs:
+        x0, x1 = max(int(np.floor(min(a[0], b[0]) - r)), 0), min(int(np.ceil(max(a[0], b[0]) + r)), w)
+        y0, y1 = max(int(np.floor(min(a[1], b[1]) - r)), 0), min(int(np.ceil(max(a[1], b[1]) + r)), h)
+        if x0 >= x1 or y0 >= y1:
+            continue
+        cx = np.arange(x0, x1, dtype=np.float64)[None, :] + 0.5 - a[0]
+        cy = np.arange(y0, y1, dtype=np.float64)[:, None] + 0.5 - a[1]
+        d = b - a
+        n2 = float(d @ d)
+        t = np.clip((cx * d[0] + cy * d[1]) / n2, 0.0, 1.0) if n2 > 0 else 0.0
+        m[y0:y1, x0:x1] |= (cx - t * d[0]) ** 2 + (cy - t * d[1]) ** 2 <= r * r
+    return m
+
+
+def stroke_mask(stroke: dict, shape) -> np.ndarray:
+    """Pixels whose centres (ix + 0.5, iy + 0.5) lie within ``radius`` of the stroke's polyline,
+    exactly. cv2's thick lines and circles are off by up to a pixel (they paint down and right),
+    so they only bound the answer: what cv2 paints MARGIN px thinner is inside, what it does
+    not paint MARGIN px wider is outside, and the ring between is decided by the exact distance."""
+    pts = np.asarray(stroke["points"], np.float64).reshape(-1, 2)
+    r = float(stroke["radius"])
+    if r <= 16:  # small brushes: a window around each segment costs less than the ring
+        return _exact_windows(pts, r, shape)
+    inner = _cv2_stroke(pts, r - MARGIN, shape) if r > MARGIN + 0.5 else np.zeros(shape, bool)
+    ys, xs = np.nonzero(_cv2_stroke(pts, r + MARGIN, shape) & ~inner)
+    keep = _within(np.stack([xs + 0.5, ys + 0.5], 1), pts, r)
+    m = inner.copy()
+    m[ys[keep], xs[keep]] = True
+    return m
