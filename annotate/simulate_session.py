@@ -81,6 +81,45 @@ class ScanClick:
     undone: bool = False  # the click lowered the scan mIoU and the annotator undid it
 
 
+@dataclass
+class ScanStroke:
+    """A brush stroke (annotate's layer 5, on top of every mask) over one error region."""
+
+    view: str
+    cls: int
+    radius: float
+    points: list[list[float]]
+    gain: float
+    undone: bool = False
+    first: tuple[int, int] = (0, 0)  # the region's first pixel (row, col): not painted twice
+
+
+def stroke_over(region: np.ndarray) -> tuple[float, list[list[float]]]:
+    """A brush stroke a person would draw over a region: radius the region's half width (its
+    largest distance to the boundary, minus half a pixel, at least half a pixel), along the
+    main axis of its ridge (the pixels that deep), through the most interior pixel of each
+    radius-long stretch (ties: the one nearest the stretch's middle). A region's thinner
+    branches are left for later strokes."""
+    padded = np.pad(region.astype(np.uint8), 1)
+    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    r = max(0.5, float(dist.max()) - 0.5)
+    ys, xs = np.nonzero(dist >= dist.max() - 0.5)  # the ridge: the stroke stays inside
+    pts = np.stack([xs, ys], 1).astype(np.float64)
+    if len(pts) == 1:
+        return r, [[xs[0] + 0.5, ys[0] + 0.5]]
+    centred = pts - pts.mean(0)
+    _w, vecs = np.linalg.eigh(centred.T @ centred)
+    t = centred @ vecs[:, -1]
+    bins = np.floor((t - t.min()) / max(r, 1.0)).astype(np.int64)
+    out = []
+    for b in np.unique(bins):
+        i = np.flatnonzero(bins == b)
+        off = np.hypot(*(pts[i] - pts[i].mean(0)).T)  # ties (at the ends): nearest the middle
+        j = i[np.argmax(dist[ys[i], xs[i]] - 1e-3 * off)]
+        out.append([xs[j] + 0.5, ys[j] + 0.5])
+    return r, out
+
+
 def _error_mask(truth: Truth, maps: dict[str, np.ndarray], view: str, g: int) -> np.ndarray:
     return truth.valid[view] & (truth.gt[view] == g) & (maps[view] != g)
 
@@ -121,29 +160,37 @@ def interior_point(region: np.ndarray) -> tuple[float, float]:
     return ix + 0.5, iy + 0.5
 
 
-def next_scan_click(ann, truth: Truth, maps: dict[str, np.ndarray], made=(), skip=()) -> ScanClick | None:
-    """The annotator's next click on the scan (module docstring); None when nothing is wrong.
-    ``made``: (view, cls, positive, x, y) of the clicks made so far, which are not repeated."""
+def next_scan_click(ann, truth: Truth, maps: dict[str, np.ndarray], made=(), skip=(),
+                    brush=(), painted=()) -> ScanClick | ScanStroke | None:
+    """The annotator's next action on the scan (module docstring); None when nothing is left.
+    ``made``: (view, cls, positive, x, y) of the clicks made so far, which are not repeated;
+    ``skip``: classes not clicked any more; of those, ``brush`` are painted instead (a stroke
+    over the region, unless ``painted`` holds its (view, cls, first pixel))."""
     conf = confusion(truth, maps)
     cands = []
     for vi, v in enumerate(ann.views):
         wrong = truth.valid[v] & (truth.gt[v] != maps[v])
-        classes = [int(g) for g in np.unique(truth.gt[v][wrong]) if int(g) not in skip]
+        classes = [int(g) for g in np.unique(truth.gt[v][wrong]) if int(g) not in skip or int(g) in brush]
         for gain, g, k, first in _regions(conf, lambda g, v=v: (_error_mask(truth, maps, v, g), maps[v]),
                                           classes):
             cands.append((-gain, vi, g, first, k))
     cands.sort(key=lambda t: t[:4])
-    for neg_gain, vi, g, _first, k in cands:
+    for neg_gain, vi, g, first, k in cands:
         v = ann.views[vi]
+        if g in skip and g in brush and (v, g, first) in painted:
+            continue
         _n, comp, _s, _c = cv2.connectedComponentsWithStats(
             _error_mask(truth, maps, v, g).astype(np.uint8), connectivity=8)
+        if g in skip:  # given up on clicks: the brush
+            r, pts = stroke_over(comp == k)
+            return ScanStroke(v, g, r, pts, -neg_gain, first=first)
         x, y = interior_point(comp == k)
         cls, positive = g, True
         over = _covering_mask_above(ann, v, g, int(x), int(y))
         if over is not None:
             cls, positive = over, False
         if cls in skip:
-            continue
+            continue  # (a negative click on a given-up class: its region comes up for g's brush)
         if any(m[0] == v and m[1] == cls and m[2] == positive and abs(m[3] - x) <= 1
                and abs(m[4] - y) <= 1 for m in made):
             continue
@@ -169,50 +216,63 @@ def _covering_mask_above(ann, view: str, g: int, ix: int, iy: int) -> int | None
 
 @dataclass
 class SessionRun:
-    curve: list[float]  # scan mIoU after 0, 1, 2, ... clicks
-    clicks: list[ScanClick] = field(default_factory=list)
-    seconds_per_click: list[float] = field(default_factory=list)  # click + relabel of all views
+    curve: list[float]  # scan mIoU after 0, 1, 2, ... actions
+    clicks: list = field(default_factory=list)  # the actions: ScanClick, or ScanStroke (brush)
+    seconds_per_click: list[float] = field(default_factory=list)  # action + relabel of all views
 
     def noc(self, target: float, cap: int) -> int:
-        """Clicks until the scan mIoU first reached ``target`` (``cap`` when it never did)."""
+        """Actions until the scan mIoU first reached ``target`` (``cap`` when it never did)."""
         return next((i for i, m in enumerate(self.curve) if m >= target), cap)
 
     def at(self, budget: int) -> float:
         return self.curve[min(budget, len(self.curve) - 1)]
 
+    @property
+    def strokes(self) -> int:
+        return sum(isinstance(c, ScanStroke) for c in self.clicks)
+
 
 def simulate_session(ann, truth: Truth, target: float = 0.85, cap: int = CAP,
-                     click_kwargs: dict | None = None, undo: bool = True, on_click=None) -> SessionRun:
-    """Click the scan until its mIoU over ``ann.views`` reaches ``target`` or ``cap`` clicks.
+                     click_kwargs: dict | None = None, undo: bool = True, brush: bool = False,
+                     on_click=None) -> SessionRun:
+    """Click the scan until its mIoU over ``ann.views`` reaches ``target`` or ``cap`` actions.
     ``click_kwargs`` go to every ``ann.click`` (none: the UI's defaults; ``propagate=False``:
-    nothing carried, a per-image tool)."""
+    nothing carried, a per-image tool). ``brush``: a class given up on clicks is painted with
+    lifted strokes (the UI's brush with "lift masks" on) until strokes on it are undone
+    ``GIVE_UP`` times too; every stroke counts as one action."""
     maps = {v: ann.labels(v) for v in ann.views}
     run = SessionRun([miou(confusion(truth, maps))])
     made: list[tuple] = []
+    painted: set[tuple] = set()
     undone: dict[int, int] = {}  # class -> clicks on it that were undone
+    undone_strokes: dict[int, int] = {}
+    lift = (click_kwargs or {}).get("lift", (click_kwargs or {}).get("propagate", True))
     while run.curve[-1] < target and len(run.clicks) < cap:
         skip = {c for c, n in undone.items() if n >= GIVE_UP}
-        c = next_scan_click(ann, truth, maps, made, skip)
+        paint = {c for c in skip if undone_strokes.get(c, 0) < GIVE_UP} if brush else set()
+        c = next_scan_click(ann, truth, maps, made, skip, paint, painted)
         if c is None:
             break
         t0 = time.perf_counter()
-        ann.click(c.view, c.x, c.y, c.positive, c.cls, **(click_kwargs or {}))
+        if isinstance(c, ScanStroke):
+            ann.stroke(c.view, c.cls, c.radius, c.points, lift=bool(lift))
+            painted.add((c.view, c.cls, c.first))
+        else:
+            ann.click(c.view, c.x, c.y, c.positive, c.cls, **(click_kwargs or {}))
+            made.append((c.view, c.cls, c.positive, c.x, c.y))
         new = {v: ann.labels(v) for v in ann.views}
         run.seconds_per_click.append(time.perf_counter() - t0)
-        made.append((c.view, c.cls, c.positive, c.x, c.y))
         run.clicks.append(c)
         score = miou(confusion(truth, new))
         if undo and score < run.curve[-1]:
-            ann.undo(c.view)  # the click still counts; the undo key costs none
-            undone[c.cls] = undone.get(c.cls, 0) + 1
+            ann.undo(c.view)  # the action still counts; the undo key costs none
+            counts = undone_strokes if isinstance(c, ScanStroke) else undone
+            counts[c.cls] = counts.get(c.cls, 0) + 1
             c.undone = True
+            run.curve.append(run.curve[-1])
         else:
             maps = new
             run.curve.append(score)
-            if on_click is not None:
-                on_click(c, run.curve[-1])
-            continue
-        run.curve.append(run.curve[-1])
         if on_click is not None:
             on_click(c, run.curve[-1])
     return run

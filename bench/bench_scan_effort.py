@@ -44,14 +44,14 @@ TOOLS = {  # name: (Annotation prior, click keyword arguments)
 
 
 def run_scan(job) -> dict:
-    scan_dir, tools, targets, cap, model, threads, undo, lift_agree = job
+    scan_dir, tools, targets, cap, model, threads, undo, lift_agree, brush = job
     from annotate.engines.factory import installed_engine
     from annotate.state import compose
 
     if lift_agree is not None:
         compose.LIFT_AGREE = lift_agree
     from annotate.session import Annotation
-    from annotate.simulate_session import Truth, confusion, simulate_session
+    from annotate.simulate_session import ScanClick, Truth, confusion, simulate_session
     from hcdata.classes import CLASS_NAMES
     from hcdata.renders import load_scan
 
@@ -74,17 +74,21 @@ def run_scan(job) -> dict:
                 ann.embedding(v)
             enc = time.perf_counter() - t0
             t0 = time.perf_counter()
-            run = simulate_session(ann, truth, target=max(targets), cap=cap, click_kwargs=kw, undo=undo)
+            run = simulate_session(ann, truth, target=max(targets), cap=cap, click_kwargs=kw, undo=undo,
+                                   brush=brush)
             conf = confusion(truth, {v: ann.labels(v) for v in ann.views})
             per_class = {CLASS_NAMES[c]: round(float(conf[c, c] / (conf[c].sum() + conf[:, c].sum() - conf[c, c])), 3)
                          for c in np.flatnonzero(conf.sum(1))}
             out["tools"][tool] = {"class_iou_end": per_class,
                 "curve": run.curve, "noc": {t: run.noc(t, cap) for t in targets},
                 "clicks": [(c.view, round(c.x, 1), round(c.y, 1), c.positive, c.cls, c.undone)
-                           for c in run.clicks],
+                           if isinstance(c, ScanClick) else
+                           ("stroke", c.view, c.cls, round(c.radius, 2), len(c.points), c.undone)
+                           for c in run.clicks], "strokes": run.strokes,
                 "click_s": run.seconds_per_click, "encode_s": enc, "seconds": time.perf_counter() - t0}
             print(f"[{out['scan']}] {tool}: " + ", ".join(f"NoC@{round(t * 100)} {run.noc(t, cap)}" for t in targets)
-                  + f", mIoU@0 {run.curve[0]:.3f}, end {run.curve[-1]:.3f} after {len(run.clicks)} clicks, "
+                  + f", mIoU@0 {run.curve[0]:.3f}, end {run.curve[-1]:.3f} after {len(run.clicks)} actions "
+                  f"({run.strokes} strokes), "
                   f"{np.median(run.seconds_per_click or [0]) * 1e3:.0f} ms median per click; "
                   f"class IoU at the end {per_class}", flush=True)
     return out
@@ -102,6 +106,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--no-undo", action="store_true", help="the annotator never undoes a click")
+    ap.add_argument("--brush", action="store_true", help="classes given up on clicks are painted "
+                    "with the brush (strokes lifted like the UI's); NoC then counts clicks + strokes")
     ap.add_argument("--lift-agree", type=float, default=None, help="a lifted mask keeps SAM's answer "
                     "when it agrees with the projection by this IoU, else the projection (default: "
                     "annotate's LIFT_AGREE; 0: always SAM's answer)")
@@ -119,7 +125,7 @@ def main() -> None:
     targets = tuple(float(t) for t in args.targets.split(","))
     budgets = tuple(int(b) for b in args.budgets.split(","))
     dirs = list_scans(args.renders)[: args.scans]
-    jobs = [(str(d), tools, targets, args.cap, args.model, args.threads, not args.no_undo, args.lift_agree)
+    jobs = [(str(d), tools, targets, args.cap, args.model, args.threads, not args.no_undo, args.lift_agree, args.brush)
             for d in dirs]
     t0 = time.perf_counter()
     if args.workers > 1 and len(jobs) > 1:

@@ -196,3 +196,43 @@ def test_a_click_that_makes_the_scan_worse_is_undone_and_the_class_given_up():
     run = simulate_session(s, truth, target=0.99, cap=3, undo=False)
     worse = (36 / 117 + 27 / 108) / 2
     assert run.curve[1] == pytest.approx(worse) and len(run.clicks) == 3
+
+
+def test_stroke_over_a_band_covers_it_with_the_tools_own_brush():
+    from annotate.simulate_session import stroke_over
+    from annotate.state.compose import stroke_mask
+
+    band = np.zeros((16, 40), bool)
+    band[6:9, 5:35] = True  # 3 px tall: half width 1.5
+    r, pts = stroke_over(band)
+    assert r == pytest.approx(1.5)
+    assert all(y == 7.5 for _x, y in pts) and pts[0][0] < 7 and pts[-1][0] > 33
+    painted = stroke_mask({"radius": r, "points": pts}, band.shape)
+    assert (painted & band).sum() == band.sum() and (painted & ~band).sum() <= 4  # the end caps
+    r1, pts1 = stroke_over(np.pad(np.ones((1, 1), bool), 3))  # one pixel: a dab
+    assert (r1, pts1) == (0.5, [[3.5, 3.5]])
+
+
+class BrushSession(OverreachingSession):
+    def stroke(self, view, cls, radius, points, lift=False):
+        from annotate.state.compose import stroke_mask
+
+        lab = self.stack[-1].copy()
+        lab[stroke_mask({"radius": radius, "points": points}, lab.shape)] = cls
+        self.stack.append(lab)
+        self.strokes_lifted = lift
+
+
+def test_a_class_given_up_on_clicks_is_painted_with_the_brush():
+    from annotate.simulate_session import GIVE_UP, ScanStroke
+
+    gt = np.full((12, 12), 1, np.uint8)
+    for y in (0, 4, 8):
+        gt[y:y + 3, 8:11] = 2
+    truth = Truth({"v": gt}, {"v": np.ones_like(gt, bool)})
+    s = BrushSession(np.ones_like(gt))
+    run = simulate_session(s, truth, target=0.99, cap=10, brush=True)
+    kinds = [isinstance(c, ScanStroke) for c in run.clicks]
+    assert kinds == [False] * GIVE_UP + [True] * 3  # clicks undone, then one stroke per square
+    assert run.strokes == 3 and run.curve[-1] == 1.0 and s.strokes_lifted
+    assert run.noc(0.99, 10) == GIVE_UP + 3
