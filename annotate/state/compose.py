@@ -390,21 +390,34 @@ def _within(px: np.ndarray, pts: np.ndarray, r: float) -> np.ndarray:
 
 
 def _exact_windows(pts: np.ndarray, r: float, shape) -> np.ndarray:
-    """stroke_mask by the exact distance in a window around each segment."""
+    """stroke_mask by the exact distance in a window around each piece of the polyline, all
+    pieces at once (segments cut into pieces no longer than max(2r, 8) px, so every window is
+    small)."""
     h, w = shape
+    a, b = (pts[:-1], pts[1:]) if len(pts) > 1 else (pts, pts)
+    seg = b - a
+    k = np.maximum(np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / max(2 * r, 8.0)), 1).astype(np.int64)
+    idx = np.repeat(np.arange(len(a)), k)
+    j = np.arange(len(idx)) - np.repeat(np.cumsum(k) - k, k)  # piece number within its segment
+    A = a[idx] + (j / k[idx])[:, None] * seg[idx]
+    B = a[idx] + ((j + 1) / k[idx])[:, None] * seg[idx]
+    x0 = np.floor(np.minimum(A[:, 0], B[:, 0]) - r).astype(np.int64)
+    y0 = np.floor(np.minimum(A[:, 1], B[:, 1]) - r).astype(np.int64)
+    ww = int(np.ceil((np.maximum(A[:, 0], B[:, 0]) + r - x0).max())) + 1
+    hh = int(np.ceil((np.maximum(A[:, 1], B[:, 1]) + r - y0).max())) + 1
+    gx = x0[:, None] + np.arange(ww)[None, :]  # P×W pixel columns
+    gy = y0[:, None] + np.arange(hh)[None, :]  # P×H pixel rows
+    cx = (gx + 0.5 - A[:, :1])[:, None, :]  # P×1×W, relative to the piece's start
+    cy = (gy + 0.5 - A[:, 1:])[:, :, None]  # P×H×1
+    d = B - A
+    n2 = (d * d).sum(1)
+    dx, dy = d[:, 0, None, None], d[:, 1, None, None]
+    t = np.clip((cx * dx + cy * dy) / np.where(n2 > 0, n2, 1.0)[:, None, None], 0.0, 1.0)
+    hit = (cx - t * dx) ** 2 + (cy - t * dy) ** 2 <= r * r
+    hit &= ((gx >= 0) & (gx < w))[:, None, :] & ((gy >= 0) & (gy < h))[:, :, None]
+    p, iy, ix = np.nonzero(hit)
     m = np.zeros(shape, bool)
-    segs = zip(pts[:-1], pts[1:]) if len(pts) > 1 else [(pts[0], pts[0])]
-    for a, b in segs:
-        x0, x1 = max(int(np.floor(min(a[0], b[0]) - r)), 0), min(int(np.ceil(max(a[0], b[0]) + r)), w)
-        y0, y1 = max(int(np.floor(min(a[1], b[1]) - r)), 0), min(int(np.ceil(max(a[1], b[1]) + r)), h)
-        if x0 >= x1 or y0 >= y1:
-            continue
-        cx = np.arange(x0, x1, dtype=np.float64)[None, :] + 0.5 - a[0]
-        cy = np.arange(y0, y1, dtype=np.float64)[:, None] + 0.5 - a[1]
-        d = b - a
-        n2 = float(d @ d)
-        t = np.clip((cx * d[0] + cy * d[1]) / n2, 0.0, 1.0) if n2 > 0 else 0.0
-        m[y0:y1, x0:x1] |= (cx - t * d[0]) ** 2 + (cy - t * d[1]) ** 2 <= r * r
+    m[gy[p, iy], gx[p, ix]] = True
     return m
 
 
