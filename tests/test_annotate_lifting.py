@@ -180,3 +180,24 @@ def test_lifted_mask_keeps_sams_answer_only_where_it_agrees_with_the_projection(
     swapped = with_projection(pred_with(shoe), lp, region)
     assert swapped.best == 2 and np.array_equal(swapped.mask(swapped.best), proj)
     assert (swapped.low_res[2] == 7.0).all()  # a click there continues from the lifted prompt
+
+
+def test_a_cached_lifted_prompt_gives_back_the_same_prompt():
+    """The session keeps lifted prompts compact (mask cropped, logits as signs): what it gives
+    back equals prompt_from_projection's mask, points, box and logits exactly."""
+    from annotate.views.lifting import _StoredPrompt
+
+    rng = np.random.default_rng(2)
+    proj = np.zeros((96, 96), bool)
+    proj[30:60, 20:45] = rng.random((30, 25)) > 0.2
+    seen = proj | (rng.random((96, 96)) > 0.5)
+    lp = surface.prompt_from_projection(proj, seen, "sam")
+    back = _StoredPrompt(lp).prompt()
+    np.testing.assert_array_equal(back.mask, lp.mask)
+    np.testing.assert_array_equal(back.mask_input, lp.mask_input)
+    np.testing.assert_array_equal(back.points, lp.points)
+    np.testing.assert_array_equal(back.box, lp.box)
+    assert back.mask_input.dtype == np.float32
+    odd = surface.MaskPrompt(lp.points, lp.labels, lp.mask, seen, lp.mask_input * 0.5, lp.box)
+    with pytest.raises(ValueError, match="logits"):
+        _StoredPrompt(odd)

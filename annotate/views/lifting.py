@@ -17,6 +17,29 @@ from annotate.views import surface
 from annotate.state.compose import _LRU, _packed, _unpacked, prompt_chain
 
 
+class _StoredPrompt:
+    """A lifted prompt as the cache keeps it: the mask cropped to its box and the mask prompt
+    as int8 signs (its logits are exactly +LOGIT, 0 and -LOGIT), about 1/40 of the MaskPrompt's
+    three full-size arrays (512 cached entries at 512² held 400 MB)."""
+
+    __slots__ = ("box", "crop", "empty", "labels", "points", "signs")
+
+    def __init__(self, lp: surface.MaskPrompt):
+        self.points, self.labels, self.box, self.empty = lp.points, lp.labels, lp.box, lp.empty
+        self.crop = _packed(lp.mask)
+        self.signs = None
+        if lp.mask_input is not None:
+            signs = np.sign(lp.mask_input).astype(np.int8)
+            if not np.array_equal(signs.astype(np.float32) * surface.LOGIT, lp.mask_input):
+                raise ValueError("lifted mask prompt: logits other than 0 and ±LOGIT")
+            self.signs = signs
+
+    def prompt(self) -> surface.MaskPrompt:
+        """The MaskPrompt again (``seen`` is not kept: only the mask prompt was made from it)."""
+        mi = None if self.signs is None else self.signs.astype(np.float32) * surface.LOGIT
+        return surface.MaskPrompt(self.points, self.labels, _unpacked(self.crop), None, mi, self.box)
+
+
 class Lifting:
     """Mixin of Annotation."""
 
@@ -71,14 +94,14 @@ class Lifting:
             if (view, el) not in self._lifted:
                 px = self.pixels(view)
                 proj, seen = self._project(src, m, view)
-                self._lifted.put((view, el), surface.prompt_from_projection(
-                    proj & px["alpha"], seen, self.engine.family))
+                self._lifted.put((view, el), _StoredPrompt(surface.prompt_from_projection(
+                    proj & px["alpha"], seen, self.engine.family)))
             if not self._lifted.get((view, el)).empty:
                 out.append(el)
         return tuple(out)
 
     def lift_prompt(self, view: str, el: tuple) -> surface.MaskPrompt:
-        return self._lifted.get((view, el))
+        return self._lifted.get((view, el)).prompt()
 
     def lifted_stroke_crop(self, view: str, entry: dict):
         src, sid = entry["lift"]["view"], entry["lift"].get("stroke")

@@ -41,7 +41,7 @@ class MaskPrompt:
     points: np.ndarray  # N×2 continuous image coordinates (pixel centres)
     labels: np.ndarray  # N, all 1 (positive)
     mask: np.ndarray  # H×W bool: the source mask where the target sees the same surface
-    seen: np.ndarray  # H×W bool: target pixels the source sees
+    seen: np.ndarray | None  # H×W bool: target pixels the source sees (None once cached)
     mask_input: np.ndarray | None  # 256×256 float32 logits in the engine's frame, or None
     box: np.ndarray | None = None  # (x0, y0, x1, y1) around the mask, for SAM/SAM2 (pixel edges)
 
