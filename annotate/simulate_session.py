@@ -190,7 +190,7 @@ def next_scan_click(ann, truth: Truth, maps: dict[str, np.ndarray], made=(), ski
         if over is not None:
             cls, positive = over, False
         if cls in skip:
-            continue  # (a negative click on a given-up class: its region comes up for g's brush)
+            continue  # it would be a negative click on a class given up: the region is left
         if any(m[0] == v and m[1] == cls and m[2] == positive and abs(m[3] - x) <= 1
                and abs(m[4] - y) <= 1 for m in made):
             continue
