@@ -41,3 +41,31 @@ def test_installed_mobile_sam_segments_a_photo():
     assert 0.05 < m0.mean() < 0.9
     # the IoU head ranks it: the chosen candidate's predicted IoU is high
     assert pred.scores[pred.best] > 0.7
+
+
+def test_installed_mobile_sam_labels_the_toy_scan_through_the_session(tmp_path):
+    """The scan-level annotator (annotate/simulate_session.py) with the real model on the tests'
+    textured toy scan, 4 views at 128², no prior: a per-image tool gets every sphere; the tool's
+    defaults (masks lifted, here through depth: the toy has no face_id pass) never undo into a
+    worse scan. Measured when written: 1.0 and 0.79 after 15 clicks."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    import _annot_fixtures as F
+    from test_simulate_session import toy_truth
+
+    from annotate.engines import OnnxSamEngine
+    from annotate.session import Annotation
+    from annotate.simulate_session import simulate_session
+
+    m = _model()
+    curves = {}
+    for name, kw in (("per-image", {"propagate": False}), ("defaults", {})):
+        scan = F.make_toy_scan(tmp_path / name, size=128, textured=True)
+        ann = Annotation(scan, OnnxSamEngine(m.encoder, m.decoder, threads=2), autosave=False,
+                         prior=False, resume=False)
+        curves[name] = simulate_session(ann, toy_truth(ann), target=0.95, cap=15, click_kwargs=kw).curve
+    assert curves["per-image"][-1] >= 0.9
+    assert curves["defaults"][-1] >= 0.6
+    assert all(b >= a for c in curves.values() for a, b in zip(c, c[1:]))
