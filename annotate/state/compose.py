@@ -359,6 +359,7 @@ class Composer:
             self._dirty.add(v)
 
 
+CHUNK = 1 << 20  # elements per batch of the exact distance (a few 8 MB arrays)
 MARGIN = 2.0  # px: more than cv2's drawing is off by (half a pixel of bias, rounded thickness)
 
 
@@ -381,11 +382,12 @@ def _within(px: np.ndarray, pts: np.ndarray, r: float) -> np.ndarray:
     d = (pts[1:] - pts[:-1]) if len(pts) > 1 else np.zeros_like(pts)
     n2 = (d * d).sum(1)
     out = np.zeros(len(px), bool)
-    for i in range(0, len(px), 4096):
-        c = px[i:i + 4096, None, :] - a[None]  # N×S×2
+    step = max(1, CHUNK // len(a))  # pixels per batch: bounded memory for long strokes
+    for i in range(0, len(px), step):
+        c = px[i:i + step, None, :] - a[None]  # N×S×2
         t = np.clip((c * d[None]).sum(-1) / np.where(n2 > 0, n2, 1.0), 0.0, 1.0)
         e = c - t[..., None] * d[None]
-        out[i:i + 4096] = ((e * e).sum(-1) <= r * r).any(1)
+        out[i:i + step] = ((e * e).sum(-1) <= r * r).any(1)
     return out
 
 
@@ -405,19 +407,22 @@ def _exact_windows(pts: np.ndarray, r: float, shape) -> np.ndarray:
     y0 = np.floor(np.minimum(A[:, 1], B[:, 1]) - r).astype(np.int64)
     ww = int(np.ceil((np.maximum(A[:, 0], B[:, 0]) + r - x0).max())) + 1
     hh = int(np.ceil((np.maximum(A[:, 1], B[:, 1]) + r - y0).max())) + 1
-    gx = x0[:, None] + np.arange(ww)[None, :]  # P×W pixel columns
-    gy = y0[:, None] + np.arange(hh)[None, :]  # P×H pixel rows
-    cx = (gx + 0.5 - A[:, :1])[:, None, :]  # P×1×W, relative to the piece's start
-    cy = (gy + 0.5 - A[:, 1:])[:, :, None]  # P×H×1
-    d = B - A
-    n2 = (d * d).sum(1)
-    dx, dy = d[:, 0, None, None], d[:, 1, None, None]
-    t = np.clip((cx * dx + cy * dy) / np.where(n2 > 0, n2, 1.0)[:, None, None], 0.0, 1.0)
-    hit = (cx - t * dx) ** 2 + (cy - t * dy) ** 2 <= r * r
-    hit &= ((gx >= 0) & (gx < w))[:, None, :] & ((gy >= 0) & (gy < h))[:, :, None]
-    p, iy, ix = np.nonzero(hit)
     m = np.zeros(shape, bool)
-    m[gy[p, iy], gx[p, ix]] = True
+    step = max(1, CHUNK // (hh * ww))  # pieces per batch: bounded memory for 20,000-point strokes
+    for i in range(0, len(A), step):
+        a0, b0, xs, ys = A[i:i + step], B[i:i + step], x0[i:i + step], y0[i:i + step]
+        gx = xs[:, None] + np.arange(ww)[None, :]  # P×W pixel columns
+        gy = ys[:, None] + np.arange(hh)[None, :]  # P×H pixel rows
+        cx = (gx + 0.5 - a0[:, :1])[:, None, :]  # P×1×W, relative to the piece's start
+        cy = (gy + 0.5 - a0[:, 1:])[:, :, None]  # P×H×1
+        d = b0 - a0
+        n2 = (d * d).sum(1)
+        dx, dy = d[:, 0, None, None], d[:, 1, None, None]
+        t = np.clip((cx * dx + cy * dy) / np.where(n2 > 0, n2, 1.0)[:, None, None], 0.0, 1.0)
+        hit = (cx - t * dx) ** 2 + (cy - t * dy) ** 2 <= r * r
+        hit &= ((gx >= 0) & (gx < w))[:, None, :] & ((gy >= 0) & (gy < h))[:, :, None]
+        p, iy, ix = np.nonzero(hit)
+        m[gy[p, iy], gx[p, ix]] = True
     return m
 
 
