@@ -14,7 +14,6 @@ from __future__ import annotations
 from collections import OrderedDict
 
 import cv2
-
 import numpy as np
 
 from hcdata.classes import IGNORE, body_prior_labels

@@ -19,8 +19,8 @@ from annotate.state.compose import _LRU, _packed, _unpacked, prompt_chain
 
 class _StoredPrompt:
     """A lifted prompt as the cache keeps it: the mask cropped to its box and the mask prompt
-    as int8 signs (its logits are exactly +LOGIT, 0 and -LOGIT), about 1/40 of the MaskPrompt's
-    three full-size arrays (512 cached entries at 512² held 400 MB)."""
+    as int8 signs (its logits are exactly +LOGIT, 0 and -LOGIT): about a tenth of the
+    MaskPrompt's three full-size arrays (512 cached entries at 512² held 400 MB)."""
 
     __slots__ = ("box", "crop", "empty", "labels", "points", "signs")
 
