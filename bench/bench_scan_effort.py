@@ -2,7 +2,7 @@
 
     PYTHONPATH=. .venv/bin/python bench/bench_scan_effort.py --renders DIR [--scans 8]
         [--tools defaults,no-prior,points,per-image] [--targets 0.85,0.9] [--cap 60]
-        [--budgets 5,10,20] [--workers 2] [--json OUT]
+        [--budgets 5,10,20] [--workers 2] [--brush] [--no-undo] [--lift-agree X] [--json OUT]
 
 DIR: rendered scans with a ``gt_labels`` pass (``hcdata render`` of scans with ``mesh.labels.npy``,
 e.g. ../shared/devdata after ``hcdata fit``; or ``hcdata synth`` humans, which carry it). The
@@ -16,8 +16,11 @@ would raise the scan's mIoU most, through ``Annotation.click`` (the session the 
   no-prior   the same with the pre-label layer off (--no-prior);
   points     click(..., lift=False): clicks propagated as points (the older carry);
   per-image  prior off, click(..., propagate=False): a per-image SAM tool, the baseline.
-NoC@t: clicks until the scan mIoU (classes of its ground truth, IoU pooled over the 8 views,
-scan pixels) first reached t; ``--cap`` when it never did. mIoU@B: after B clicks.
+The annotator undoes a click that lowered the scan mIoU (the click counts) and gives a class up
+after 2 undone clicks (``--no-undo``: it keeps every click); ``--brush``: a given-up class is
+painted with lifted brush strokes, one action each.
+NoC@t: actions until the scan mIoU (classes of its ground truth, IoU pooled over the 8 views,
+scan pixels) first reached t; ``--cap`` when it never did. mIoU@B: after B actions.
 """
 from __future__ import annotations
 
