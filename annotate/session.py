@@ -365,9 +365,12 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
             self._commit()
             return ch[key]
 
-    def stroke(self, view: str, cls, radius: float, points: list, lift: bool = False) -> str:
+    def stroke(self, view: str, cls, radius: float, points: list, lift: bool | None = None) -> str:
         """Brush (class) or eraser (cls None) along a polyline of image points; with ``lift``
-        it also paints (or erases) the same surface in every other view that is not done."""
+        it also paints (or erases) the same surface in every other view that is not done.
+        Without it, what the UI does by default (its "lift masks" box, prompts.DEFAULT_CARRY)."""
+        if lift is None:
+            lift = DEFAULT_CARRY == "lift"
         cls = None if cls is None else _class_id(cls)
         radius = finite(radius, "stroke radius")
         if not 0 < radius <= 256:

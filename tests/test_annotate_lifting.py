@@ -201,3 +201,17 @@ def test_a_cached_lifted_prompt_gives_back_the_same_prompt():
     odd = surface.MaskPrompt(lp.points, lp.labels, lp.mask, seen, lp.mask_input * 0.5, lp.box)
     with pytest.raises(ValueError, match="logits"):
         _StoredPrompt(odd)
+
+
+def test_a_stroke_without_flags_does_what_the_ui_does(toy):
+    """One default: Annotation.stroke without ``lift`` lifts when prompts.DEFAULT_CARRY is
+    "lift" (the page's box starts ticked from it), like click."""
+    from annotate.state.prompts import DEFAULT_CARRY
+
+    ann = Annotation(toy, ClassicalEngine(), autosave=False, prior=False)
+    ann.stroke("full_000", "Hair", 3, [[40, 20], [50, 20]])
+    lifted = [v for v in ann.views if v != "full_000"
+              and any("lift" in s for s in ann.prompts()["views"][v]["strokes"])]
+    assert lifted == ([v for v in ann.views if v != "full_000"] if DEFAULT_CARRY == "lift" else [])
+    ann.stroke("full_000", "Hair", 3, [[40, 30], [50, 30]], lift=False)
+    assert sum(len(ann.prompts()["views"][v]["strokes"]) for v in ann.views) == 2 + len(lifted)

@@ -323,7 +323,7 @@ def test_review_disagreement_with_fused_labels_and_with_other_views(models, tmp_
     ann = Annotation(scan, OnnxSamEngine(*models), autosave=False)
     lab = ann.labels("full_000").copy()
     # Before fusion: the other views' labels warped in. Paint a wrong class on the torso.
-    ann.stroke("full_000", "Left_Foot", 4, [[30.0, 60.0], [36.0, 60.0]])
+    ann.stroke("full_000", "Left_Foot", 4, [[30.0, 60.0], [36.0, 60.0]], lift=False)  # this view only
     d = disagreement(ann, "full_000")
     assert d["source"] == "other views"
     painted = (ann.labels("full_000") == CLASS_ID["Left_Foot"])

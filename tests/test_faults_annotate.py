@@ -210,13 +210,13 @@ def test_the_journal_stays_short_and_replays_what_prompts_json_lacks(tmp_path):
     ann.defer_prompt_save = True  # as under the server: the snapshot comes later
     ids = []
     for k in range(5):
-        ids.append(ann.stroke("full_000", 3, 2, [[30, 20 + k], [40, 20 + k]]))
+        ids.append(ann.stroke("full_000", 3, 2, [[30, 20 + k], [40, 20 + k]], lift=False))
         ann.make_durable()
     journal = scan / "annotation" / "prompts.journal"
     assert len(journal.read_bytes().splitlines()) == 5
     ann.save_prompts()
     assert journal.read_bytes() == b""
-    ids.append(ann.stroke("full_090", 3, 2, [[30, 30], [40, 30]]))
+    ids.append(ann.stroke("full_090", 3, 2, [[30, 30], [40, 30]], lift=False))
     ann.make_durable()
     with open(journal, "ab") as f:
         f.write(b'{"seq": 999, "head": {}, "views": {"full_000": ')  # a torn, unanswered write
@@ -225,7 +225,7 @@ def test_the_journal_stays_short_and_replays_what_prompts_json_lacks(tmp_path):
     got = [s["id"] for vs in ann2.state["views"].values() for s in vs["strokes"]]
     assert sorted(got) == sorted(ids)
     assert journal.read_bytes() == b""
-    assert ann2.stroke("full_000", 3, 2, [[30, 40], [40, 40]]) not in ids  # ids go on after a replay
+    assert ann2.stroke("full_000", 3, 2, [[30, 40], [40, 40]], lift=False) not in ids  # ids go on after a replay
 
 
 def test_a_snapshot_under_a_stream_of_edits_keeps_only_the_newer_lines(tmp_path):

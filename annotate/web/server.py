@@ -280,8 +280,9 @@ class Handler(BaseHTTPRequestHandler):
                 extra = {"choice": ann.cycle_mask(view, body["class"], _int_field(body, "object", 0, 0, 999),
                                                   _int_field(body, "step", 1, -1000, 1000))}
             elif action == "stroke":
+                lift = None if body.get("lift") is None else _flag(body, "lift", False)  # None: the default
                 extra = {"id": ann.stroke(view, body.get("class"), body.get("radius", 5),
-                                          body["points"], lift=_flag(body, "lift", False))}
+                                          body["points"], lift=lift)}
             elif action == "done":
                 ann.set_done(view, _flag(body, "done", True))
             elif action == "prior":
