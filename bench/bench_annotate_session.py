@@ -109,7 +109,8 @@ def main() -> None:
                 walk = np.clip(walk, 0, args.size - 0.01)
                 post(f"/view/{view}/stroke", {
                     "class": int(rng.integers(28)), "radius": float(rng.uniform(2, 8)),
-                    "points": walk.round(3).tolist()}, strokes)
+                    "points": walk.round(3).tolist(), "lift": False}, strokes)  # one view (as
+                # measured before strokes lifted by default; lifted ones are far slower here)
         wall = time.perf_counter() - t_start
         srv.shutdown()
         srv.server_close()
