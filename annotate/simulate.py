@@ -88,10 +88,22 @@ def next_click(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None
     if best is None:
         return None
     _, region, positive = best
+    x, y = interior_point(region)
+    return Click(x, y, positive)
+
+
+def depth_inside(region: np.ndarray) -> np.ndarray:
+    """Exact Euclidean distance of each region pixel to the nearest pixel outside it, the image
+    border counting as outside (the region padded by one background pixel, as RITM does)."""
     padded = np.pad(region.astype(np.uint8), 1)
-    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    return cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+
+
+def interior_point(region: np.ndarray) -> tuple[float, float]:
+    """The region's interior-most pixel centre (ties: the first in row-major order)."""
+    dist = depth_inside(region)
     iy, ix = np.unravel_index(int(np.argmax(dist)), dist.shape)
-    return Click(ix + 0.5, iy + 0.5, positive)
+    return ix + 0.5, iy + 0.5
 
 
 def interior_points(mask: np.ndarray, n: int = 3, min_area: int = 4) -> list[Click]:
@@ -107,10 +119,8 @@ def interior_points(mask: np.ndarray, n: int = 3, min_area: int = 4) -> list[Cli
     for k in order:
         if stats[k, cv2.CC_STAT_AREA] < min_area and out:
             break
-        padded = np.pad((comp == k).astype(np.uint8), 1)
-        dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-        iy, ix = np.unravel_index(int(np.argmax(dist)), dist.shape)
-        out.append(Click(ix + 0.5, iy + 0.5, True))
+        x, y = interior_point(comp == k)
+        out.append(Click(x, y, True))
     return out
 
 

@@ -35,6 +35,8 @@ import numpy as np
 
 from hcdata.classes import IGNORE, NUM_CLASSES
 
+from annotate.simulate import depth_inside, interior_point
+
 CAP = 60  # clicks per scan (the cap the effort goal's first measurement used)
 GIVE_UP = 2  # undone clicks on a class before the annotator stops clicking it (brush work)
 
@@ -100,8 +102,7 @@ def stroke_over(region: np.ndarray) -> tuple[float, list[list[float]]]:
     main axis of its ridge (the pixels that deep), through the most interior pixel of each
     radius-long stretch (ties: the one nearest the stretch's middle). A region's thinner
     branches are left for later strokes."""
-    padded = np.pad(region.astype(np.uint8), 1)
-    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    dist = depth_inside(region)
     r = max(0.5, float(dist.max()) - 0.5)
     ys, xs = np.nonzero(dist >= dist.max() - 0.5)  # the ridge: the stroke stays inside
     pts = np.stack([xs, ys], 1).astype(np.float64)
@@ -150,14 +151,6 @@ def _regions(conf: np.ndarray, err_of, classes) -> list[tuple[float, int, int, t
             out.append((float(gain[k]), int(g), k + 1,
                         (int(stats[k + 1, cv2.CC_STAT_TOP]), int(stats[k + 1, cv2.CC_STAT_LEFT]))))
     return out
-
-
-def interior_point(region: np.ndarray) -> tuple[float, float]:
-    """The region's interior-most pixel centre (image border counts as boundary)."""
-    padded = np.pad(region.astype(np.uint8), 1)
-    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-    iy, ix = np.unravel_index(int(np.argmax(dist)), dist.shape)
-    return ix + 0.5, iy + 0.5
 
 
 def next_scan_click(ann, truth: Truth, maps: dict[str, np.ndarray], made=(), skip=(),

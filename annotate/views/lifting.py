@@ -34,10 +34,21 @@ class _StoredPrompt:
                 raise ValueError("lifted mask prompt: logits other than 0 and ±LOGIT")
             self.signs = signs
 
+    # Read like a MaskPrompt; the full-size arrays are made only when asked for (a decode step
+    # of a lifted chain needs the points and the box, the first one the mask prompt too).
+    seen = None  # not kept: only the mask prompt was made from it
+
+    @property
+    def mask(self) -> np.ndarray:
+        return _unpacked(self.crop)
+
+    @property
+    def mask_input(self) -> np.ndarray | None:
+        return None if self.signs is None else self.signs.astype(np.float32) * surface.LOGIT
+
     def prompt(self) -> surface.MaskPrompt:
-        """The MaskPrompt again (``seen`` is not kept: only the mask prompt was made from it)."""
-        mi = None if self.signs is None else self.signs.astype(np.float32) * surface.LOGIT
-        return surface.MaskPrompt(self.points, self.labels, _unpacked(self.crop), None, mi, self.box)
+        """The MaskPrompt again, full-size arrays made."""
+        return surface.MaskPrompt(self.points, self.labels, self.mask, None, self.mask_input, self.box)
 
 
 class Lifting:
@@ -100,8 +111,9 @@ class Lifting:
                 out.append(el)
         return tuple(out)
 
-    def lift_prompt(self, view: str, el: tuple) -> surface.MaskPrompt:
-        return self._lifted.get((view, el)).prompt()
+    def lift_prompt(self, view: str, el: tuple) -> _StoredPrompt:
+        """The lifted prompt of a chain element (read like a surface.MaskPrompt)."""
+        return self._lifted.get((view, el))
 
     def lifted_stroke_crop(self, view: str, entry: dict):
         src, sid = entry["lift"]["view"], entry["lift"].get("stroke")
