@@ -200,7 +200,7 @@ def test_verify_catches_bad_values(renders, tmp_path):
     assert any("orthonormal" in p for p in problems)
     assert any("non-finite" in p for p in problems)
     # the CLI exits non-zero, one line per problem
-    cp = subprocess.run([sys.executable, "-c", "from hcdata.cli_pack import verify_command; import typer; "
+    cp = subprocess.run([sys.executable, "-c", "from hcdata.cli.pack import verify_command; import typer; "
                          "typer.run(verify_command)", str(out)], capture_output=True, text=True, cwd=ROOT)
     assert cp.returncode == 1
     assert len(cp.stdout.strip().splitlines()) == len(problems)
@@ -310,7 +310,7 @@ def test_val_list(renders, tmp_path):
 
 
 def test_cli_pack_help_and_run(renders, tmp_path):
-    code = ("import typer; from hcdata.cli_pack import pack_command, verify_command; app = typer.Typer(); "
+    code = ("import typer; from hcdata.cli.pack import pack_command, verify_command; app = typer.Typer(); "
             "app.command('pack')(pack_command); app.command('verify')(verify_command); app()")
     env = {**os.environ, "COLUMNS": "200", "NO_COLOR": "1"}
     cp = subprocess.run([sys.executable, "-c", code, "pack", "--help"], capture_output=True, text=True, cwd=ROOT, env=env)

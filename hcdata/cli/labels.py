@@ -1,27 +1,25 @@
-"""`hcdata labels fuse|score` (registered by hcdata/cli.py; docs/labels.md)."""
+"""`hcdata labels fuse|score` (docs/labels.md)."""
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
+
+from .common import fail, out as _out, say, text
 
 labels_app = typer.Typer(help="Labels on the scan surface: fuse labelled views into all views, score label sets.",
                          no_args_is_help=True, add_completion=False)
-_out = Console(width=None if sys.stdout.isatty() else 1000)  # a file gets the full width
 DEFAULT_MAX_PIXELS = 10000  # per view; at 128² every interior pixel, at 512² about one in eight
-_err = Console(stderr=True)
 
 RendersArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Renders folder (one sub-folder per scan).")]
 ScanOpt = Annotated[Optional[list[str]], typer.Option("--scan", help="Only this scan id (repeatable).")]
 
 
 def _scans(renders: Path, ids: list[str] | None) -> list[Path]:
-    from .renders import list_scans
+    from ..renders import list_scans
 
     found = {p.name: p for p in list_scans(renders)}
     if not ids:
@@ -31,8 +29,7 @@ def _scans(renders: Path, ids: list[str] | None) -> list[Path]:
         if i not in found:
             missing.append(i)
     if missing:
-        _err.print(f"[red]{renders}: no rendered scan {missing[0]!r}")
-        raise typer.Exit(2)
+        fail((f"{renders}: no rendered scan {missing[0]!r}", "red"))
     # scan ids are matched against the folders found, never joined into a path
     return [found[i] for i in ids]
 
@@ -52,9 +49,9 @@ def fuse_command(
 ) -> None:
     """Fuse each scan's labelled views on its triangles and write labels_fused/ for all views
     plus annotation/fusion.json (per-view kept share, consistency, outlier views)."""
-    from .format import FormatError
-    from .labels.fuse import fuse_scan
-    from .labels.surface import LabelsError
+    from ..format import FormatError
+    from ..labels.fuse import fuse_scan
+    from ..labels.surface import LabelsError
 
     table = Table("scan", "labelled", "agreement", "consistency", "filled", "outliers", "s", title="fusion")
     failed = 0
@@ -62,11 +59,11 @@ def fuse_command(
         try:
             r = fuse_scan(d, input_set, max_pixels=max_pixels or None)
         except (LabelsError, FormatError) as e:
-            _err.print(f"FAILED {d.name}: {e}", style="red", markup=False, highlight=False, soft_wrap=True)
+            say(f"FAILED {d.name}: {e}", style="red")
             failed += 1
             continue
-        table.add_row(d.name, str(len(r["labelled_views"])), _f(r["agreement"]), _f(r["consistency"]),
-                      str(r["unseen_faces_filled"]), ", ".join(r["outliers"]) or "-", f"{r['seconds']:.2f}")
+        table.add_row(text(d.name), str(len(r["labelled_views"])), _f(r["agreement"]), _f(r["consistency"]),
+                      str(r["unseen_faces_filled"]), text(", ".join(r["outliers"]) or "-"), f"{r['seconds']:.2f}")
     _out.print(table)
     if failed:
         raise typer.Exit(1)
@@ -88,10 +85,10 @@ def score_command(
     overall, and every set's cross-view consistency (annotation/scores.json per scan)."""
     import numpy as np
 
-    from .format import FormatError
-    from .labels.labelsets import check_name
-    from .labels.score import score_scan, scores_from_confusion
-    from .labels.surface import LabelsError
+    from ..format import FormatError
+    from ..labels.labelsets import check_name
+    from ..labels.score import score_scan, scores_from_confusion
+    from ..labels.surface import LabelsError
 
     try:
         sets = [check_name(s) for s in (labels or ["labels", "labels_fused"])]
@@ -106,21 +103,21 @@ def score_command(
         try:
             r = score_scan(d, sets, refs, max_pixels=max_pixels or None)
         except (LabelsError, FormatError) as e:
-            _err.print(f"FAILED {d.name}: {e}", style="red", markup=False, highlight=False, soft_wrap=True)
+            say(f"FAILED {d.name}: {e}", style="red")
             failed += 1
             continue
         for name, e in r["sets"].items():
             cons.setdefault(name, []).append(e["consistency"])
             rows = e["against"].items() or [("-", None)]
             for ref, s in rows:
-                table.add_row(d.name, name, str(e["views"]), _f(e["consistency"]), ref,
+                table.add_row(text(d.name), text(name), str(e["views"]), _f(e["consistency"]), text(ref),
                               *(("—",) * 3 if s is None else (_f(s["coverage"]), _f(s["accuracy"]), _f(s["miou"]))))
         for key, conf in r["confusion"].items():
             totals[key] = totals.get(key, 0) + conf
     for (name, ref), conf in sorted(totals.items()):
         s = scores_from_confusion(conf)
         c = [x for x in cons.get(name, []) if not math.isnan(x)]
-        table.add_row("[bold]all", name, "", _f(float(np.mean(c)) if c else None), ref,
+        table.add_row(text(("all", "bold")), text(name), "", _f(float(np.mean(c)) if c else None), text(ref),
                       _f(s["coverage"]), _f(s["accuracy"]), _f(s["miou"]))
     _out.print(table)
     if totals:
@@ -130,12 +127,12 @@ def score_command(
 
 
 def _per_class(totals: dict) -> None:
-    from .classes import CLASS_NAMES
-    from .labels.score import scores_from_confusion
+    from ..classes import CLASS_NAMES
+    from ..labels.score import scores_from_confusion
 
     keys = sorted(totals)
     per = {k: scores_from_confusion(totals[k])["per_class_iou"] for k in keys}
-    table = Table("class", *[f"{a} vs {b}" for a, b in keys], title="per-class IoU, all scans")
+    table = Table("class", *[text(f"{a} vs {b}") for a, b in keys], title="per-class IoU, all scans")
     for c in CLASS_NAMES:
         if any(c in per[k] for k in keys):
             table.add_row(c, *[_f(per[k].get(c), 3) for k in keys])

@@ -1,17 +1,16 @@
 """`hcdata ingest mvhumannet|multiview ROOT`: real multi-view captures -> renders entries
-(registered by hcdata/cli.py: ``app.add_typer(ingest_app, name="ingest")``; docs/ingest.md)."""
+(docs/ingest.md)."""
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from .common import parse_part, progress, say
 
 ingest_app = typer.Typer(help="Ingest real multi-view captures (MVHumanNet, EasyMocap-style calibrated "
                               "folders) into the renders format (docs/ingest.md).", no_args_is_help=True)
-_err = Console(stderr=True)
 
 Out = Annotated[Path, typer.Option("--out", "-o", help="Renders folder to write (entries next to rendered scans).")]
 Frames = Annotated[Optional[str], typer.Option("--frames", help=(
@@ -29,9 +28,8 @@ Strict = Annotated[bool, typer.Option("--strict", help="Exit 1 when any entry fa
 
 
 def _run(layout: str, root: Path, out: Path, frames, size, workers, part, body_models, tiers, force, strict):
-    from .cli import parse_part
-    from .ingest import IngestOptions, discover, ingest_all, parse_frames
-    from .scans import ScanError
+    from ..ingest import IngestOptions, discover, ingest_all, parse_frames
+    from ..scans import ScanError
 
     names = tuple(t.strip() for t in tiers.split(",") if t.strip())
     bad = [t for t in names if t not in ("full", "upper", "face")]
@@ -42,31 +40,30 @@ def _run(layout: str, root: Path, out: Path, frames, size, workers, part, body_m
     except ValueError as e:
         raise typer.BadParameter(str(e)) from None
     except ScanError as e:
-        _err.print(f"[red]hcdata ingest: error:[/] {e}", soft_wrap=True, highlight=False)
+        say(("hcdata ingest: error:", "red"), f" {e}")
         raise typer.Exit(2) from None
     if not found:
-        _err.print(f"[yellow]no frames found under {root}")
+        say(f"no frames found under {root}", style="yellow")
         raise typer.Exit(1 if strict else 0)
     opts = IngestOptions(size=size, tiers=names, body_models=body_models)
     counts = {"rendered": 0, "skipped": 0, "failed": 0}
-    with Progress(TextColumn("[bold]ingest"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  TextColumn("{task.description}"), console=_err) as bar:
+    with progress("ingest") as bar:
         task = bar.add_task("", total=None)
 
         def on_result(r, done, total):
             counts[r.status] += 1
             if r.status == "failed":
-                bar.console.print(f"[red]FAILED[/] {r.scan_id}: {r.reason}", highlight=False)
+                say(("FAILED", "red"), f" {r.scan_id}: {r.reason}", console=bar.console)
             bar.update(task, total=total, completed=done, description=r.scan_id)
 
         try:
             ingest_all(found, out, opts, workers=workers, part=parse_part(part), force=force, on_result=on_result)
         except OSError as e:
             bar.stop()
-            _err.print(f"[red]hcdata ingest: error:[/] {e}")
+            say(("hcdata ingest: error:", "red"), f" {e}")
             raise typer.Exit(1) from None
-    _err.print(f"{counts['rendered']} ingested, {counts['skipped']} already done, {counts['failed']} failed"
-               + (f" (see {out / 'failures.json'})" if counts["failed"] else ""))
+    say(f"{counts['rendered']} ingested, {counts['skipped']} already done, {counts['failed']} failed"
+        + (f" (see {out / 'failures.json'})" if counts["failed"] else ""))
     if strict and counts["failed"]:
         raise typer.Exit(1)
 

@@ -1,19 +1,13 @@
-"""`hcdata pack` and `hcdata verify` (registered by hcdata/cli.py).
-
-    app.command("pack")(pack_command)
-    app.command("verify")(verify_command)
-"""
+"""`hcdata pack` and `hcdata verify` (docs/shards.md)."""
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 
-from . import format as fmt
-
-_err = Console(stderr=True)
+from .. import format as fmt
+from .common import say
 
 
 def pack_command(
@@ -67,8 +61,8 @@ def pack_command(
     a killed run leaves no half shard in the manifest. Incomplete or invalid scans are reported
     one line each and skipped.
     """
-    from .shards.pack import merge as merge_parts
-    from .shards.pack import pack
+    from ..shards.pack import merge as merge_parts
+    from ..shards.pack import pack
 
     try:
         if merge:
@@ -79,7 +73,7 @@ def pack_command(
             reports = []
             for renders_dir in renders_dirs:  # each folder keeps its own default exclusion list
                 if len(renders_dirs) > 1:
-                    _err.print(f"{renders_dir}:", markup=False, highlight=False)
+                    say(f"{renders_dir}:")
                 reports.append(pack(
                     renders_dir, out, target_shard_mb=shard_mb, workers=workers, part=part,
                     val_ratio=val_ratio, seed=seed, val_list=val_list,
@@ -91,7 +85,7 @@ def pack_command(
     except (ValueError, OSError, RuntimeError) as e:
         if isinstance(e, typer.BadParameter):
             raise
-        _err.print(f"[red]error:[/red] {' '.join(str(e).split())}", soft_wrap=True)
+        say(("error:", "red"), f" {' '.join(str(e).split())}")
         raise typer.Exit(2) from None
     if merge:
         _print_report(reports[0])
@@ -102,7 +96,7 @@ def pack_command(
 def _print_report(report) -> None:
     for line in report.lines():
         style = "yellow" if line.startswith(("skipped", "changed", "removed", "merge:", "excluded", "warning")) else None
-        _err.print(line, style=style, markup=False, highlight=False)
+        say(line, style=style)
 
 
 def verify_command(
@@ -112,10 +106,10 @@ def verify_command(
     """Check shards: checksums, schema and version, label ids (0..27 or 255), finite depths and
     cameras, orthonormal rotations, manifest consistency. One line per problem; exit 1 on any.
     """
-    from .shards.verify import excluded_scans, verify
+    from ..shards.verify import excluded_scans, verify
 
     for sid, why in excluded_scans(shards_dir).items():
-        _err.print(f"excluded: {sid}: {why}", style="yellow", markup=False, highlight=False)
+        say(f"excluded: {sid}: {why}", style="yellow")
     problems = verify(shards_dir, data=not quick)
     try:
         import json
@@ -127,13 +121,13 @@ def verify_command(
         for ids, what in ((no_body, "without a body prior (`hcdata fit`, then render)"),
                           (no_labels, "without labelled views")):
             if ids:
-                _err.print(f"note: {len(ids)} of {len(scans)} scans {what}: {', '.join(ids[:3])}"
-                           f"{', ...' if len(ids) > 3 else ''}", style="yellow", markup=False, highlight=False)
+                say(f"note: {len(ids)} of {len(scans)} scans {what}: {', '.join(ids[:3])}"
+                    f"{', ...' if len(ids) > 3 else ''}", style="yellow")
     except (OSError, ValueError, AttributeError):
         pass  # verify itself reports an unreadable manifest
     for p in problems:
         typer.echo(str(p))
     if problems:
-        _err.print(f"[red]{len(problems)} problem(s)[/red] in {shards_dir}")
+        say((f"{len(problems)} problem(s)", "red"), f" in {shards_dir}")
         raise typer.Exit(1)
-    _err.print(f"[green]ok[/green]: {shards_dir}")
+    say(("ok", "green"), f": {shards_dir}")

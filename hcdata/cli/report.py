@@ -1,16 +1,12 @@
-"""`hcdata report` (registered by hcdata/cli.py): the dataset report and the exclusion list.
-
-    app.command("report")(report_command)
-"""
+"""`hcdata report`: the dataset report and the exclusion list (docs/report.md)."""
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 
-_err = Console(stderr=True)
+from .common import say
 
 
 def report_command(
@@ -31,9 +27,9 @@ def report_command(
     """Write a static HTML report of a renders folder: a row per scan with its flags and their
     reasons, dataset plots, links to contact sheets and to `hcdata annotate`. See docs/report.md.
     """
-    from .report.build import build_report
-    from .report.exclude import parse_flags, write_exclusions
-    from .shards.pack import default_exclude_path
+    from ..report.build import build_report
+    from ..report.exclude import parse_flags, write_exclusions
+    from ..shards.pack import default_exclude_path
 
     try:
         flags = parse_flags(exclude_flagged) if exclude_flagged is not None else None
@@ -41,14 +37,14 @@ def report_command(
         exclude = exclude or default_exclude_path(renders_dir)
         if flags:
             added = write_exclusions(exclude, result.rows, flags)
-            _err.print(f"{exclude}: {len(added)} scans added ({', '.join(flags)})", markup=False, highlight=False)
+            say(f"{exclude}: {len(added)} scans added ({', '.join(flags)})")
             if added:  # show the new list on the page too
                 result = build_report(renders_dir, out, shards=shards, workers=workers, sheets=sheets, exclude=exclude)
     except (ValueError, OSError, RuntimeError) as e:
-        _err.print(f"error: {e}", style="red", markup=False, highlight=False, soft_wrap=True)
+        say(f"error: {e}", style="red")
         raise typer.Exit(2) from None
     for p in result.problems:
-        _err.print(f"problem: {p}", style="yellow", markup=False, highlight=False)
+        say(f"problem: {p}", style="yellow")
     counts = ", ".join(f"{k} {v}" for k, v in result.flag_counts().items() if v) or "no flags"
-    _err.print(f"{len(result.rows)} scans ({counts}) in {result.seconds:.1f} s", markup=False, highlight=False)
+    say(f"{len(result.rows)} scans ({counts}) in {result.seconds:.1f} s")
     typer.echo(str(result.page))

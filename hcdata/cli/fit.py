@@ -1,16 +1,12 @@
-"""`hcdata fit` (registered by hcdata/cli.py): bodies for scans that have none (docs/body.md).
-
-    app.command("fit")(fit_command)
-"""
+"""`hcdata fit`: bodies for scans that have none (docs/body.md)."""
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 
-_err = Console(stderr=True)
+from .common import parse_part, say
 
 
 def fit_command(
@@ -30,29 +26,27 @@ def fit_command(
     folder, where `hcdata render` finds it. Scans with a supplied fit are left alone; a scan where
     no person is found, the views disagree or the fit would look misaligned gets a report with
     the reason and no body. Resumable: finished scans are skipped."""
-    from .cli import parse_part
-    from .fit.run import MODELS, FitOptions, fit_all
-    from .render import select_part
-    from .scans import ScanError, discover_scans
+    from ..fit.run import MODELS, FitOptions, fit_all
+    from ..render import select_part
+    from ..scans import ScanError, discover_scans
 
     if model not in MODELS:
         raise typer.BadParameter(f"--model {model}: choose one of {', '.join(MODELS)}")
     if model != "anny" and body_models is None:
-        _err.print(f"--model {model} needs --body-models DIR (the SMPL/SMPL-X model files); the default "
-                   f"--model anny needs none")
+        say(f"--model {model} needs --body-models DIR (the SMPL/SMPL-X model files); the default "
+            f"--model anny needs none")
         raise typer.Exit(2)
     try:
         sources = select_part(discover_scans(scans), parse_part(part))
     except ScanError as e:
-        _err.print(str(e))
+        say(str(e))
         raise typer.Exit(2)
     opts = FitOptions(model=model, body_models=body_models, size=size, pose_model=pose_model)
     if model == "anny":
         import os
 
         cache = os.environ.get("ANNY_CACHE_DIR") or "~/.cache/anny"
-        _err.print(f"body model: Anny (its first build takes ~2 min, then anny caches it in {cache})",
-                   markup=False, highlight=False, soft_wrap=True)
+        say(f"body model: Anny (its first build takes ~2 min, then anny caches it in {cache})")
     counts: dict[str, int] = {}
 
     def line(r, done, total):
@@ -62,10 +56,10 @@ def fit_command(
             d = r.report.get("scan_to_body_mm_at_1_75m", {})
             extra = (f"scan-to-body median {d.get('median')} mm, p95 {d.get('p95')} mm (at 1.75 m), "
                      f"pose in {r.report.get('views_with_pose')}/{r.report.get('views')} views")
-        _err.print(f"[{done}/{total}] {r.scan_id}: {r.status}{' - ' + r.reason if r.reason else ''}"
-                   f"{' - ' + extra if extra else ''} ({r.seconds:.1f} s)", markup=False, highlight=False, soft_wrap=True)
+        say(f"[{done}/{total}] {r.scan_id}: {r.status}{' - ' + r.reason if r.reason else ''}"
+            f"{' - ' + extra if extra else ''} ({r.seconds:.1f} s)")
 
     results = fit_all(sources, opts, workers=workers, force=force, on_result=line)
-    _err.print(", ".join(f"{v} {k}" for k, v in sorted(counts.items())) or "no scans", markup=False)
+    say(", ".join(f"{v} {k}" for k, v in sorted(counts.items())) or "no scans")
     if any(r.status == "failed" for r in results):
         raise typer.Exit(1)

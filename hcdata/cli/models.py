@@ -1,19 +1,17 @@
-"""`hcdata models list|get|export` (registered by hcdata/cli.py; docs/models.md)."""
+"""`hcdata models list|get|export` (docs/models.md)."""
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
+
+from .common import fail, out as _out, say, text
 
 models_app = typer.Typer(help="Segmentation models for the labeller: list, get (download, export to "
                               "ONNX, check, install), export your own checkpoint.",
                          no_args_is_help=True, add_completion=False)
-_out = Console(width=None if sys.stdout.isatty() else 1000)  # a file gets the full width
-_err = Console(stderr=True)
 
 DirOpt = Annotated[Optional[Path], typer.Option(
     "--dir", file_okay=False, help="Models folder (default $HCDATA_MODELS_DIR, else "
@@ -22,39 +20,38 @@ ThreadsOpt = Annotated[Optional[int], typer.Option("--threads", min=1, help="onn
 
 
 def _fail(e) -> None:
-    _err.print(f"error: {e}", markup=False, highlight=False)
-    raise typer.Exit(2) from None
+    fail(f"error: {e}")
 
 
 @models_app.command("list")
 def list_command(dir: DirOpt = None,
                  check: bool = typer.Option(False, "--verify", help="Also check every file's sha256.")):
     """Known and installed models, and where they live."""
-    from .models import KNOWN, list_installed, models_root, verify
+    from ..models import KNOWN, list_installed, models_root, verify
 
     root = models_root(dir)
     table = Table("model", "installed", "family", "encoder MB", "decoder MB", "licence", "source",
-                  title=f"models in {root}")
+                  title=text(f"models in {root}"))
     seen = set()
     for m in list_installed(dir):
         if isinstance(m, tuple):
-            table.add_row(m[0], "[red]broken[/]", "", "", "", "", m[1])
+            table.add_row(text(m[0]), text(("broken", "red")), "", "", "", "", text(m[1]))
             seen.add(m[0])
             continue
         seen.add(m.name)
-        state = "yes"
+        state = text("yes")
         if check:
             bad = verify(m)
-            state = "yes, verified" if not bad else f"[red]sha256 differs: {', '.join(bad)}[/]"
+            state = text("yes, verified") if not bad else text((f"sha256 differs: {', '.join(bad)}", "red"))
         src = m.manifest.get("sources", {}).get("checkpoint", {}).get("from", "")
-        table.add_row(m.name, state, m.manifest.get("family", ""),
+        table.add_row(text(m.name), state, text(m.manifest.get("family", "")),
                       f"{m.manifest['files']['encoder.onnx']['size'] / 1e6:.1f}",
                       f"{m.manifest['files']['decoder.onnx']['size'] / 1e6:.1f}",
-                      m.manifest.get("licence", ""), src)
+                      text(m.manifest.get("licence", "")), text(src))
     for name, spec in sorted(KNOWN.items()):
         if name not in seen:
-            table.add_row(name, "no (`hcdata models get " + name + "`)", "sam", "", "", spec.licence,
-                          spec.checkpoint.sources[0].url)
+            table.add_row(text(name), text("no (`hcdata models get " + name + "`)"), "sam", "", "",
+                          text(spec.licence), text(spec.checkpoint.sources[0].url))
     _out.print(table)
 
 
@@ -69,17 +66,16 @@ def get_command(
 ):
     """Download a known model (pinned sha256; resumes a partial download), export it to the
     official SAM encoder/decoder ONNX format, check it against PyTorch on real images, install it."""
-    from .models.export import ExportError
-    from .models.fetch import FetchError
-    from .models.install import ModelsError, get
-    from .models.store import ModelStoreError
+    from ..models.export import ExportError
+    from ..models.fetch import FetchError
+    from ..models.install import ModelsError, get
+    from ..models.store import ModelStoreError
 
     try:
         m, done = get(name, dir, source, force, threads)
     except (FetchError, ExportError, ModelsError, ModelStoreError) as e:
         _fail(e)
-    _err.print(("installed " if done else "already installed (--force redoes it): ") + str(m.folder),
-               markup=False, highlight=False)
+    say(("installed " if done else "already installed (--force redoes it): ") + str(m.folder))
     print(m.folder)
 
 
@@ -98,10 +94,10 @@ def export_command(
     """Export a checkpoint you bring (SAM ViT-B/L/H with segment-anything, MobileSAM with its
     code) to the ONNX pair, check it against PyTorch and install it. `hcdata annotate --model
     NAME` uses it."""
-    from .models.export import EXPORT_ARCHS_MSG, ExportError, load_images
-    from .models.install import install_from_checkpoint
-    from .models.registry import EXPORT_ARCHS
-    from .models.store import ModelStoreError
+    from ..models.export import EXPORT_ARCHS_MSG, ExportError, load_images
+    from ..models.install import install_from_checkpoint
+    from ..models.registry import EXPORT_ARCHS
+    from ..models.store import ModelStoreError
 
     if arch not in EXPORT_ARCHS:
         _fail(EXPORT_ARCHS_MSG)
@@ -114,5 +110,5 @@ def export_command(
                                     threads=threads)
     except (ExportError, ModelStoreError) as e:
         _fail(e)
-    _err.print(f"installed {m.folder}", markup=False, highlight=False)
+    say(f"installed {m.folder}")
     print(m.folder)
