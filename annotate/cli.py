@@ -41,6 +41,12 @@ def annotate_command(
                                help="Embedding cache folder (default renders/<ID>/annotation/cache)."),
     threads: int = typer.Option(None, "--threads", min=1, help="onnxruntime intra-op threads (default: all cores)."),
     fresh: bool = typer.Option(False, "--fresh", help="Ignore the saved session (prompts.json) and start over."),
+    part: str = typer.Option(None, "--part", metavar="I/N", help="--auto without --scan: label only share i/n "
+                             "of the scans (0-based, as `hcdata render --part`), for job arrays."),
+    skip_done: bool = typer.Option(False, "--skip-done", help="--auto: skip scans --auto already labelled "
+                                   "since they were rendered (resume)."),
+    keep_going: bool = typer.Option(False, "--keep-going", help="--auto: a scan that cannot be labelled (no "
+                                    "body prior, bad renders) is one line and skipped, exit 0 (job arrays)."),
 ):
     """Label 28 body-part classes on a scan's views with SAM point prompts, 3D-consistent across views.
 
@@ -63,12 +69,33 @@ def annotate_command(
 
     headless = auto or no_ui
     try:
-        if scan is None and (no_ui or prompts is not None):
-            raise AnnotationError("--no-ui and --prompts need --scan ID")
-        ids = [scan] if scan is not None else [p.name for p in list_scans(renders)]
+        if (part or skip_done or keep_going) and not auto:
+            raise AnnotationError("--part, --skip-done and --keep-going go with --auto")
+        if part and scan is not None:
+            raise AnnotationError("--part labels a share of all scans: leave out --scan")
+        from hcdata.cli.common import parse_part, share
+
+        scan_dirs = share(list_scans(renders), parse_part(part))
+        ids = [scan] if scan is not None else [p.name for p in scan_dirs]
+        if not ids and part:
+            typer.echo(f"--part {part}: no scans in this share of {renders}", err=True)
+            return
         if not ids:
             raise AnnotationError(f"{renders}: no finished scans (folders with meta.json)")
         dirs = [resolve_scan_dir(renders, i) for i in ids] if headless else []
+        if skip_done:
+            from annotate.state.done import auto_labelled
+
+            for d in [d for d in dirs if auto_labelled(d)]:
+                typer.echo(f"{d.name}: already labelled by --auto (--skip-done)", err=True)
+            dirs = [d for d in dirs if not auto_labelled(d)]
+        if auto and prelabel is None and keep_going:
+            from hcdata.format import read_meta
+
+            for d in [d for d in dirs if "parts" not in read_meta(d).get("passes", [])]:
+                typer.echo(f"skipped {d.name}: no body prior (rendered without a body; `hcdata fit`, "
+                           f"then render again, or --prelabel MODEL)", err=True)
+            dirs = [d for d in dirs if "parts" in read_meta(d).get("passes", [])]
         if auto and prelabel is None:
             from hcdata.format import read_meta
 
@@ -114,7 +141,10 @@ def annotate_command(
                     ann.record["mode"] = f"auto ({ann.record['prelabel']['source']} pre-labels only)"
                 paths = ann.flush(all_views=True, prompts=not auto)
             except (AnnotationError, EngineError, FormatError, PrelabelError) as e:
-                fail(e)
+                if not keep_going:
+                    fail(e)
+                typer.echo(f"skipped {scan_dir.name}: {e}", err=True)
+                continue
             typer.echo(f"wrote {len(paths)} label maps to {scan_dir / 'labels'} "
                        f"in {time.perf_counter() - t0:.1f} s", err=True)
             for p in paths:

@@ -55,7 +55,11 @@ class DistInfo:
 
 
 def setup_distributed(device_pref: str = "auto") -> DistInfo:
-    """Read torchrun's env (RANK, WORLD_SIZE, LOCAL_RANK); init the process group if world > 1."""
+    """Read torchrun's env (RANK, WORLD_SIZE, LOCAL_RANK), or a Slurm step's (hcmodel/slurm.py);
+    init the process group if world > 1."""
+    from .slurm import rendezvous
+
+    os.environ.update(rendezvous(os.environ) or {})
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))

@@ -7,6 +7,7 @@ import typer
 
 from annotate.cli import annotate_command
 
+from .cluster import cluster_app
 from .fit import fit_command
 from .ingest import ingest_app
 from .labels import labels_app
@@ -30,5 +31,6 @@ app.command("fit")(fit_command)
 app.add_typer(labels_app, name="labels")
 app.add_typer(ingest_app, name="ingest")
 app.add_typer(models_app, name="models")
+app.add_typer(cluster_app, name="cluster")
 
 __all__ = ["app"]

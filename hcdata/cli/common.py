@@ -57,6 +57,15 @@ def parse_part(part: str | None) -> tuple[int, int] | None:
     return i, n
 
 
+def share(items, part: tuple[int, int] | None, key=lambda x: x.name) -> list:
+    """The ``--part i/n`` share of ``items``: sorted by ``key`` (a folder's name), every n-th from
+    i, as `hcdata render` splits scans; all of them without a part."""
+    if part is None:
+        return list(items)
+    i, n = part
+    return [x for k, x in enumerate(sorted(items, key=key)) if k % n == i]
+
+
 def progress(label: str, console: Console | None = None) -> Progress:
     """The progress bar of a long stage; the description column (a scan id) is not markup."""
     return Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),

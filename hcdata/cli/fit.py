@@ -17,6 +17,8 @@ def fit_command(
         "Folder with the SMPL / SMPL-X model files (for --model smplx|smpl)."))] = None,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes (one scan each).")] = 1,
     part: Annotated[Optional[str], typer.Option("--part", metavar="I/N", help="Fit only share i/n of the scans (0-based), for job arrays.")] = None,
+    keep_going: Annotated[bool, typer.Option("--keep-going", help=(
+        "Exit 0 when scans failed (they are listed): one bad scan must not stop a job array's chain."))] = False,
     force: Annotated[bool, typer.Option("--force", help="Refit scans `hcdata fit` already fitted or refused.")] = False,
     size: Annotated[int, typer.Option("--size", help="Render size of the 20 fit views (pixels).")] = 384,
     pose_model: Annotated[Optional[Path], typer.Option("--pose-model", help=(
@@ -61,5 +63,5 @@ def fit_command(
 
     results = fit_all(sources, opts, workers=workers, force=force, on_result=line)
     say(", ".join(f"{v} {k}" for k, v in sorted(counts.items())) or "no scans")
-    if any(r.status == "failed" for r in results):
+    if any(r.status == "failed" for r in results) and not keep_going:
         raise typer.Exit(1)

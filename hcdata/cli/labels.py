@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from .common import fail, out as _out, say, text
+from .common import fail, out as _out, parse_part, say, share, text
 
 labels_app = typer.Typer(help="Labels on the scan surface: fuse labelled views into all views, score label sets.",
                          no_args_is_help=True, add_completion=False)
@@ -46,6 +46,12 @@ def fuse_command(
     max_pixels: Annotated[int, typer.Option("--max-pixels", min=0, help=(
         "Consistency: at most this many interior pixels per view, a seeded sample (0 = all; "
         "all pixels of 36 views at 512² take minutes, docs/labels.md)."))] = DEFAULT_MAX_PIXELS,
+    part: Annotated[Optional[str], typer.Option("--part", metavar="I/N", help=(
+        "Fuse only share i/n of the scans (0-based, as `hcdata render --part`), for job arrays."))] = None,
+    skip_done: Annotated[bool, typer.Option("--skip-done", help=(
+        "Skip scans fused since their input labels last changed (resume)."))] = False,
+    keep_going: Annotated[bool, typer.Option("--keep-going", help=(
+        "A scan that cannot be fused is one line and skipped; exit 0 (job arrays)."))] = False,
 ) -> None:
     """Fuse each scan's labelled views on its triangles and write labels_fused/ for all views
     plus annotation/fusion.json (per-view kept share, consistency, outlier views)."""
@@ -54,8 +60,13 @@ def fuse_command(
     from ..labels.surface import LabelsError
 
     table = Table("scan", "labelled", "agreement", "consistency", "filled", "outliers", "s", title="fusion")
+    from ..labels.done import fused_up_to_date
+
     failed = 0
-    for d in _scans(renders, scan):
+    for d in share(_scans(renders, scan), parse_part(part)):
+        if skip_done and fused_up_to_date(d, input_set):
+            say(f"{d.name}: already fused (--skip-done)")
+            continue
         try:
             r = fuse_scan(d, input_set, max_pixels=max_pixels or None)
         except (LabelsError, FormatError) as e:
@@ -65,7 +76,7 @@ def fuse_command(
         table.add_row(text(d.name), str(len(r["labelled_views"])), _f(r["agreement"]), _f(r["consistency"]),
                       str(r["unseen_faces_filled"]), text(", ".join(r["outliers"]) or "-"), f"{r['seconds']:.2f}")
     _out.print(table)
-    if failed:
+    if failed and not keep_going:
         raise typer.Exit(1)
 
 
