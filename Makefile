@@ -7,7 +7,8 @@ APT_PACKAGES := libegl1 libgl1 libgl1-mesa-dri libosmesa6 libxrender1 chromium
 export PYOPENGL_PLATFORM ?= egl
 export PYGLET_HEADLESS ?= 1
 
-.PHONY: setup test demo bench clean models
+CLUSTER_APT := slurm-wlm munge
+.PHONY: setup test demo bench clean models cluster-setup cluster-test
 
 setup: $(STAMP)
 
@@ -36,6 +37,18 @@ bench: setup
 # MobileSAM for the labeller (downloads ~38 MB once; make test never needs it). docs/models.md
 models: setup
 	$(VENV)/bin/hcdata models get mobile-sam
+
+# A throwaway single-node Slurm (tools/slurm_local.sh) runs the chain as job arrays and a
+# 2-process training under srun torchrun (tests/test_cluster_slurm.py, docs/cluster.md).
+# Its apt packages are installed here only, never by `make setup`.
+cluster-setup: setup
+	@if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+	  missing=""; for p in $(CLUSTER_APT); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	  if [ -n "$$missing" ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; fi; \
+	fi
+
+cluster-test: cluster-setup
+	HCDATA_SLURM_TEST=1 $(PY) -m pytest -q -rs tests/test_cluster_slurm.py
 
 clean:
 	rm -rf demo_out .pytest_cache

@@ -170,7 +170,7 @@ MOUNTINFO = """\
 def test_mount_rules():
     mounts = fscheck.parse_mountinfo(MOUNTINFO)
     want = {"/home/x": None, "/nfs/home/u/scans": None, "/nfs/old/a": "nolock", "/nfs/loc/a": "local_lock=flock",
-            "/lustre/proj/renders": None, "/lustre2/p": "localflock", "/lustre3/p": "without -o flock",
+            "/lustre/proj/renders": None, "/lustre2/p": "localflock", "/lustre3/p": None,  # noflock: the probe finds ENOSYS
             "/my data/x": "local_lock=all"}
     for path, why in want.items():
         m = fscheck.mount_of(Path(path), mounts)

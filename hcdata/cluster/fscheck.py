@@ -4,8 +4,8 @@ Every writer lock of the toolkit is an ``fcntl.flock`` (publish.py, render/guard
 shards/manifest.py), and HDF5 >= 1.10 locks the shard files it opens. On one machine both
 always work. On a cluster's shared filesystem they may not:
 
-- the filesystem has no flock at all (Lustre mounted without ``flock``/``localflock``): flock
-  fails with ENOSYS -- found by a probe;
+- the filesystem has no flock at all (Lustre mounted ``noflock``, or a client whose default is
+  no flock): flock fails with ENOSYS -- found by a probe;
 - flock succeeds but does not exclude a second open file description -- found by a probe;
 - flock works on this node only (NFS ``local_lock=flock|all`` or ``nolock``, Lustre
   ``localflock``): two nodes both get the "exclusive" lock and race. No probe from one node can
@@ -78,8 +78,7 @@ def mount_problem(m: Mount | None) -> str | None:
     if m.fstype == "lustre":
         if "localflock" in opt:
             return f"Lustre mounted with localflock: flock {NODE_LOCAL} (mount with -o flock)"
-        if "flock" not in opt:
-            return "Lustre mounted without -o flock: flock is not cluster-wide (mount with -o flock)"
+        # noflock (or a client whose default is no flock): flock fails, which the probe finds
     return None
 
 
@@ -133,8 +132,10 @@ def probe_hdf5(folder: Path) -> str | None:
             pass
     except OSError as e:
         msg = " ".join(str(e).split())
-        return (f"HDF5 cannot lock files here ({msg}); fix the mount (docs/cluster.md) rather than "
-                f"setting HDF5_USE_FILE_LOCKING=FALSE")
+        # only probed once flock passed: our locks hold, and shards are written once under a
+        # temp name and never opened for writing again, so HDF5's own lock guards nothing of ours
+        return (f"HDF5 cannot lock files here ({msg}); flock works, so HDF5_USE_FILE_LOCKING=FALSE "
+                f"is safe for hcdata (docs/cluster.md)")
     finally:
         try:
             probe.unlink()
