@@ -180,7 +180,7 @@ def test_mount_rules():
 
 def test_flock_probe(tmp_path, monkeypatch):
     assert fscheck.check_folder(tmp_path, hdf5=True, mounts=[]) == []
-    assert not (tmp_path / fscheck.PROBE).exists()
+    assert list(tmp_path.iterdir()) == []                              # probes removed
     monkeypatch.setattr(fscheck.fcntl, "flock", lambda fd, op: None)   # a flock that excludes nothing
     p = fscheck.check_folder(tmp_path, mounts=[])
     assert len(p) == 1 and p[0].startswith(f"{tmp_path}: ") and "does not exclude" in p[0]
@@ -202,6 +202,23 @@ def test_submit_refuses_a_folder_whose_locks_do_not_hold(tmp_path, monkeypatch):
                                  "--shards", str(tmp_path / "s"), "--jobs", str(tmp_path / "j"), "--submit"])
     assert r.exit_code == 2 and "does not exclude" in r.output and r.output.count("\n") == 1
     assert fcntl.flock is not None
+
+
+def test_probes_of_two_tasks_at_once_do_not_collide(tmp_path):
+    """Tasks of one array check the same folder at the same moment: a probe another task holds
+    must not read as a broken flock (a shared probe name did, under the real Slurm)."""
+    names = {fscheck.probe_name() for _ in range(20)} | {fscheck.probe_name(".h5")}
+    assert len(names) == 21 and all(n.startswith(fscheck.PROBE) for n in names)
+    # another task's probe, held while this one probes (under the bare prefix and a full name)
+    fds = []
+    for name in (fscheck.PROBE, fscheck.probe_name(), fscheck.PROBE + ".h5"):
+        fds.append(os.open(tmp_path / name, os.O_RDWR | os.O_CREAT))
+        fcntl.flock(fds[-1], fcntl.LOCK_EX)
+    try:
+        assert fscheck.check_folder(tmp_path, hdf5=True, mounts=[]) == []
+    finally:
+        for fd in fds:
+            os.close(fd)
 
 
 def test_hdf5_probe_reports_a_locking_failure(tmp_path, monkeypatch):
@@ -261,3 +278,12 @@ def test_tool_refuses_without_arguments():
     p = subprocess.run(["bash", str(ROOT / "tools" / "slurm_local.sh")], capture_output=True, text=True)
     assert p.returncode == 2 and "usage" in p.stderr
     assert sys.executable
+
+
+def test_fit_keep_going_lists_a_bad_scan_and_exits_0(tmp_path):
+    (tmp_path / "s" / "empty").mkdir(parents=True)
+    (tmp_path / "s" / "empty" / "empty.obj").write_text("# no vertices\n")
+    r = CliRunner().invoke(app, ["fit", str(tmp_path / "s")])
+    assert r.exit_code == 1 and "empty: failed" in r.output
+    r = CliRunner().invoke(app, ["fit", str(tmp_path / "s"), "--keep-going"])
+    assert r.exit_code == 0 and "empty: failed" in r.output and "1 failed" in r.output

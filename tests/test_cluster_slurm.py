@@ -125,8 +125,8 @@ def wait(env, ids, timeout=400):
     t0 = time.time()
     while time.time() - t0 < timeout:
         p = run(["squeue", "-h", "-j", ",".join(ids), "-t", "PD,R,CG,CF,S", "-o", "%i %T %r"], env, ok=False)
-        if p.returncode == 0 and not p.stdout.strip():
-            return
+        if (p.returncode == 0 and not p.stdout.strip()) or "Invalid job id" in p.stderr:
+            return  # none pending or running (or already purged by slurmctld)
         time.sleep(1)
     raise AssertionError(f"jobs {ids} not done after {timeout} s:\n{p.stdout}")
 
@@ -263,3 +263,21 @@ def test_train_under_srun_torchrun_two_processes(chain, tmp_path):
     summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").is_file() else None
     assert summary is not None, log[-4000:]
     assert summary["world_size"] == 2 and summary["step"] == 2 and summary["ranks_in_sync"]
+
+
+def test_train_under_plain_srun_takes_the_rendezvous_from_slurm(chain, tmp_path):
+    """`srun -n 2 hcmodel train` without torchrun: hcmodel/slurm.py gives each Slurm task its
+    rank, the world size and the rendezvous (setup_distributed)."""
+    env, clu = chain["env"], chain["clu"]
+    run_dir = tmp_path / "run"
+    over = ["preset=tiny", "data.resolution=16", "'train.stages=[{iters: 1, resolution: 16}]'", "data.num_workers=0",
+            "train.batch_size=1", "train.ckpt_every=100", "train.val_every=0", "train.image_every=0",
+            "train.progress=false", "loss.lpips=0", "data.num_targets=1", "data.num_label_views=1"]
+    wrap = f"srun -n 2 {PY} -m hcmodel train {clu / 'shards'} --out {run_dir} {' '.join(over)}"
+    p = run(["sbatch", "--parsable", "-n", "2", "-c", "1", "--mem", "2G", "-t", "10", "-J", "hctest-srun",
+             "-o", tmp_path / "srun-%j.log", "--wrap", wrap], {**env, "OMP_NUM_THREADS": "1"})
+    wait(env, [p.stdout.strip().split(";")[0]])
+    log = "\n".join(x.read_text() for x in tmp_path.glob("srun-*.log"))
+    assert (run_dir / "summary.json").is_file(), log[-4000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["step"] == 1 and summary["ranks_in_sync"]

@@ -121,7 +121,7 @@ def check_fs_command(
 ) -> None:
     """Check that flock (and HDF5 file locking) work in each folder, as the stages' locks need:
     a probe lock must exclude a second open file, and the mount must not make flock node-local
-    (NFS local_lock / nolock, Lustre without -o flock). One line and exit 1 on a problem."""
+    (NFS local_lock / nolock, Lustre localflock). One line and exit 1 on a problem."""
     from ..cluster import check_folder
 
     todo = [(f, False) for f in folders or []] + [(f, True) for f in hdf5 or []]

@@ -19,10 +19,12 @@ from __future__ import annotations
 import errno
 import fcntl
 import os
+import secrets
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 
-PROBE = ".hcdata-flock-probe"
+PROBE = ".hcdata-lock-probe"  # + host, pid, random: tasks of an array probe the same folder at once
 NODE_LOCAL = "works on one node only, so tasks on two nodes would race"
 
 
@@ -82,10 +84,16 @@ def mount_problem(m: Mount | None) -> str | None:
     return None
 
 
+def probe_name(suffix: str = "") -> str:
+    """A probe file name of this process's own: two tasks probing one folder never share it."""
+    host = "".join(c for c in socket.gethostname() if c.isalnum() or c in "-_.")[:40]
+    return f"{PROBE}-{host}-{os.getpid()}-{secrets.token_hex(4)}{suffix}"
+
+
 def probe_flock(folder: Path) -> str | None:
     """Take an exclusive flock on a probe file in ``folder``, then try a second open file
     description on it: it must be refused. None when that holds, else why not."""
-    probe = Path(folder) / PROBE
+    probe = Path(folder) / probe_name()
     try:
         fd1 = os.open(probe, os.O_RDWR | os.O_CREAT, 0o644)
     except OSError as e:
@@ -124,7 +132,7 @@ def probe_hdf5(folder: Path) -> str | None:
         import h5py
     except ImportError:
         return None
-    probe = Path(folder) / (PROBE + ".h5")
+    probe = Path(folder) / probe_name(".h5")
     try:
         with h5py.File(probe, "w"):
             pass
