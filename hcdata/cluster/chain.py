@@ -100,8 +100,9 @@ def train_job(tr: TrainSpec, opts: SlurmOptions, res, logs: Path) -> Job:
         f"srun --ntasks-per-node=1 --kill-on-bad-exit=1 bash -c {sbatch.q(launcher + ' ' + ' '.join(cmd))}",
     ])
     lines = (sbatch.header(opts, "train", res, logs, None, nodes=tr.nodes, extra=extra)
-             + sbatch.body(opts, "train", opts.hcmodel, [], None, [], [tr.shards] if opts.fs_check else [], raw=raw))
-    return Job("train", sbatch.script(lines, []), array=None, check=[tr.shards])
+             + sbatch.body(opts, "train", opts.hcmodel, [], None, raw=raw))
+    # no lock check: the trainer only reads the shards (often a read-only dataset folder)
+    return Job("train", sbatch.script(lines, []), array=None, check=[])
 
 
 def build(spec: ChainSpec, opts: SlurmOptions, logs: Path, stages: list[str],

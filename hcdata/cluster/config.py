@@ -37,7 +37,7 @@ class Resources:
             raise ClusterError(f"{stage}: mem {self.mem!r} is not a Slurm size (e.g. 8G)")
 
 
-# Defaults sized from the per-scan times in docs/cluster.md (2 cores a task).
+# Defaults for a first run; size the arrays from the per-scan times in docs/cluster.md.
 DEFAULT_RESOURCES = {
     "fit": Resources(tasks=8, cpus=2, time="8:00:00", mem="8G"),
     "render": Resources(tasks=8, cpus=2, time="4:00:00", mem="8G"),
