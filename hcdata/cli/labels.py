@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.table import Table
+from rich.table import Column, Table
 
 from .common import fail, out as _out, say, text
 
@@ -132,7 +132,7 @@ def _per_class(totals: dict) -> None:
 
     keys = sorted(totals)
     per = {k: scores_from_confusion(totals[k])["per_class_iou"] for k in keys}
-    table = Table("class", *[text(f"{a} vs {b}") for a, b in keys], title="per-class IoU, all scans")
+    table = Table("class", *[Column(header=text(f"{a} vs {b}")) for a, b in keys], title="per-class IoU, all scans")
     for c in CLASS_NAMES:
         if any(c in per[k] for k in keys):
             table.add_row(c, *[_f(per[k].get(c), 3) for k in keys])
