@@ -8,6 +8,11 @@ that arrive together share one line and one fsync). prompts.json carries ``journ
 last edit it holds; a session opening the scan first folds every journal line with a larger
 ``seq`` into prompts.json (a torn last line was never acknowledged and is dropped), then
 empties the journal. So kill -9 after a 200 loses nothing.
+
+record.json carries ``labels_seq``, the last edit the label maps on disk hold (written after
+the maps); readers of labels in hcdata (:mod:`hcdata.edits`) refuse a scan whose journal is not
+empty or whose prompts.json holds a later edit than ``labels_seq``, until a session (``--no-ui``)
+writes the maps again.
 """
 from __future__ import annotations
 
@@ -19,10 +24,10 @@ from pathlib import Path
 
 from hcdata import format as fmt
 from hcdata import publish
+from hcdata.edits import JOURNAL_FILE
 
 from annotate.state.prompts import AnnotationError, dumps_strict, loads_strict
 
-JOURNAL_FILE = "prompts.journal"
 
 
 def _durable_write(path: Path, data: bytes) -> None:
@@ -103,6 +108,16 @@ class Persistence:
         except (ValueError, RecursionError):
             seq = 0  # reported by the session when it parses the file
         self._edit_seq = self._durable_seq = seq if isinstance(seq, int) and seq > 0 else 0
+        self._labels_seq = self._recorded_labels_seq()  # what the maps on disk hold
+
+    def _recorded_labels_seq(self) -> int:
+        """record.json's ``labels_seq`` (0 when absent): the last edit the label maps hold."""
+        try:
+            rec = json.loads(self.record_path.read_bytes())
+        except (OSError, ValueError, RecursionError):
+            return 0
+        v = rec.get("labels_seq") if isinstance(rec, dict) else None
+        return v if isinstance(v, int) and not isinstance(v, bool) and v > 0 else 0
 
     def _prompts_changed(self, views) -> None:
         for v in views:
@@ -239,7 +254,8 @@ class Persistence:
                     "done": [v for v in self.views if self.state["views"][v]["done"]],
                     "n_points": {v: len(self.state["views"][v]["points"]) for v in self.views},
                     "prompts": str(self.prompts_path.relative_to(self.scan_dir)),
-                    "labels": {v: str(fmt.label_path(Path("."), v)) for v in self.views}})
+                    "labels": {v: str(fmt.label_path(Path("."), v)) for v in self.views},
+                    "labels_seq": self._labels_seq})
         rec["encode_s_per_view"] = {k[:16]: round(s, 4) for k, s in self.cache.encode_s.items()}
         rec["sessions"][-1]["ended"] = fmt.utc_now()
         return rec
@@ -249,6 +265,8 @@ class Persistence:
         with self.lock:
             todo = list(self._dirty) if views is None else list(views)
             self._dirty.difference_update(todo)
+            # every view's map will hold at least this edit when no view is left dirty
+            seq = self._edit_seq if not self._dirty else None
         out = []
         for v in self.views:
             if v in todo:
@@ -256,6 +274,8 @@ class Persistence:
                 p = fmt.label_path(self.scan_dir, v)
                 fmt.write_png(p, lab)
                 out.append(p)
+        if seq is not None:
+            self._labels_seq = max(self._labels_seq, seq)  # record.json says so next (write_record)
         return out
 
     def flush(self, all_views: bool = False, prompts: bool = True) -> list[Path]:

@@ -17,7 +17,7 @@ def report_command(
         "Exclusion list to show and to write with --exclude-flagged (one scan id and a reason per line). "
         "Default: RENDERS_DIR/exclude.txt, the file `hcdata pack` reads by default."))] = None,
     exclude_flagged: Annotated[Optional[str], typer.Option("--exclude-flagged", metavar="FLAGS", help=(
-        "Comma-separated flags (misaligned, failed, unlabelled, inconsistent, untextured, duplicate): append "
+        "Comma-separated flags (misaligned, failed, unlabelled, inconsistent, untextured, duplicate, fit_refused, stale_labels): append "
         "every scan carrying one to the exclusion list, with its reason; lines already there are kept."))] = None,
     sheets: Annotated[bool, typer.Option("--sheets", help=(
         "Write every scan's full contact sheet to OUT/sheets/ (default: link renders/<id>/preview.png "

@@ -10,6 +10,7 @@ import numpy as np
 
 from hcdata import format as fmt
 from hcdata import publish
+from hcdata.edits import stale_labels
 from hcdata.renders import RenderedScan
 
 from .surface import LabelsError, check_label_map
@@ -54,6 +55,7 @@ def read_set(scan: RenderedScan, name: str) -> dict[str, np.ndarray]:
         views = scan.view_names
         return {v: check_label_map(fmt.pass_path(scan.path, name, v), scan.read(v, name),
                                    (scan.camera(v).height, scan.camera(v).width)) for v in views}
+    check_fresh(scan, name)
     out = {}
     publish.recover(scan.path, name)  # a fusion killed mid-swap (hcdata.publish)
     with publish.scan_lock(scan.path, f"reading {name}", shared=True):  # never half of a swap
@@ -67,6 +69,15 @@ def read_set(scan: RenderedScan, name: str) -> dict[str, np.ndarray]:
                     raise LabelsError(str(e)) from None
                 out[v] = check_label_map(p, img, (cam.height, cam.width))
     return out
+
+
+def check_fresh(scan: RenderedScan, name: str) -> None:
+    """``labels`` and ``labels_fused`` (fused from labels/) must hold every edit the labeller
+    acknowledged (hcdata.edits): LabelsError in one line otherwise."""
+    if name in (fmt.LABELS_DIR, FUSED_DIR):
+        why = stale_labels(scan.path)
+        if why:
+            raise LabelsError(why)
 
 
 def check_complete(scan: RenderedScan, name: str = FUSED_DIR, folder: Path | None = None) -> None:

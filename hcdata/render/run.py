@@ -165,6 +165,14 @@ def _render_claimed(source, out_root: Path, opts: RenderOptions, renderer) -> Sc
                      "misaligned": bool(dist.get("misaligned", False)),
                      **origin,
                      "joints": {k: np.asarray(v).tolist() for k, v in joints.items()}}
+    fit_refused = None
+    if body is None and not opts.no_body:
+        from hcdata.scans.fitstate import REFUSED_FIX, fit_refusal
+
+        fit_refused = fit_refusal(Path(source.mesh_path).parent)
+        if fit_refused:
+            warnings.append(f"`hcdata fit` refused this scan ({fit_refused}): rendered without a body "
+                            f"prior; {REFUSED_FIX}")
     body_surf = body_surface(body) if body is not None else None
     gt_path = find_gt_file(source.mesh_path)
     passes = opts.resolved_passes(body is not None, gt_path is not None)
@@ -220,6 +228,7 @@ def _render_claimed(source, out_root: Path, opts: RenderOptions, renderer) -> Sc
                     "sha256": fmt.sha256_file(Path(source.body_path)), **origin},
                 "gt_labels": None if gt_path is None else {
                     "path": str(gt_path), "sha256": fmt.sha256_file(gt_path)},
+                **({"fit": {"status": "refused", "reason": fit_refused}} if fit_refused else {}),
             },
             "body": body_meta,
             "stats": {"n_vertices": int(len(scan.vertices)), "n_faces": int(len(scan.faces)),

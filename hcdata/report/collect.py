@@ -23,11 +23,13 @@ import numpy as np
 
 from hcdata import format as fmt
 from hcdata.classes import IGNORE, NUM_CLASSES
+from hcdata.edits import stale_labels
+from hcdata.scans.fitstate import meta_fit_refusal
 
 from .thumbs import write_thumb
 
 SCAN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")  # as hcdata annotate accepts
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: fit_refused, stale_labels
 LABEL_DIRS = ("labels", "labels_fused")
 
 
@@ -40,6 +42,8 @@ def _stat_sig(path: Path) -> list:
         st = path.stat()
     except FileNotFoundError:
         return [path.name, None]
+    except OSError as e:  # unreadable: never a cache hit, and the row says why
+        return [path.name, f"unreadable ({e.strerror})", fmt.utc_now()]
     return [path.name, st.st_size, st.st_mtime_ns]
 
 
@@ -125,6 +129,16 @@ def _scores(scores: dict | None) -> tuple[float | None, dict]:
     return cons, per_class
 
 
+def _fit_report_of(meta_path: Path) -> list[Path]:
+    """The body_fit.json beside the source mesh (a fit refused after the render), when meta.json
+    names a mesh; [] otherwise (the row reports a broken meta.json)."""
+    try:
+        mesh = json.loads(meta_path.read_text())["source"]["mesh"]
+        return [Path(mesh).parent / "body_fit.json"] if isinstance(mesh, str) and mesh else []
+    except (OSError, ValueError, KeyError, TypeError, RecursionError):
+        return []
+
+
 def scan_row(scan_dir: Path, out_dir: Path) -> dict:
     """The row of one finished scan folder (cached in out_dir/cache)."""
     scan_dir = Path(scan_dir)
@@ -133,8 +147,9 @@ def scan_row(scan_dir: Path, out_dir: Path) -> dict:
     label_files = {d: _pngs(scan_dir / d) for d in LABEL_DIRS}
     meta_path = scan_dir / fmt.META_FILE
     watched = [meta_path, scan_dir / fmt.BODY_FILE, ann / "record.json", ann / "fusion.json",
-               ann / "scores.json", *label_files["labels"], *label_files["labels_fused"]]
-    sig = [CACHE_VERSION] + [[str(p.relative_to(scan_dir))] + _stat_sig(p)[1:] for p in watched]
+               ann / "scores.json", ann / "prompts.json", ann / "prompts.journal",
+               *label_files["labels"], *label_files["labels_fused"], *_fit_report_of(meta_path)]
+    sig = [CACHE_VERSION] + [[os.path.relpath(p, scan_dir)] + _stat_sig(p)[1:] for p in watched]
     cache = out_dir / "cache" / f"{sid}.json"
     try:
         hit = json.loads(cache.read_text())
@@ -210,6 +225,8 @@ def _meta_row(scan_dir: Path, out_dir: Path, label_files: dict, meta: dict) -> d
         width=cams[0].get("width") if cams else None, height=cams[0].get("height") if cams else None,
         thumb_view=views[0] if views else None)
     row["body_size"] = _body_size(scan_dir / fmt.BODY_FILE, row["problems"]) if body else None
+    row["fit_refused"] = meta_fit_refusal(meta)
+    row["stale_labels"] = stale_labels(scan_dir)
     vset = set(views)
     try:
         row["labelled"], row["class_pixels"] = _label_stats(label_files["labels"], vset)

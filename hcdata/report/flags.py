@@ -26,6 +26,12 @@ RULES: dict[str, str] = {
                      f"(annotation/scores.json, annotation/fusion.json; only when present)"),
     "untextured": "the source mesh has no texture (meta.json stats.textured is false): rgb is vertex colour or flat",
     "duplicate": "another scan id was rendered from the same source mesh (same mesh_sha256)",
+    "fit_refused": ("`hcdata fit` refused the scan, so it has no body prior (meta.json source.fit, or the "
+                    "body_fit.json beside the source mesh); fit skips it on later runs: fix the scan and "
+                    "`hcdata fit --force`, or exclude it"),
+    "stale_labels": ("the label maps lack edits the labeller acknowledged (annotation/prompts.journal not "
+                     "empty, or prompts.json newer than record.json's labels_seq): pack and hcdata labels "
+                     "refuse the scan until `hcdata annotate --scan ID --no-ui` replays them"),
 }
 FLAGS = tuple(RULES)
 
@@ -74,6 +80,14 @@ def untextured(row: dict) -> str | None:
     return "no texture on the source mesh" if row.get("textured") is False else None
 
 
+def fit_refused(row: dict) -> str | None:
+    return f"fit refused: {row['fit_refused']}" if row.get("fit_refused") else None
+
+
+def stale_labels(row: dict) -> str | None:
+    return row.get("stale_labels") or None
+
+
 def duplicate_groups(rows: list[dict]) -> dict[str, list[str]]:
     """Scan id -> every id rendered from the same source mesh (by mesh_sha256), itself included."""
     by_sha: dict[str, list[str]] = {}
@@ -87,7 +101,8 @@ def flag_row(row: dict, duplicates: dict[str, list[str]]) -> list[tuple[str, str
     """(flag, reason) pairs for one row, in FLAGS order."""
     out = []
     for name, rule in (("misaligned", misaligned), ("failed", failed), ("unlabelled", unlabelled),
-                       ("inconsistent", inconsistent), ("untextured", untextured)):
+                       ("inconsistent", inconsistent), ("untextured", untextured),
+                       ("fit_refused", fit_refused), ("stale_labels", stale_labels)):
         why = rule(row)
         if why:
             out.append((name, why))

@@ -185,6 +185,7 @@ class PackReport:
     notes: list[str] = field(default_factory=list)
     no_body: list[str] = field(default_factory=list)  # packed without a body prior (no body.npz)
     no_labels: list[str] = field(default_factory=list)  # packed without one labelled foreground pixel
+    fit_refused: dict[str, str] = field(default_factory=dict)  # no body: `hcdata fit` refused it (reason)
     bytes_in: int = 0  # stored array bytes packed
     bytes_out: int = 0  # shard bytes written
     seconds: float = 0.0
@@ -202,7 +203,17 @@ class PackReport:
         out += [f"changed: {s}: sources differ from the packed copy" for s in self.changed]
         out += [f"skipped: {s}: {why}" for s, why in self.invalid]
         out += self.notes
-        for ids, what, fix in ((self.no_body, "no body prior (body passes and prior absent; the trainer "
+        refused = [s for s in self.no_body if s in self.fit_refused]
+        if refused:
+            from hcdata.scans.fitstate import REFUSED_FIX
+
+            s0 = refused[0]
+            out.append(f"warning: {len(refused)} of {len(self.packed) or len(refused)} packed scans have no body "
+                       f"prior because `hcdata fit` refused them ({s0}: {self.fit_refused[s0]}"
+                       f"{'; ' + ', '.join(refused[1:3]) if len(refused) > 1 else ''}"
+                       f"{', ...' if len(refused) > 3 else ''}); `hcdata fit` skips refused scans: {REFUSED_FIX}")
+        unfitted = [s for s in self.no_body if s not in self.fit_refused]
+        for ids, what, fix in ((unfitted, "no body prior (body passes and prior absent; the trainer "
                                 "feeds zeros)", "`hcdata fit` then `hcdata render` gives them one"),
                                (self.no_labels, "no labelled pixel (label maps missing or all "
                                 "background/ignore)", "label them, or `annotate --auto` after `hcdata fit`")):

@@ -380,7 +380,12 @@ class _ShardSequence:
         self.writer.add(scan)
         self.pending.append(scan)
         if scan.body is None:
+            from hcdata.scans.fitstate import meta_fit_refusal
+
             self.report.no_body.append(scan.scan_id)
+            why = meta_fit_refusal(scan.meta)
+            if why:
+                self.report.fit_refused[scan.scan_id] = why
         if scan.labels is None or not ((scan.labels > 0) & (scan.labels != 255)).any():
             self.report.no_labels.append(scan.scan_id)
         self.report.bytes_in += scan.nbytes

@@ -105,6 +105,12 @@ def _scan_plan(scan_dir: Path, passes: Iterable[str] | None, labels: str = "defa
         raise ScanInvalid("meta.json: no cameras, or duplicate view names")
     ldir, source = resolve_labels(scan_dir, views, labels)
     labelled = [v for v in views if (scan_dir / ldir / f"{v}.png").is_file()]
+    if labelled:
+        from hcdata.edits import stale_labels
+
+        why = stale_labels(scan_dir)  # label maps that lack an acknowledged labeller edit
+        if why:
+            raise ScanInvalid(why)
     return meta, meta_bytes, want, views, labelled, ldir, (source if labelled else None)
 
 
