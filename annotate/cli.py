@@ -41,6 +41,8 @@ def annotate_command(
                                help="Embedding cache folder (default renders/<ID>/annotation/cache)."),
     threads: int = typer.Option(None, "--threads", min=1, help="onnxruntime intra-op threads (default: all cores)."),
     fresh: bool = typer.Option(False, "--fresh", help="Ignore the saved session (prompts.json) and start over."),
+    strict: bool = typer.Option(False, "--strict", help="--auto: exit 1 when any scan was skipped or failed "
+                                "(default: only when none was labelled)."),
 ):
     """Label 28 body-part classes on a scan's views with SAM point prompts, 3D-consistent across views.
 
@@ -49,7 +51,7 @@ def annotate_command(
     annotation/prompts.json and annotation/record.json.
     """
     from hcdata.format import FormatError
-    from hcdata.renders import list_scans
+    from hcdata.renders import scan_entries
 
     from annotate.views import consistency
     from annotate.engines import EngineError, make_engine
@@ -57,33 +59,38 @@ def annotate_command(
     from annotate.state.prompts import loads_strict
     from annotate.session import Annotation, AnnotationError, resolve_scan_dir
 
+    errors = (AnnotationError, EngineError, FormatError, PrelabelError, OSError)
+
     def fail(e) -> None:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
 
     headless = auto or no_ui
+    unreadable: list[tuple[str, str]] = []
     try:
         if scan is None and (no_ui or prompts is not None):
             raise AnnotationError("--no-ui and --prompts need --scan ID")
-        ids = [scan] if scan is not None else [p.name for p in list_scans(renders)]
-        if not ids:
+        if scan is not None:
+            ids = [scan]
+        else:
+            good, unreadable = scan_entries(renders)
+            ids = [p.name for p in good]
+        if not ids and not (auto and unreadable):
             raise AnnotationError(f"{renders}: no finished scans (folders with meta.json)")
-        dirs = [resolve_scan_dir(renders, i) for i in ids] if headless else []
-        if auto and prelabel is None:
-            from hcdata.format import read_meta
+        if auto:
+            # --auto writes pre-labels only: no engine is ever asked for a mask, so none is
+            # loaded (a broken or truncated SAM install does not stop it); the record says so
+            from annotate.engines.classical import ClassicalEngine
 
-            bare = [d.name for d in dirs if "parts" not in read_meta(d).get("passes", [])]
-            if bare:
-                raise AnnotationError(
-                    f"--auto: {len(bare)} of {len(dirs)} scans have no body prior ({bare[0]}"
-                    f"{', ...' if len(bare) > 1 else ''}: rendered without a body), so their label maps "
-                    f"would be empty; run `hcdata fit SCANS` then `hcdata render SCANS` again, or pass "
-                    f"--prelabel MODEL")
-        engine = make_engine(encoder, decoder, models, threads, model=model, classical=classical)
+            engine = ClassicalEngine()
+            engine.source = "--auto: pre-labels only, no engine used"
+        else:
+            dirs = [resolve_scan_dir(renders, i) for i in ids] if no_ui else []
+            engine = make_engine(encoder, decoder, models, threads, model=model, classical=classical)
         if prelabel is not None and no_prior:
             raise PrelabelError("--prelabel and --no-prior exclude each other")
         segmenter = SapiensSegmenter.load(prelabel, threads) if prelabel is not None else None
-    except (AnnotationError, EngineError, FormatError, PrelabelError) as e:
+    except errors as e:
         fail(e)
 
     def open_session(scan_dir: Path) -> Annotation:
@@ -96,6 +103,9 @@ def annotate_command(
         ann.record["prelabel"] = prelabel_record(ann.scan.passes, not no_prior, segmenter)
         return ann
 
+    if auto:
+        _auto(renders, ids, unreadable, open_session, segmenter is not None, strict, errors, single=scan is not None)
+        return
     typer.echo(f"engine: {engine.name}  ({engine.source})", err=True)
     if headless:
         for scan_dir in dirs:
@@ -109,11 +119,8 @@ def annotate_command(
                         msg = str(e)
                         raise AnnotationError(msg if msg.startswith(str(prompts))
                                               else f"{prompts}: {msg}") from None
-                if auto:  # pre-labels only; a saved prompts.json is left untouched
-                    ann.load_prompts({}, replace=True)
-                    ann.record["mode"] = f"auto ({ann.record['prelabel']['source']} pre-labels only)"
-                paths = ann.flush(all_views=True, prompts=not auto)
-            except (AnnotationError, EngineError, FormatError, PrelabelError) as e:
+                paths = ann.flush(all_views=True)
+            except errors as e:
                 fail(e)
             typer.echo(f"wrote {len(paths)} label maps to {scan_dir / 'labels'} "
                        f"in {time.perf_counter() - t0:.1f} s", err=True)
@@ -123,6 +130,9 @@ def annotate_command(
 
     from annotate.web.server import serve_background
     from annotate.web.workspace import Workspace
+
+    for n, why in unreadable:
+        typer.echo(f"left out {n}: {renders / n}: {why}", err=True)
 
     try:
         first = open_session(resolve_scan_dir(renders, scan)) if scan is not None else None
@@ -147,6 +157,62 @@ def annotate_command(
         srv.shutdown()
         ws.close()
         typer.echo(f"saved the open sessions' prompts under {renders}", err=True)
+
+
+def _auto(renders: Path, ids: list[str], unreadable: list, open_session, prelabel: bool, strict: bool,
+          errors: tuple, single: bool = False) -> None:
+    """``--auto`` over scans: every scan with a pre-label source (its body prior, or --prelabel)
+    is labelled; the others are listed, one line each, with what to do. Exit 1 only when none
+    was labelled (or any was skipped, under --strict). ``single`` (--scan ID): the one scan
+    asked for fails the run (one error line, exit 2), as --no-ui does."""
+    from hcdata.format import LABELS_DIR, folder_problem, read_meta
+    from hcdata.scans.fitstate import REFUSED_FIX, meta_fit_refusal
+
+    from annotate.session import AnnotationError, resolve_scan_dir
+
+    skipped = [(n, f"{renders / n}: {why}") for n, why in unreadable]
+    labelled = 0
+    typer.echo("engine: none (--auto writes the pre-labels only)", err=True)
+    for sid in ids:
+        t0 = time.perf_counter()
+        try:
+            scan_dir = resolve_scan_dir(renders, sid)
+            meta = read_meta(scan_dir)
+            for sub in (LABELS_DIR, "annotation"):  # where the maps and the record go
+                why = folder_problem(scan_dir / sub)
+                if why:
+                    raise AnnotationError(why)
+            if not prelabel and "parts" not in meta.get("passes", []):
+                refused = meta_fit_refusal(meta)
+                raise AnnotationError(
+                    f"no body prior: `hcdata fit` refused it ({refused}); {REFUSED_FIX}" if refused else
+                    "no body prior (rendered without a body): run `hcdata fit` then `hcdata render` "
+                    "again, or pass --prelabel MODEL")
+            ann = open_session(scan_dir)
+            ann.load_prompts({}, replace=True)  # pre-labels only; a saved prompts.json is left untouched
+            ann.record["mode"] = f"auto ({ann.record['prelabel']['source']} pre-labels only)"
+            paths = ann.flush(all_views=True, prompts=False)
+        except errors as e:
+            msg = " ".join(str(e).split())
+            if single:
+                typer.echo(f"error: {msg}", err=True)
+                raise typer.Exit(2) from None
+            skipped.append((sid, msg))
+            typer.echo(f"skipped {sid}: {msg}", err=True)
+            continue
+        labelled += 1
+        typer.echo(f"wrote {len(paths)} label maps to {scan_dir / 'labels'} "
+                   f"in {time.perf_counter() - t0:.1f} s", err=True)
+        for p in paths:
+            typer.echo(str(p))
+    for n, why in unreadable:
+        typer.echo(f"skipped {n}: {renders / n}: {why}", err=True)
+    total = len(ids) + len(unreadable)
+    names = ", ".join(n for n, _ in skipped[:5]) + (", ..." if len(skipped) > 5 else "")
+    typer.echo(f"--auto: labelled {labelled} of {total} scans" +
+               (f"; skipped {len(skipped)}: {names}" if skipped else ""), err=True)
+    if labelled == 0 or (strict and skipped):
+        raise typer.Exit(1)
 
 
 def main() -> None:

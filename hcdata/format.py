@@ -92,6 +92,23 @@ class FormatError(ValueError):
 SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 
 
+def folder_problem(d: Path) -> str | None:
+    """Why a folder of a scan (``labels/``, ``labels_fused/``) that is there cannot be read: a
+    symlink loop or dangling link, a file in its place, no permission; None when it is a
+    readable folder or absent. (pathlib's is_file() inside it would just say False.)"""
+    try:
+        if os.path.islink(d) and not os.path.exists(d):
+            return f"{d}: a symlink that leads nowhere (a loop, or its target is gone)"
+        if not os.path.lexists(d):
+            return None
+        if not os.path.isdir(d):
+            return f"{d}: not a folder"
+        os.listdir(d)
+    except OSError as e:
+        return f"{d}: unreadable ({e.strerror or type(e).__name__})"
+    return None
+
+
 def check_name(kind: str, name: str, where) -> str:
     """``name`` if it matches SAFE_NAME, else FormatError naming ``where``, the kind and the name."""
     if not isinstance(name, str) or not SAFE_NAME.fullmatch(name):

@@ -7,6 +7,7 @@
 """
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from functools import cached_property
@@ -289,8 +290,42 @@ def read_surface(path: Path) -> np.ndarray:
     return faces
 
 
-def list_scans(renders_dir: str | Path) -> list[Path]:
-    """Finished scan folders under a renders folder (those with meta.json), sorted by id."""
+def scan_entry_problem(p: Path) -> tuple[bool, str | None]:
+    """(is a finished scan folder, why it cannot be read) for one entry of a renders folder: an
+    unreadable folder, a symlink loop or a dangling link is a problem, never an exception; a
+    plain file or a folder without meta.json (an unfinished render) is neither."""
+    try:
+        if p.is_symlink() and not os.path.exists(p):
+            return False, "a symlink that leads nowhere (a loop, or its target is gone)"
+        if not p.is_dir():
+            return False, None
+        return (p / fmt.META_FILE).is_file(), None
+    except OSError as e:
+        return False, f"unreadable ({e.strerror or type(e).__name__})"
+
+
+def scan_entries(renders_dir: str | Path) -> tuple[list[Path], list[tuple[str, str]]]:
+    """Finished scan folders under a renders folder (those with meta.json), sorted by id, and
+    (name, problem) for the entries that could not be read (:func:`scan_entry_problem`): one bad
+    scan folder is named, never the end of a run. An unreadable renders folder is a FormatError."""
     root = Path(renders_dir)
-    return sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")
-                  and (p / fmt.META_FILE).is_file())
+    try:
+        names = sorted(os.listdir(root))
+    except OSError as e:
+        raise fmt.FormatError(f"{root}: cannot list the renders folder ({e.strerror or e})") from None
+    good, bad = [], []
+    for name in names:
+        if name.startswith("."):
+            continue
+        ok, why = scan_entry_problem(root / name)
+        if ok:
+            good.append(root / name)
+        elif why:
+            bad.append((name, why))
+    return good, bad
+
+
+def list_scans(renders_dir: str | Path) -> list[Path]:
+    """Finished scan folders under a renders folder (those with meta.json), sorted by id;
+    unreadable entries are left out (:func:`scan_entries` names them)."""
+    return scan_entries(renders_dir)[0]

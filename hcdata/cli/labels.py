@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.table import Table
+from rich.table import Column, Table
 
 from .common import fail, out as _out, say, text
 
@@ -18,12 +18,23 @@ RendersArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="
 ScanOpt = Annotated[Optional[list[str]], typer.Option("--scan", help="Only this scan id (repeatable).")]
 
 
-def _scans(renders: Path, ids: list[str] | None) -> list[Path]:
-    from ..renders import list_scans
+def _scans(renders: Path, ids: list[str] | None) -> tuple[list[Path], int]:
+    """The scan folders to work on, and how many entries could not be read (each named in one
+    FAILED line: an unreadable folder or a symlink loop never ends the run)."""
+    from ..format import FormatError
+    from ..renders import scan_entries
 
-    found = {p.name: p for p in list_scans(renders)}
+    try:
+        good, bad = scan_entries(renders)
+    except FormatError as e:
+        fail(str(e))
+    found = {p.name: p for p in good}
+    bad = [(n, why) for n, why in bad if not ids or n in ids]
+    for n, why in bad:
+        say(("FAILED", "red"), f" {n}: {renders / n}: {why}")
     if not ids:
-        return list(found.values())
+        return list(found.values()), len(bad)
+    ids = [i for i in ids if i not in dict(bad)]
     missing = []
     for i in ids:
         if i not in found:
@@ -31,7 +42,7 @@ def _scans(renders: Path, ids: list[str] | None) -> list[Path]:
     if missing:
         fail((f"{renders}: no rendered scan {missing[0]!r}", "red"))
     # scan ids are matched against the folders found, never joined into a path
-    return [found[i] for i in ids]
+    return [found[i] for i in ids], len(bad)
 
 
 def _f(x, digits: int = 4) -> str:
@@ -54,11 +65,11 @@ def fuse_command(
     from ..labels.surface import LabelsError
 
     table = Table("scan", "labelled", "agreement", "consistency", "filled", "outliers", "s", title="fusion")
-    failed = 0
-    for d in _scans(renders, scan):
+    dirs, failed = _scans(renders, scan)
+    for d in dirs:
         try:
             r = fuse_scan(d, input_set, max_pixels=max_pixels or None)
-        except (LabelsError, FormatError) as e:
+        except (LabelsError, FormatError, OSError) as e:
             say(f"FAILED {d.name}: {e}", style="red")
             failed += 1
             continue
@@ -98,11 +109,11 @@ def score_command(
     table = Table("scan", "set", "views", "consistency", "against", "coverage", "accuracy", "mIoU", title="label scores")
     totals: dict = {}
     cons: dict = {}
-    failed = 0
-    for d in _scans(renders, scan):
+    dirs, failed = _scans(renders, scan)
+    for d in dirs:
         try:
             r = score_scan(d, sets, refs, max_pixels=max_pixels or None)
-        except (LabelsError, FormatError) as e:
+        except (LabelsError, FormatError, OSError) as e:
             say(f"FAILED {d.name}: {e}", style="red")
             failed += 1
             continue
@@ -132,7 +143,9 @@ def _per_class(totals: dict) -> None:
 
     keys = sorted(totals)
     per = {k: scores_from_confusion(totals[k])["per_class_iou"] for k in keys}
-    table = Table("class", *[text(f"{a} vs {b}") for a, b in keys], title="per-class IoU, all scans")
+    # headers as Columns: rich takes a positional header that is not a str for a Column
+    table = Table(Column("class"), *[Column(header=text(f"{a} vs {b}")) for a, b in keys],
+                  title="per-class IoU, all scans")
     for c in CLASS_NAMES:
         if any(c in per[k] for k in keys):
             table.add_row(c, *[_f(per[k].get(c), 3) for k in keys])

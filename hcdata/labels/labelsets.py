@@ -43,6 +43,9 @@ def available(scan: RenderedScan, name: str) -> bool:
     if name in CLASS_PASSES:
         return name in scan.passes
     d = scan.path / name
+    why = fmt.folder_problem(d)
+    if why:  # a set that is there but cannot be read is an error, not an absent set
+        raise LabelsError(why)
     return d.is_dir() and any((d / f"{v}.png").is_file() for v in scan.view_names)
 
 
@@ -56,6 +59,9 @@ def read_set(scan: RenderedScan, name: str) -> dict[str, np.ndarray]:
         return {v: check_label_map(fmt.pass_path(scan.path, name, v), scan.read(v, name),
                                    (scan.camera(v).height, scan.camera(v).width)) for v in views}
     check_fresh(scan, name)
+    why = fmt.folder_problem(scan.path / name)
+    if why:
+        raise LabelsError(why)
     out = {}
     publish.recover(scan.path, name)  # a fusion killed mid-swap (hcdata.publish)
     with publish.scan_lock(scan.path, f"reading {name}", shared=True):  # never half of a swap

@@ -48,9 +48,12 @@ def _stat_sig(path: Path) -> list:
 
 
 def _pngs(d: Path) -> list[Path]:
+    """The PNGs of a label folder ([] when there is none); an unreadable one raises OSError."""
     try:
         return sorted(Path(e.path) for e in os.scandir(d) if e.name.endswith(".png") and e.is_file())
     except FileNotFoundError:
+        if os.path.islink(d):
+            raise OSError(40, "a symlink that leads nowhere", str(d)) from None
         return []
 
 
@@ -144,7 +147,11 @@ def scan_row(scan_dir: Path, out_dir: Path) -> dict:
     scan_dir = Path(scan_dir)
     sid = scan_dir.name
     ann = scan_dir / "annotation"
-    label_files = {d: _pngs(scan_dir / d) for d in LABEL_DIRS}
+    try:
+        label_files = {d: _pngs(scan_dir / d) for d in LABEL_DIRS}
+    except OSError as e:  # labels/ a file, a symlink loop, unreadable: this row alone is invalid
+        why = f"{scan_dir}: {e.strerror or type(e).__name__}: {getattr(e, 'filename', '') or ''}".rstrip(": ")
+        return {"id": sid, "status": "invalid", "problems": [why], "failure": why}
     meta_path = scan_dir / fmt.META_FILE
     watched = [meta_path, scan_dir / fmt.BODY_FILE, ann / "record.json", ann / "fusion.json",
                ann / "scores.json", ann / "prompts.json", ann / "prompts.journal",
@@ -301,22 +308,35 @@ def shard_info(shards: Path | None) -> tuple[dict, dict, dict | None]:
 
 def collect(renders: Path, out_dir: Path, workers: int = 2) -> tuple[list[dict], list[str]]:
     """Every scan's row (sorted by id) and the problems found (one line each)."""
+    from hcdata.renders import scan_entry_problem
+
     renders = Path(renders)
     problems: list[str] = []
-    dirs = []
+    dirs, unreadable = [], {}
     for e in sorted(os.scandir(renders), key=lambda e: e.name):
-        if not e.is_dir() or e.name.startswith("."):
+        if e.name.startswith("."):
+            continue
+        try:
+            is_dir = e.is_dir()
+        except OSError:  # a symlink loop: named below, like any unreadable scan folder
+            is_dir = True
+        if not is_dir and not e.is_symlink():
             continue
         if not valid_id(e.name):
             problems.append(f"{renders}/{e.name[:60]!r}: folder name is not a valid scan id, left out")
             continue
-        dirs.append(Path(e.path))
+        finished, why = scan_entry_problem(Path(e.path))
+        if why:  # one bad scan folder is a flagged row, never the end of the report
+            unreadable[e.name] = f"{e.path}: {why}"
+        elif is_dir:
+            dirs.append((Path(e.path), finished))
     try:
         failed = _failed_rows(renders)
     except (ValueError, OSError) as e:  # the scans still get their rows
         failed = {}
         problems.append(f"{str(e).splitlines()[0]} (failed renders not shown)")
-    done = [d for d in dirs if (d / fmt.META_FILE).is_file()]
+    done = [d for d, finished in dirs if finished]
+    dirs = [d for d, _ in dirs]
     if workers > 1 and len(done) > 8:
         # spawn, not fork: a caller that rendered or trained in this process holds threads
         # (GL, PNG writers, OpenCV, torch) whose locks a forked child inherits mid-use: the
@@ -332,6 +352,8 @@ def collect(renders: Path, out_dir: Path, workers: int = 2) -> tuple[list[dict],
         if d.name not in by_id and d.name not in failed:
             by_id[d.name] = {"id": d.name, "status": "incomplete", "problems": [],
                              "failure": "no meta.json: not rendered, or rendering did not finish"}
+    for sid, why in unreadable.items():
+        by_id[sid] = {"id": sid, "status": "invalid", "problems": [why], "failure": why}
     for sid, f in failed.items():  # a failed re-render keeps the old folder: show both
         row = by_id.setdefault(sid, f)
         if row is not f:

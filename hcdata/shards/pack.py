@@ -282,12 +282,20 @@ def _plan(renders_dir: Path, prt, m: dict, known_other: dict, passes, repack_cha
           report: PackReport, excluded: set[str] = frozenset(), labels: str = "default") -> list[Path]:
     """The scan folders to pack: finished, in this part, not excluded, and new or changed (when
     repacking)."""
+    from hcdata.renders import scan_entry_problem
+
     todo: list[Path] = []
-    for d in sorted(p for p in renders_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
+    for d in sorted(p for p in renders_dir.iterdir() if not p.name.startswith(".")):
         sid = d.name
         if (prt is not None and part_of(sid, prt[1]) != prt[0]) or sid in excluded:
             continue
-        if not (d / fmt.META_FILE).is_file():
+        finished, why = scan_entry_problem(d)  # one unreadable folder or symlink loop: that scan alone
+        if why:
+            report.invalid.append((sid, f"{d}: {why}"))
+            continue
+        if not d.is_dir():
+            continue
+        if not finished:
             report.invalid.append((sid, "incomplete: no meta.json (not rendered, or rendering did not finish)"))
             continue
         entry = m["scans"].get(sid) or known_other["scans"].get(sid)
@@ -295,7 +303,7 @@ def _plan(renders_dir: Path, prt, m: dict, known_other: dict, passes, repack_cha
             try:
                 with publish.scan_lock(d, "pack", shared=True):  # not while labels_fused/ is swapped
                     digest = source_digest(scan_sources(d, entry["passes"] if passes is None else passes, labels))
-            except (ScanInvalid, fmt.FormatError) as e:
+            except (ScanInvalid, fmt.FormatError, OSError) as e:
                 report.invalid.append((sid, f"already packed, renders now invalid: {e}"))
                 continue
             if digest == entry["source_digest"]:
@@ -335,6 +343,8 @@ class _ShardSequence:
                 return e
             except fmt.FormatError as e:  # busy for the whole wait: a fusion that does not end
                 return ScanInvalid(str(e))
+            except OSError as e:  # unreadable mid-run (permissions, a symlink loop): this scan alone
+                return ScanInvalid(f"unreadable ({e})")
 
         report = self.report
         try:

@@ -103,6 +103,10 @@ def _scan_plan(scan_dir: Path, passes: Iterable[str] | None, labels: str = "defa
         raise ScanInvalid(f"passes {missing} not rendered (have {have})")
     if not views or len(set(views)) != len(views):
         raise ScanInvalid("meta.json: no cameras, or duplicate view names")
+    for d in (fmt.LABELS_DIR, fmt.FUSED_LABELS_DIR):  # never packed as "no labels" by mistake
+        why = fmt.folder_problem(scan_dir / d)
+        if why:
+            raise ScanInvalid(why)
     ldir, source = resolve_labels(scan_dir, views, labels)
     labelled = [v for v in views if (scan_dir / ldir / f"{v}.png").is_file()]
     if labelled:
