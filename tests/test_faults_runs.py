@@ -200,3 +200,36 @@ def test_a_refused_fit_travels_to_render_pack_and_report(body_mesh_dir, tmp_path
     fmt.atomic_write_json(tmp_path / "R" / "refused" / fmt.META_FILE, meta)
     rows = {r["id"]: r for r in build_report(tmp_path / "R", tmp_path / "rep").rows}
     assert ("fit_refused", f"fit refused: {why}") in rows["refused"]["flags"]
+
+
+def test_an_id_in_two_renders_folders_is_a_clash_and_repacking_is_idempotent(tmp_path):
+    """Item 8: `pack A/ B/` with scan "x" in both: B's copy is refused as an id clash naming both
+    folders (not "changed"), and reruns with --repack-changed pack nothing again."""
+    A = make_renders(tmp_path / "A", ["x", "a"], n_views=4)
+    B = make_renders(tmp_path / "B", ["b"], n_views=4)
+    write_scan(B, "x", n_views=4, n_labelled=1)  # another scan under the same id
+    S = tmp_path / "S"
+    run = CliRunner().invoke
+    r = run(app, ["pack", str(A), str(B), "--out", str(S), "-q"])
+    assert r.exit_code == 0, r.output
+    (line,) = [ln for ln in r.output.splitlines() if " x" in ln or ln.startswith("skipped: x")]
+    assert line.startswith("skipped: x: id clash") and str(A.resolve()) in line and str(B.resolve()) in line, line
+    assert "changed" not in r.output
+    index = json.loads((S / "index.json").read_text())
+    assert sorted(index["scans"]) == ["a", "b", "x"] and index["scans"]["x"]["renders"] == str(A.resolve())
+    shards = sorted(p.name for p in S.glob("*.h5"))
+    for _ in range(3):
+        r = run(app, ["pack", str(A), str(B), "--out", str(S), "-q", "--repack-changed"])
+        assert r.exit_code == 0 and r.output.count("packed 0 scans") == 2, r.output
+        assert "id clash" in r.output
+    assert sorted(p.name for p in S.glob("*.h5")) == shards
+    assert json.loads((S / "index.json").read_text())["scans"]["x"] == index["scans"]["x"]
+    # B's exclusion list never drops A's scan of that id from the manifest
+    (B / "exclude.txt").write_text("x not this one\n")
+    r = run(app, ["pack", str(A), str(B), "--out", str(S), "-q"])
+    assert "x" in json.loads((S / "index.json").read_text())["scans"], r.output
+    # the packed folder moved away: its scan is no clash any more, B's copy is a changed scan
+    shutil.rmtree(A / "x")
+    (B / "exclude.txt").unlink()
+    r = run(app, ["pack", str(B), "--out", str(S), "-q"])
+    assert "changed: x" in r.output and "id clash" not in r.output, r.output

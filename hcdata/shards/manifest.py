@@ -104,7 +104,25 @@ def scan_entry(s: LoadedScan, shard: str) -> dict:
             "height": s.height, "width": s.width, "passes": s.passes, "labelled_views": s.labelled,
             "label_source": s.label_source, "layout": entry_layout(s.meta), "body": body_record(s.meta),
             "rig": rig_id(s.meta.get("rig")), "source_digest": source_digest(s.sources),
-            "packed_at": fmt.utc_now()}
+            "packed_at": fmt.utc_now(), **({"renders": s.renders} if s.renders else {})}
+
+
+def id_clash(entry: dict, renders_dir: Path, sid: str) -> str | None:
+    """The scan ``sid`` of ``renders_dir`` has the id of a scan packed from another renders folder
+    that still holds it: one line naming both (never taken for an edit of the packed one). An
+    entry without ``renders`` (older manifests), or whose folder no longer holds the scan (the
+    folder moved), is no clash."""
+    prev = entry.get("renders")
+    here = str(Path(renders_dir).resolve())
+    if not isinstance(prev, str) or not prev or prev == here:
+        return None
+    try:
+        if not (Path(prev) / sid / fmt.META_FILE).is_file():
+            return None
+    except OSError:
+        return None
+    return (f"id clash: {sid} is in {prev} (packed) and in {here} (not packed); scan ids must differ "
+            f"across the renders folders packed into one shards folder: rename one, or exclude it")
 
 
 def supersede(m: dict, sid: str) -> None:

@@ -29,8 +29,9 @@ from hcdata import format as fmt
 from hcdata import publish
 from hcdata.format import sha256_file
 
-from .manifest import (DEFAULT_SEED, DEFAULT_VAL_RATIO, PackReport, flock, hash_split, load_manifest, new_manifest,
-                       entry_layout, part_of, read_val_list, rig_id, scan_entry, split_settings, supersede, write_manifest)
+from .manifest import (DEFAULT_SEED, DEFAULT_VAL_RATIO, PackReport, flock, hash_split, id_clash, load_manifest,
+                       new_manifest, entry_layout, part_of, read_val_list, rig_id, scan_entry, split_settings,
+                       supersede, write_manifest)
 from .merge import merge, merge_locked, part_manifests
 from .schema import INDEX_FILE, META_JSON, SCANS_GROUP, ShardError
 from .source import LABEL_CHOICES, LoadedScan, ScanInvalid, load_scan_for_pack, scan_sources, source_digest
@@ -269,7 +270,7 @@ def _apply_exclusions(m: dict, excluded: dict[str, str], path, report: PackRepor
     changed = old != record or any(sid in m["scans"] for sid in excluded)
     m["excluded"] = record
     for sid, why in sorted(excluded.items()):
-        if sid in m["scans"]:
+        if sid in m["scans"] and not id_clash(m["scans"][sid], renders_dir, sid):  # not another folder's
             supersede(m, sid)
             del m["scans"][sid]
             report.notes.append(f"excluded: {sid}: {why} (dropped from the manifest)")
@@ -299,6 +300,10 @@ def _plan(renders_dir: Path, prt, m: dict, known_other: dict, passes, repack_cha
             report.invalid.append((sid, "incomplete: no meta.json (not rendered, or rendering did not finish)"))
             continue
         entry = m["scans"].get(sid) or known_other["scans"].get(sid)
+        clash = id_clash(entry, renders_dir, sid) if entry is not None else None
+        if clash:  # another folder's scan of that id is packed: refused, never "changed"
+            report.invalid.append((sid, clash))
+            continue
         if entry is not None:
             try:
                 with publish.scan_lock(d, "pack", shared=True):  # not while labels_fused/ is swapped

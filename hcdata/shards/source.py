@@ -41,6 +41,7 @@ class LoadedScan:
     body: dict | None
     sources: dict[str, str]  # relpath -> sha256
     label_source: str | None = None  # fused | manual | auto | labels (unknown); None: no labels
+    renders: str = ""  # the absolute renders folder it was read from (id clashes across folders)
 
     @property
     def nbytes(self) -> int:
@@ -254,4 +255,5 @@ def load_scan_for_pack(scan_dir: Path, passes: Iterable[str] | None = None, labe
             raise ScanInvalid(f"{fmt.BODY_FILE}: unreadable ({e})") from None
     return LoadedScan(scan_id=scan_dir.name, meta=meta, meta_bytes=meta_bytes, passes=want, views=views,
                       tiers=tiers, height=H, width=W, K=K, w2c=w2c, data=data, labelled=labelled,
-                      labels=labels, body=body, sources=sources, label_source=label_source)
+                      labels=labels, body=body, sources=sources, label_source=label_source,
+                      renders=str(scan_dir.resolve().parent))
