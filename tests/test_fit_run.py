@@ -109,6 +109,31 @@ def test_resumable_and_supplied_bodies_left_alone(tmp_path, monkeypatch):
     assert r.status == "skipped" and r.reason.startswith("has a body")
 
 
+def test_a_changed_mesh_is_refitted_not_skipped(tmp_path, monkeypatch):
+    """Issue 27: fit skipped a scan as already fitted/refused after its mesh changed. The report
+    stores mesh_sha256; another mesh is fitted again, and the line says why."""
+    import hashlib
+
+    import hcdata.fit.run as run
+
+    d, res = _fit_one(tmp_path, monkeypatch, _FakeDetector(lambda i: None))
+    assert res.status == "refused"
+    import trimesh
+
+    (src,) = discover_scans(tmp_path / "scans")
+    mesh = Path(src.mesh_path)
+    m = trimesh.load(mesh, process=False)
+    m.vertices = m.vertices * 1.001  # the scan was re-exported, slightly different
+    mesh.write_bytes(m.export(file_type=mesh.suffix[1:]))
+    r = run.fit_one(src, run.FitOptions(size=64))
+    assert r.status == "refused" and "the mesh changed since it was refused" in r.reason, r.reason
+    assert "refitted" in r.reason and "no person found" in r.reason
+    rep = json.loads((d / FIT_REPORT_FILE).read_text())
+    assert rep["mesh_sha256"] == hashlib.sha256(mesh.read_bytes()).hexdigest()
+    assert rep["reason"].startswith("no person found")  # the report keeps the verdict alone
+    assert run.fit_one(src, run.FitOptions(size=64)).status == "skipped"  # same mesh again
+
+
 def _litert() -> bool:
     import importlib.util
 

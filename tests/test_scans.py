@@ -136,6 +136,22 @@ def test_empty_mesh_file(tmp_path):
     _assert_one_line(e.value, p, "empty")
 
 
+def test_random_bytes_are_not_an_empty_mesh(tmp_path):
+    """Issue 27: random bytes named mesh.obj were reported as an "empty mesh"."""
+    import numpy as np
+
+    p = tmp_path / "mesh.obj"
+    p.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    with pytest.raises(ScanError) as e:
+        load_scan_mesh(p)
+    _assert_one_line(e.value, p, "not a readable obj mesh: 4096 bytes of binary data")
+    assert "empty" not in str(e.value)
+    p.write_bytes(b"v 0 0 0\nv 1 0 0\nv 0 1 0\n")  # vertices, no faces: that one is empty
+    with pytest.raises(ScanError) as e:
+        load_scan_mesh(p)
+    _assert_one_line(e.value, p, "empty mesh: 3 vertices and no faces")
+
+
 def test_unreadable_file(tmp_path):
     p = tmp_path / "junk.glb"
     p.write_bytes(b"\x00\x01 definitely not a glb \xff" * 10)

@@ -212,8 +212,19 @@ def fit_one(source, opts: FitOptions, force: bool = False, renderer=None) -> Fit
     if source.body_path is not None and Path(source.body_path).name != FIT_BODY_FILE:
         return FitScanResult(source.scan_id, "skipped", f"has a body: {source.body_path}")
     old = read_report(scan_dir)
+    note = ""
     if old and not force and old.get("status") in ("fitted", "refused"):
-        return FitScanResult(source.scan_id, "skipped", f"already {old['status']} ({FIT_REPORT_FILE}; --force refits)")
+        was = old.get("mesh_sha256")
+        try:
+            now = fmt.sha256_file(Path(source.mesh_path))
+        except OSError as e:
+            return FitScanResult(source.scan_id, "failed", f"{source.mesh_path}: unreadable ({e.strerror})")
+        if not isinstance(was, str) or was == now:
+            return FitScanResult(source.scan_id, "skipped",
+                                 f"already {old['status']} ({FIT_REPORT_FILE}; --force refits)")
+        # the report is of another mesh: its verdict (and body) no longer hold
+        note = (f"the mesh changed since it was {old['status']} (sha256 {was[:12]}… in {FIT_REPORT_FILE}, "
+                f"now {now[:12]}…): refitted")
     try:
         fmt.check_name("scan id", source.scan_id, source.mesh_path)
         with _lock_file(scan_dir / ".lock-body_fit", wait=False,
@@ -227,7 +238,8 @@ def fit_one(source, opts: FitOptions, force: bool = False, renderer=None) -> Fit
                     os.unlink(scan_dir / FIT_BODY_FILE)
             fmt.atomic_write_json(scan_dir / FIT_REPORT_FILE,
                                   _report(source, status, reason, rep, opts, time.perf_counter() - t0))
-            return FitScanResult(source.scan_id, status, reason, time.perf_counter() - t0, rep)
+            return FitScanResult(source.scan_id, status, "; ".join(x for x in (note, reason) if x),
+                                 time.perf_counter() - t0, rep)
     except ScanBusy as e:
         return FitScanResult(source.scan_id, "skipped", str(e))
     except Exception as e:  # one bad scan never stops the others

@@ -165,6 +165,28 @@ def _atlas(images: list[np.ndarray]) -> tuple[np.ndarray, list[tuple[int, int, i
     return atlas, boxes
 
 
+def _no_triangles(path: Path, loaded) -> str:
+    """Why a mesh file gave no triangles: an empty file, bytes that are no mesh at all (random
+    data read by a lenient loader: no OBJ line in it), or a mesh without faces."""
+    size = path.stat().st_size
+    if size == 0:
+        return "empty file (0 bytes)"
+    if path.suffix.lower() == ".obj":
+        head = path.read_bytes()[:1 << 20]
+        text = sum(32 <= b < 127 or b in (9, 10, 13) for b in head) / max(len(head), 1)
+        lines = [ln.split(None, 1)[0] for ln in head.splitlines() if ln.strip()]
+        n_v, n_f = lines.count(b"v"), lines.count(b"f")
+        if n_v == 0 and n_f == 0:
+            if text < 0.9:  # random bytes, a binary file named .obj: trimesh reads them as nothing
+                return f"not a readable OBJ mesh: {size} bytes of binary data, no vertex (v) or face (f) line"
+            return "empty mesh: an OBJ without vertex (v) or face (f) lines"
+        if n_f == 0:
+            return f"empty mesh: {n_v} vertices and no faces (no f lines)"
+    n_v = sum(len(getattr(g, "vertices", ())) for g in (loaded.dump(concatenate=False)
+                                                        if isinstance(loaded, trimesh.Scene) else [loaded]))
+    return f"empty mesh: no triangles ({n_v} vertices)" if n_v else "not a readable mesh: no vertices, no triangles"
+
+
 def load_scan_mesh(path: str | Path) -> ScanMesh:
     """Load any trimesh-readable scan as one mesh with a plain albedo; raise ScanError if bad."""
     path = Path(path)
@@ -184,7 +206,7 @@ def load_scan_mesh(path: str | Path) -> ScanMesh:
         geoms = [loaded] if isinstance(loaded, trimesh.Trimesh) else []
     geoms = [g for g in geoms if len(g.faces) and len(g.vertices)]
     if not geoms:
-        raise ScanError(path, "empty mesh: no triangles")
+        raise ScanError(path, _no_triangles(path, loaded))
 
     warnings: list[str] = []
     albedos = [_albedo(g) for g in geoms]
