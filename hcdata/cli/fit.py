@@ -25,7 +25,7 @@ def fit_command(
     """Fit a body to every scan without one: writes body_fit.obj + body_fit.json into each scan
     folder, where `hcdata render` finds it. Scans with a supplied fit are left alone; a scan where
     no person is found, the views disagree or the fit would look misaligned gets a report with
-    the reason and no body. Resumable: finished scans are skipped."""
+    the reason and no body. Resumable: finished scans are skipped (refitted when their mesh changed)."""
     from ..fit.run import MODELS, FitOptions, fit_all
     from ..render import select_part
     from ..scans import ScanError, discover_scans

@@ -8,7 +8,7 @@ scan-to-body distance with the renderer's own test, then write the body mesh (sc
 the report atomically into the scan folder. A scan is refused, with the reason in its report and
 no body written, where no person is found, the views do not agree, or the fit would be flagged
 misaligned. Scans that already have a body (a supplied fit) are left alone; finished reports are
-skipped unless ``force``.
+skipped unless ``force`` or the mesh changed since (its sha256 differs from the report's).
 """
 from __future__ import annotations
 
