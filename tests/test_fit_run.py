@@ -209,7 +209,8 @@ def test_annotate_auto_without_a_body_says_what_to_run(tmp_path):
                RenderOptions(rig=RigConfig(width=64, height=64), no_body=True))
     r = CliRunner().invoke(app, ["annotate", "--renders", str(tmp_path / "renders"), "--auto"])
     assert r.exit_code == 1  # none labelled (issue 27: the scans that have a prior are labelled)
-    assert "hcdata fit" in r.output and "--prelabel MODEL" in r.output and "labelled 0 of 1 scans" in r.output
+    assert "hcdata fit" in r.output and "--prelabel MODEL" in r.output
+    assert "labelled 0 of 1 scans" in r.output
     assert not (tmp_path / "renders" / "h0" / "labels").exists()
 
 
