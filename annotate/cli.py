@@ -195,7 +195,7 @@ def _auto(renders: Path, ids: list[str], unreadable: list, open_session, prelabe
         except errors as e:
             msg = " ".join(str(e).split())
             if single:
-                typer.echo(f"error: {msg}", err=True)
+                typer.echo(f"error: {msg}" if sid in msg else f"error: {sid}: {msg}", err=True)
                 raise typer.Exit(2) from None
             skipped.append((sid, msg))
             typer.echo(f"skipped {sid}: {msg}", err=True)

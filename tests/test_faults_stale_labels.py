@@ -157,3 +157,36 @@ def test_the_check_reads_only_the_files_the_format_names(tmp_path):
     (ann / "prompts.journal").write_bytes(b'{"seq": 8, "head": {}, "views": {}}\n')
     why = stale_labels(scan)
     assert why.startswith("labels of s1 are older than its edit journal") and "36 bytes" in why
+
+
+def test_a_fusion_older_than_its_labels_is_refused_until_fused_again(R, tmp_path):
+    """labels_fused/ derives from labels/: after a labelling session (closed cleanly) changed
+    labels/, the old fused set lacks the edit; pack (which prefers it) and labels score refuse
+    it, naming the fuse command, until `labels fuse` runs again."""
+    import hashlib
+
+    from annotate.engines.classical import ClassicalEngine
+    from annotate.session import Annotation
+
+    run = CliRunner().invoke
+    scan = R / SID
+    assert run(app, ["labels", "fuse", str(R), "--scan", SID, "--max-pixels", "300"]).exit_code == 0
+    fusion = json.loads((scan / "annotation" / "fusion.json").read_text())
+    assert fusion["input_sha256"] == {p.stem: hashlib.sha256(p.read_bytes()).hexdigest()
+                                      for p in (scan / "labels").glob("*.png")}
+    ann = Annotation(scan, ClassicalEngine(), views=[VIEW])
+    x, y = _centre(scan)
+    ann.stroke(VIEW, HAIR, 3, [[x - 2, y], [x + 2, y]], lift=False)
+    ann.close()
+    shards = tmp_path / "S"
+    r = run(app, ["pack", str(R), "--out", str(shards), "-q"])
+    (line,) = [ln for ln in r.output.splitlines() if SID in ln]
+    assert f"labels_fused of {SID} is older than its labels/ (1 map(s) changed since the fusion: {VIEW})" in line
+    assert f"hcdata labels fuse {R} --scan {SID}" in line
+    assert SID not in json.loads((shards / "index.json").read_text())["scans"]
+    r = run(app, ["labels", "score", str(R), "--scan", SID, "--labels", "labels_fused", "--max-pixels", "300"])
+    assert r.exit_code == 1 and "older than its labels/" in r.output
+    assert run(app, ["labels", "fuse", str(R), "--scan", SID, "--max-pixels", "300"]).exit_code == 0
+    r = run(app, ["pack", str(R), "--out", str(shards), "-q"])
+    assert "older than" not in r.output, r.output
+    assert json.loads((shards / "index.json").read_text())["scans"][SID]["label_source"] == "fused"

@@ -22,11 +22,12 @@ import numpy as np
 from hcdata import format as fmt
 from hcdata import publish
 from hcdata.classes import IGNORE
+from hcdata.edits import input_digests
 from hcdata.renders import load_scan
 
 from .body_surface import open_body_surface
 from .consistency import cross_view_consistency
-from .labelsets import FUSED_DIR, check_complete, json_safe, read_set
+from .labelsets import CLASS_PASSES, FUSED_DIR, check_complete, json_safe, read_set
 from .surface import (
     LabelsError,
     face_labels,
@@ -94,6 +95,7 @@ def _fuse_locked(scan_dir: Path, input_set: str, consistency: bool, max_pixels: 
     # an entry without scan triangles (an ingested capture) fuses on its body's vertices
     surf = open_surface(scan) if scan.has_scan_passes else open_body_surface(scan)
     maps = read_set(scan, input_set)
+    inputs = input_digests(scan.path, input_set) if input_set not in CLASS_PASSES else None
     if not maps:
         raise LabelsError(f"{scan.path / input_set}: no label maps to fuse")
     per_face, n_filled = fuse_maps(surf, maps)
@@ -111,6 +113,7 @@ def _fuse_locked(scan_dir: Path, input_set: str, consistency: bool, max_pixels: 
     record = {
         "format": FUSION_FORMAT, "version": FUSION_VERSION, "created": fmt.utc_now(),
         "input": input_set, "labelled_views": sorted(maps),
+        **({"input_sha256": inputs} if inputs is not None else {}),  # readers tell a stale fusion (hcdata.edits)
         "views": views, "agreement": kept_px / total if total else float("nan"),
         "consistency": (cross_view_consistency(scan, fused, max_pixels=max_pixels)
                         if consistency else None),

@@ -10,7 +10,7 @@ import numpy as np
 
 from hcdata import format as fmt
 from hcdata import publish
-from hcdata.edits import stale_labels
+from hcdata.edits import stale_fused, stale_labels
 from hcdata.renders import RenderedScan
 
 from .surface import LabelsError, check_label_map
@@ -81,7 +81,7 @@ def check_fresh(scan: RenderedScan, name: str) -> None:
     """``labels`` and ``labels_fused`` (fused from labels/) must hold every edit the labeller
     acknowledged (hcdata.edits): LabelsError in one line otherwise."""
     if name in (fmt.LABELS_DIR, FUSED_DIR):
-        why = stale_labels(scan.path)
+        why = stale_labels(scan.path) or (stale_fused(scan.path) if name == FUSED_DIR else None)
         if why:
             raise LabelsError(why)
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from hcdata import format as fmt
 from hcdata.classes import IGNORE, NUM_CLASSES
-from hcdata.edits import stale_labels
+from hcdata.edits import stale_fused, stale_labels
 from hcdata.scans.fitstate import meta_fit_refusal
 
 from .thumbs import write_thumb
@@ -233,7 +233,7 @@ def _meta_row(scan_dir: Path, out_dir: Path, label_files: dict, meta: dict) -> d
         thumb_view=views[0] if views else None)
     row["body_size"] = _body_size(scan_dir / fmt.BODY_FILE, row["problems"]) if body else None
     row["fit_refused"] = meta_fit_refusal(meta)
-    row["stale_labels"] = stale_labels(scan_dir)
+    row["stale_labels"] = stale_labels(scan_dir) or stale_fused(scan_dir)
     vset = set(views)
     try:
         row["labelled"], row["class_pixels"] = _label_stats(label_files["labels"], vset)

@@ -111,9 +111,11 @@ def _scan_plan(scan_dir: Path, passes: Iterable[str] | None, labels: str = "defa
     ldir, source = resolve_labels(scan_dir, views, labels)
     labelled = [v for v in views if (scan_dir / ldir / f"{v}.png").is_file()]
     if labelled:
-        from hcdata.edits import stale_labels
+        from hcdata.edits import stale_fused, stale_labels
 
         why = stale_labels(scan_dir)  # label maps that lack an acknowledged labeller edit
+        if not why and ldir == fmt.FUSED_LABELS_DIR:
+            why = stale_fused(scan_dir)  # fused from label maps that changed since
         if why:
             raise ScanInvalid(why)
     return meta, meta_bytes, want, views, labelled, ldir, (source if labelled else None)
