@@ -41,6 +41,7 @@ class LoadedScan:
     body: dict | None
     sources: dict[str, str]  # relpath -> sha256
     label_source: str | None = None  # fused | manual | auto | labels (unknown); None: no labels
+    renders: str = ""  # the absolute renders folder it was read from (id clashes across folders)
 
     @property
     def nbytes(self) -> int:
@@ -103,8 +104,20 @@ def _scan_plan(scan_dir: Path, passes: Iterable[str] | None, labels: str = "defa
         raise ScanInvalid(f"passes {missing} not rendered (have {have})")
     if not views or len(set(views)) != len(views):
         raise ScanInvalid("meta.json: no cameras, or duplicate view names")
+    for d in (fmt.LABELS_DIR, fmt.FUSED_LABELS_DIR):  # never packed as "no labels" by mistake
+        why = fmt.folder_problem(scan_dir / d)
+        if why:
+            raise ScanInvalid(why)
     ldir, source = resolve_labels(scan_dir, views, labels)
     labelled = [v for v in views if (scan_dir / ldir / f"{v}.png").is_file()]
+    if labelled:
+        from hcdata.edits import stale_fused, stale_labels
+
+        why = stale_labels(scan_dir)  # label maps that lack an acknowledged labeller edit
+        if not why and ldir == fmt.FUSED_LABELS_DIR:
+            why = stale_fused(scan_dir)  # fused from label maps that changed since
+        if why:
+            raise ScanInvalid(why)
     return meta, meta_bytes, want, views, labelled, ldir, (source if labelled else None)
 
 
@@ -244,4 +257,5 @@ def load_scan_for_pack(scan_dir: Path, passes: Iterable[str] | None = None, labe
             raise ScanInvalid(f"{fmt.BODY_FILE}: unreadable ({e})") from None
     return LoadedScan(scan_id=scan_dir.name, meta=meta, meta_bytes=meta_bytes, passes=want, views=views,
                       tiers=tiers, height=H, width=W, K=K, w2c=w2c, data=data, labelled=labelled,
-                      labels=labels, body=body, sources=sources, label_source=label_source)
+                      labels=labels, body=body, sources=sources, label_source=label_source,
+                      renders=str(scan_dir.resolve().parent))
