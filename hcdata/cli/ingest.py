@@ -36,24 +36,28 @@ def _run(layout: str, root: Path, out: Path, frames, size, workers, part, body_m
     if bad or not names:
         raise typer.BadParameter(f"--tiers {tiers!r}: choose from full, upper, face")
     try:
-        found = discover(root, layout, parse_frames(frames), body_models)
+        select = parse_frames(frames)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from None
-    except ScanError as e:
+    try:
+        found = discover(root, layout, select, body_models)
+    except (ScanError, OSError) as e:  # ScanError is a ValueError: a bad file, not a bad option
         say(("hcdata ingest: error:", "red"), f" {e}")
         raise typer.Exit(2) from None
     if not found:
         say(f"no frames found under {root}", style="yellow")
         raise typer.Exit(1 if strict else 0)
     opts = IngestOptions(size=size, tiers=names, body_models=body_models)
-    counts = {"rendered": 0, "skipped": 0, "failed": 0}
+    counts = {"rendered": 0, "skipped": 0, "failed": 0, "busy": 0}
     with progress("ingest") as bar:
         task = bar.add_task("", total=None)
 
         def on_result(r, done, total):
             counts[r.status] += 1
-            if r.status == "failed":
-                say(("FAILED", "red"), f" {r.scan_id}: {r.reason}", console=bar.console)
+            if r.status in ("failed", "busy"):
+                say((r.status.upper(), "red"), f" {r.scan_id}: {r.reason}", console=bar.console)
+            for w in (r.warnings if r.status == "rendered" else []):
+                say(("warning", "yellow"), f" {r.scan_id}: {w}", console=bar.console)
             bar.update(task, total=total, completed=done, description=r.scan_id)
 
         try:
@@ -63,8 +67,9 @@ def _run(layout: str, root: Path, out: Path, frames, size, workers, part, body_m
             say(("hcdata ingest: error:", "red"), f" {e}")
             raise typer.Exit(1) from None
     say(f"{counts['rendered']} ingested, {counts['skipped']} already done, {counts['failed']} failed"
-        + (f" (see {out / 'failures.json'})" if counts["failed"] else ""))
-    if strict and counts["failed"]:
+        + (f" (see {out / 'failures.json'})" if counts["failed"] else "")
+        + (f", {counts['busy']} busy (another run is ingesting them)" if counts["busy"] else ""))
+    if counts["busy"] or (strict and counts["failed"]):  # busy: this run did not finish its share
         raise typer.Exit(1)
 
 

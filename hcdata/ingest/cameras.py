@@ -149,18 +149,30 @@ def _fs_open(path: Path):
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as e:  # cv2 raises SystemError on some parse errors
-        msg = str(e.__cause__ or e).strip().splitlines() or [type(e).__name__]
-        raise CameraError(path, f"not an OpenCV FileStorage YAML ({msg[-1][:160]})") from None
+        raise CameraError(path, f"not an OpenCV FileStorage YAML ({_cv_reason(e)})") from None
     if not fs.isOpened():
         raise CameraError(path, "not an OpenCV FileStorage YAML")
     return fs
 
 
-def _fs_mat(fs, key):
+def _cv_reason(e: BaseException) -> str:
+    """OpenCV's own words without its source location: the last line, after "error: (...)"."""
+    lines = str(e.__cause__ or e).strip().splitlines() or [type(e).__name__]
+    last = lines[-1]
+    if "error: (" in last:
+        last = last.split("error: (", 1)[1].split(") ", 1)[-1]
+    return last[:160]
+
+
+def _fs_mat(fs, key, path):
     node = fs.getNode(key)
     if node.empty() or node.isNone():
         return None
-    m = node.mat()
+    try:
+        m = node.mat()
+    except (cv2.error, SystemError) as e:  # e.g. `nan` (OpenCV's YAML spells it .nan) or text in data
+        raise CameraError(path, f"{key}: not a matrix of numbers (OpenCV: {_cv_reason(e)}; "
+                                f"NaN is written .nan and is refused anyway)") from None
     return None if m is None else np.asarray(m, np.float64)
 
 
@@ -176,7 +188,12 @@ def _fs_names(fs, path) -> list[str]:
     out = []
     for i in range(node.size()):
         n = node.at(i)
-        s = n.string() if n.isString() else str(int(n.real()))
+        if n.isString():
+            s = n.string()
+        elif n.isInt() or (n.isReal() and float(n.real()).is_integer()):
+            s = str(int(n.real()))
+        else:  # a list, a map or a fraction where a camera name belongs ([/red] unquoted is a list)
+            raise CameraError(path, f"names[{i}]: not a camera name (quote names that hold brackets)")
         if s and s != "none":
             out.append(s)
     return out
@@ -189,21 +206,23 @@ def read_easymocap(intri: Path, extri: Path) -> dict[str, SourceCamera]:
     try:
         cams = {}
         for name in _fs_names(fi, intri):
-            Kraw = _fs_mat(fi, f"K_{name}")
+            Kraw = _fs_mat(fi, f"K_{name}", intri)
             if Kraw is None or Kraw.size != 9:
                 raise CameraError(intri, f"camera {name}: no 3×3 K_{name}")
             K = _centre_shift(Kraw)
             _check_K(K, intri, name)
-            dist = _fs_mat(fi, f"dist_{name}")
-            dist = _fs_mat(fi, f"D_{name}") if dist is None else dist
+            dist = _fs_mat(fi, f"dist_{name}", intri)
+            dist = _fs_mat(fi, f"D_{name}", intri) if dist is None else dist
             dist = np.zeros(0) if dist is None else dist.reshape(-1)
-            R = _fs_mat(fe, f"Rot_{name}")
+            if not np.isfinite(dist).all():
+                raise CameraError(intri, f"camera {name}: non-finite distortion coefficients")
+            R = _fs_mat(fe, f"Rot_{name}", extri)
             if R is None:
-                rvec = _fs_mat(fe, f"R_{name}")
+                rvec = _fs_mat(fe, f"R_{name}", extri)
                 if rvec is None or rvec.size not in (3, 9):
                     raise CameraError(extri, f"camera {name}: no Rot_{name} or R_{name}")
                 R = rvec.reshape(3, 3) if rvec.size == 9 else cv2.Rodrigues(rvec.reshape(3, 1))[0]
-            T = _fs_mat(fe, f"T_{name}")
+            T = _fs_mat(fe, f"T_{name}", extri)
             if T is None or T.size != 3:
                 raise CameraError(extri, f"camera {name}: no T_{name}")
             W, H = _fs_int(fi, f"W_{name}"), _fs_int(fi, f"H_{name}")

@@ -90,15 +90,59 @@ def _read(path: Path, flags: int) -> np.ndarray:
     return img
 
 
-def photo_camera(cam: camio.SourceCamera, width: int, height: int, where: Path) -> camio.SourceCamera:
-    """The camera for the stored photo: the declared size's K scaled to it (MVHumanNet stores
-    half size), or the photo's size when the calibration names none."""
+def photo_camera(cam: camio.SourceCamera, width: int, height: int,
+                 expected: tuple[int, int] | None = None) -> tuple[camio.SourceCamera | None, str]:
+    """(the camera for the stored photo, "") or (None, why it does not fit the photo).
+
+    With a calibrated size (MVHumanNet's sensor, EasyMocap's W_/H_) K is scaled to the photo
+    when the aspect ratio agrees (MVHumanNet stores half size). Without one, K is taken to be
+    for ``expected`` (the frame's most common photo size): a photo of another size is refused, as
+    is one whose principal point falls outside it (K made for another size)."""
     if cam.width <= 0 or cam.height <= 0:
-        return camio.SourceCamera(cam.name, cam.K, cam.w2c, width, height, cam.dist)
-    if abs(width / cam.width - height / cam.height) > 2.0 / min(cam.width, cam.height):
-        raise ScanError(where, f"photo is {width}×{height}, camera {cam.name} is calibrated for "
-                               f"{cam.width}×{cam.height} (another aspect ratio)")
-    return cam if (width, height) == (cam.width, cam.height) else cam.resized(width, height)
+        if expected is not None and (width, height) != tuple(expected):
+            return None, (f"photo is {width}×{height}, most photos of this frame are {expected[0]}×"
+                          f"{expected[1]} and the calibration gives no size for this camera, so its K "
+                          f"is taken to be for {expected[0]}×{expected[1]} (write W_{cam.name}/H_{cam.name} "
+                          "into intri.yml if this camera's photos really are another size)")
+        out = camio.SourceCamera(cam.name, cam.K, cam.w2c, width, height, cam.dist)
+    elif abs(width / cam.width - height / cam.height) > 2.0 / min(cam.width, cam.height):
+        return None, (f"photo is {width}×{height}, camera {cam.name} is calibrated for "
+                      f"{cam.width}×{cam.height} (another aspect ratio)")
+    else:
+        out = cam if (width, height) == (cam.width, cam.height) else cam.resized(width, height)
+    cx, cy = out.K[0, 2], out.K[1, 2]
+    if not (0 < cx < width and 0 < cy < height):
+        return None, (f"principal point ({cx:.1f}, {cy:.1f}) lies outside the {width}×{height} photo: "
+                      "K is for another image size")
+    return out, ""
+
+
+def image_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) as cv2.imread will decode it (EXIF rotation applied), from the header
+    only; None when the header cannot be read (decoding then fails with its own message)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            turned = im.getexif().get(0x0112, 1) in (5, 6, 7, 8)
+    except (OSError, ValueError, SyntaxError):  # PIL raises SyntaxError on some broken headers
+        return None
+    return (h, w) if turned else (w, h)
+
+
+def majority_size(frame: CaptureFrame, cams: dict) -> tuple[int, int] | None:
+    """The most common photo size of this frame among cameras whose calibration names no size,
+    when no other size is as common (None: no such camera, or a tie)."""
+    from collections import Counter
+
+    sizes = Counter(image_size(p) for c, p in frame.photos.items()
+                    if c in cams and (cams[c].width <= 0 or cams[c].height <= 0))
+    sizes.pop(None, None)
+    top = sizes.most_common(2)
+    if not top or (len(top) == 2 and top[0][1] == top[1][1]):
+        return None
+    return top[0][0]
 
 
 def undistort(img: np.ndarray, cam: camio.SourceCamera, interpolation: int) -> np.ndarray:
@@ -118,6 +162,9 @@ def plan_views(frame: CaptureFrame, cams: dict, norm_center, norm_scale, joints_
     """Crop every camera's photo into its tier views; what is left out and why."""
     plan = EntryPlan()
     tiers = [t for t in TIERS if t.name in opts.tiers]
+    for name in sorted(set(cams) - set(frame.photos)):
+        plan.left_out.append({"camera": name, "tier": "*", "reason": "no photo for this frame"})
+    expected = majority_size(frame, cams)
     for name in sorted(frame.photos):
         if name not in cams:
             plan.left_out.append({"camera": name, "tier": "*", "reason": "no calibration for this camera"})
@@ -128,9 +175,17 @@ def plan_views(frame: CaptureFrame, cams: dict, norm_center, norm_scale, joints_
             continue
         photo = _read(frame.photos[name], cv2.IMREAD_COLOR)
         h, w = photo.shape[:2]
-        cam = photo_camera(cams[name], w, h, frame.photos[name])
+        cam, why = photo_camera(cams[name], w, h, expected)
+        if cam is None:
+            plan.left_out.append({"camera": name, "tier": "*", "reason": f"{frame.photos[name].name}: {why}"})
+            continue
         mask = _read(mpath, cv2.IMREAD_GRAYSCALE)
-        if mask.shape != (h, w):
+        mh, mw = mask.shape
+        if abs(mw / w - mh / h) > 2.0 / min(w, h, mw, mh):
+            plan.left_out.append({"camera": name, "tier": "*", "reason": f"{mpath.name}: mask is {mw}×{mh}, "
+                                  f"its photo {w}×{h} (another aspect ratio)"})
+            continue
+        if mask.shape != (h, w):  # the same aspect at another resolution: resampled to the photo
             mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_LINEAR)
         photo = undistort(photo, cam, cv2.INTER_LINEAR)
         mask = undistort(mask, cam, cv2.INTER_NEAREST)
@@ -175,13 +230,28 @@ def load_entry_body(frame: CaptureFrame, opts: IngestOptions):
     return body_mod.load_body(frame.body_path, kind_hint=frame.body_kind, model_dir=opts.body_models)
 
 
-def ingest_entry(frame: CaptureFrame, out_root: Path, opts: IngestOptions, renderer) -> int:
-    """Write ``out_root/<entry id>``; returns the number of views. Raises ScanError on bad input."""
-    from hcdata.render.guard import check_complete, dead_temps, scan_claim
+def ingest_entry(frame: CaptureFrame, out_root: Path, opts: IngestOptions, renderer,
+                 skip_done: bool = False) -> tuple[int | None, list[str]]:
+    """Write ``out_root/<entry id>``; returns (the number of views, warnings), or (None, []) when
+    ``skip_done`` and the entry is finished (checked under the entry's claim, so two runs never
+    ingest it twice). Raises ScanError on bad input, ScanBusy while another run holds the claim."""
+    from hcdata.render.guard import scan_claim
+    from hcdata.render.run import is_done
+
+    fmt.check_name("entry id", frame.scan_id, next(iter(frame.photos.values()), frame.root))
+    out_root = Path(out_root)
+    out_root.mkdir(parents=True, exist_ok=True)
+    with scan_claim(out_root, frame.scan_id):
+        if skip_done and is_done(out_root, frame.scan_id):
+            return None, []
+        return _ingest_claimed(frame, out_root, opts, renderer)
+
+
+def _ingest_claimed(frame: CaptureFrame, out_root: Path, opts: IngestOptions, renderer) -> tuple[int, list[str]]:
+    from hcdata.render.guard import check_complete, dead_temps
     from hcdata.render.run import body_images, body_surface, normalization_for
 
     t0 = time.perf_counter()
-    fmt.check_name("entry id", frame.scan_id, frame.root)
     frame.check()
     cams = load_cameras(frame)
     body_src = load_entry_body(frame, opts)
@@ -193,51 +263,56 @@ def ingest_entry(frame: CaptureFrame, out_root: Path, opts: IngestOptions, rende
         why = "; ".join(sorted({f"{x['camera']}: {x['reason']}" for x in plan.left_out})[:3])
         raise ScanError(frame.root, f"frame {frame.frame}: no usable view ({why})")
     surf = body_surface(body)
-    out_root = Path(out_root)
-    out_root.mkdir(parents=True, exist_ok=True)
-    with scan_claim(out_root, frame.scan_id):
-        for stale in dead_temps(out_root, frame.scan_id):
-            shutil.rmtree(stale, ignore_errors=True)
-        tmp = out_root / f".tmp-{frame.scan_id}-{os.getpid()}"
-        tmp.mkdir()
-        try:
-            renderer.set_mesh("body", surf.vertices, surf.faces, double_sided=False)
-            with ThreadPoolExecutor(max_workers=WRITER_THREADS) as writer:
-                pending = []
-                on_mask = []
-                for v in plan.views:
-                    images = {"rgb": v.rgb, "alpha": v.alpha, **body_images(renderer, surf, v.camera)}
-                    if v.camera.tier == "full":
-                        on = images["body_depth"] > 0
-                        on_mask.append(float((on & (v.alpha > 0)).sum() / max(1, on.sum())))
-                    for p in CAPTURE_PASSES:
-                        pending.append(writer.submit(fmt.write_png, fmt.pass_path(tmp, p, v.camera.name),
-                                                     fmt.encode(p, images[p])))
-                    while len(pending) > 4 * len(CAPTURE_PASSES):
-                        pending.pop(0).result()
-                for fut in pending:
-                    fut.result()
-            renderer.remove_mesh("body")
-            np.savez(tmp / fmt.BODY_FILE, **body.to_npz_dict())
-            meta = entry_meta(frame, opts, norm, plan, body, body_src, time.perf_counter() - t0, on_mask)
-            check_complete(tmp, CAPTURE_PASSES, [v.camera.name for v in plan.views])
-            fmt.atomic_write_json(tmp / fmt.META_FILE, meta)
-            fmt.publish_dir(tmp, out_root / frame.scan_id)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-    return len(plan.views)
+    for stale in dead_temps(out_root, frame.scan_id):
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = out_root / f".tmp-{frame.scan_id}-{os.getpid()}"
+    tmp.mkdir()
+    try:
+        renderer.set_mesh("body", surf.vertices, surf.faces, double_sided=False)
+        with ThreadPoolExecutor(max_workers=WRITER_THREADS) as writer:
+            pending = []
+            on_mask = {}
+            for v in plan.views:
+                images = {"rgb": v.rgb, "alpha": v.alpha, **body_images(renderer, surf, v.camera)}
+                if v.camera.tier == "full":
+                    on = images["body_depth"] > 0
+                    on_mask[v.camera.name] = float((on & (v.alpha > 0)).sum() / max(1, on.sum()))
+                for p in CAPTURE_PASSES:
+                    pending.append(writer.submit(fmt.write_png, fmt.pass_path(tmp, p, v.camera.name),
+                                                 fmt.encode(p, images[p])))
+                while len(pending) > 4 * len(CAPTURE_PASSES):
+                    pending.pop(0).result()
+            for fut in pending:
+                fut.result()
+        renderer.remove_mesh("body")
+        np.savez(tmp / fmt.BODY_FILE, **body.to_npz_dict())
+        meta = entry_meta(frame, opts, norm, plan, body, body_src, time.perf_counter() - t0, on_mask)
+        check_complete(tmp, CAPTURE_PASSES, [v.camera.name for v in plan.views])
+        fmt.atomic_write_json(tmp / fmt.META_FILE, meta)
+        fmt.publish_dir(tmp, out_root / frame.scan_id)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return len(plan.views), meta["stats"]["warnings"]
 
 
 # A fit is flagged misaligned when, in the median full view, less than this share of the body's
-# pixels falls inside the person's mask (the capture's counterpart of the scan-to-body distance).
+# pixels falls inside the person's mask (the capture's counterpart of the scan-to-body distance),
+# or when any one full view falls under LOW_VIEW_ON_MASK (that camera or its photo does not match
+# the calibration: a resized photo, a wrong K or R; the median alone hides one such view).
 MISALIGNED_ON_MASK = 0.85
+LOW_VIEW_ON_MASK = 0.5
 
 
 def entry_meta(frame: CaptureFrame, opts: IngestOptions, norm, plan: EntryPlan, body, body_src, seconds,
-               on_mask: list[float]) -> dict:
+               on_mask: dict[str, float]) -> dict:
     files = {str(p): fmt.sha256_file(p) for p in camera_files(frame)}
-    med = float(np.median(on_mask)) if on_mask else None
+    shares = list(on_mask.values())
+    med = float(np.median(shares)) if shares else None
+    low = sorted(v for v, x in on_mask.items() if x < LOW_VIEW_ON_MASK)
+    warnings = [f"views {', '.join(low)}: under {LOW_VIEW_ON_MASK:.0%} of the body's pixels inside the mask "
+                f"({', '.join(f'{on_mask[v]:.2f}' for v in low)}; median {med:.2f}): the photo, its K or its "
+                "pose does not match the calibration"] if low else []
     return {
         "format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "scan_id": frame.scan_id,
         "passes": list(CAPTURE_PASSES), "normalization": norm.to_json(),
@@ -249,10 +324,13 @@ def entry_meta(frame: CaptureFrame, opts: IngestOptions, norm, plan: EntryPlan, 
                    "gt_labels": None},
         "capture": {"cameras": plan.crops, "views_left_out": plan.left_out},
         "body": {"kind": body.kind, "topology": body.topology, "n_vertices": int(len(body.vertices)),
-                 "scan_to_body": None, "misaligned": bool(med is not None and med < MISALIGNED_ON_MASK),
-                 "body_on_mask": None if med is None else {"median": med, "min": float(min(on_mask))},
+                 "scan_to_body": None,
+                 "misaligned": bool(med is not None and (med < MISALIGNED_ON_MASK or bool(low))),
+                 "body_on_mask": None if med is None else {"median": med, "min": float(min(shares)),
+                                                           "views": on_mask, "low": low},
                  "joints": {k: np.asarray(v).tolist() for k, v in body.joints.items()}},
         "stats": {"n_views": len(plan.views), "n_left_out": len(plan.left_out), "render_s": round(seconds, 3),
-                  "body_extent_source_units": float(np.ptp(body_src.vertices, axis=0).max()), "warnings": []},
+                  "body_extent_source_units": float(np.ptp(body_src.vertices, axis=0).max()),
+                  "warnings": warnings},
         "tool": {"name": "hcdata", "version": __version__},
     }

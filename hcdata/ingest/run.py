@@ -13,6 +13,7 @@ from pathlib import Path
 from hcdata import format as fmt
 from hcdata.render.run import ScanResult, _one_line, _write_failures, is_done, select_part
 
+from hcdata.render.guard import ScanBusy
 from hcdata.scans import ScanError
 
 from .entry import IngestOptions, ingest_entry
@@ -34,11 +35,17 @@ def _init(size: int, gl_threads: int | None = None) -> None:
 
 
 def _guarded(args) -> ScanResult:
-    frame, out_root, opts = args
+    frame, out_root, opts, force = args
     t0 = time.perf_counter()
     try:
-        n = ingest_entry(frame, out_root, opts, _RENDERER)
-        return ScanResult(frame.scan_id, "rendered", seconds=time.perf_counter() - t0, n_views=n)
+        n, warnings = ingest_entry(frame, out_root, opts, _RENDERER, skip_done=not force)
+        if n is None:  # another run finished it while this one was on its way
+            return ScanResult(frame.scan_id, "skipped", "already ingested (by another run)")
+        return ScanResult(frame.scan_id, "rendered", seconds=time.perf_counter() - t0, n_views=n,
+                          warnings=warnings)
+    except ScanBusy:  # another run holds the claim: not touched, not a failure of the input
+        return ScanResult(frame.scan_id, "busy", "another process is ingesting this entry right now; "
+                          "not touched (rerun when it has finished to check it)", time.perf_counter() - t0)
     except Exception as e:  # one bad frame never stops the others
         if fmt.is_disk_full(e):
             return ScanResult(frame.scan_id, "failed", f"disk full: {fmt.with_path(e, out_root)}",
@@ -54,13 +61,17 @@ def _died(args) -> ScanResult:
 
 def ingest_all(frames: list[CaptureFrame], out_root: Path, opts: IngestOptions, workers: int = 1,
                part: tuple[int, int] | None = None, force: bool = False, on_result=None) -> list[ScanResult]:
-    """Ingest every frame of this part not yet finished (all with ``force``); one result each."""
+    """Ingest every frame of this part not yet finished (all with ``force``); one result each:
+    ``rendered``, ``skipped`` (finished before, or by another run meanwhile), ``failed`` (in
+    failures.json) or ``busy`` (another run holds the entry's claim right now)."""
     frames = select_part(frames, part)
     out_root = Path(out_root)
     out_root.mkdir(parents=True, exist_ok=True)
     results, todo = [], []
     for f in frames:
-        if not force and is_done(out_root, f.scan_id):
+        if f.error is not None:  # a capture folder that could not be read fails alone
+            results.append(ScanResult(f.scan_id, "failed", f.error_line))
+        elif not force and is_done(out_root, f.scan_id):  # checked again under the entry's claim
             results.append(ScanResult(f.scan_id, "skipped", "already ingested"))
         else:
             todo.append(f)
@@ -70,7 +81,7 @@ def ingest_all(frames: list[CaptureFrame], out_root: Path, opts: IngestOptions, 
             on_result(r, k + 1, total)
     from hcdata.render.pool import run_tasks
 
-    tasks = [(f, out_root, opts) for f in todo]
+    tasks = [(f, out_root, opts, force) for f in todo]
     results, fatal = run_tasks(_guarded, tasks, workers, _init, (opts.size,), _died,
                                lambda: _RENDERER.close(), on_result, results, total)
     _write_failures(out_root, frames, results)

@@ -42,8 +42,15 @@ class CaptureFrame:
     body_kind: str | None  # "mesh" | None (params)
     mesh_path: None = None  # no scan mesh (failures.json names the entry instead)
     problems: list[str] = field(default_factory=list)
+    error: tuple[str, str] | None = None  # (path, reason): the capture folder could not be read
+
+    @property
+    def error_line(self) -> str | None:
+        return None if self.error is None else str(ScanError(*self.error))
 
     def check(self) -> None:
+        if self.error is not None:
+            raise ScanError(*self.error)
         if self.body_path is None:
             raise ScanError(self.root, f"frame {self.frame}: no body mesh or params "
                                        f"({'; '.join(self.problems) or 'none found'})")
@@ -95,7 +102,13 @@ def _mask_for(mask_dir: Path | None, camera: str, prefix: str, exact_stem: bool 
 
 
 # ----------------------------------------------------------------------------- MVHumanNet
-_MVH_IMG = re.compile(r"(\d+)_img\b")
+_MVH_IMG = re.compile(r"([0-9]+)_img\b", re.ASCII)
+
+
+def frame_number(stem: str) -> int | None:
+    """The frame number a file stem names (ASCII digits only: ``str.isdigit`` also takes ``²``,
+    which ``int`` refuses), else None."""
+    return int(stem) if stem.isascii() and stem.isdigit() else None
 
 
 def mvhumannet_frames(outfit: Path, frames=None, body_models: Path | None = None) -> list[CaptureFrame]:
@@ -164,7 +177,8 @@ def multiview_frames(root: Path, frames=None, body_models: Path | None = None) -
     stems = sorted(by_stem)
     out = []
     for pos, stem in enumerate(stems):
-        if not select(int(stem) if stem.isdigit() else pos):
+        number = frame_number(stem)
+        if not select(pos if number is None else number):
             continue
         photos = by_stem[stem]
         body, kind = _body_for(root, stem, body_models)
@@ -187,5 +201,13 @@ def discover(root: Path, layout: str, frames=None, body_models: Path | None = No
         raise ScanError(root, f"no {layout} capture here (no {marker} in it or its sub-folders)")
     out = []
     for f in folders:
-        out += finder(f, frames, body_models)
+        try:
+            out += finder(f, frames, body_models)
+        except (ScanError, OSError, ValueError) as e:
+            err = ((str(e.path), e.reason) if isinstance(e, ScanError)
+                   else (str(f), f"cannot list its frames ({type(e).__name__}: {e})"))
+            if folders == [root]:
+                raise ScanError(*err) from None
+            # one unreadable capture fails alone (its folder name as the entry id); the rest go on
+            out.append(CaptureFrame(f.name, layout, f, "*", {}, {}, None, None, error=err))
     return sorted(out, key=lambda e: e.scan_id)
