@@ -35,7 +35,7 @@ def installed_engine(name: str, threads: int | None = None, required: bool = Tru
     from hcdata.models import ModelStoreError, installed, models_root
 
     try:
-        m = installed(name)
+        m = installed(name, verify=True)  # sha256 against the manifest (cached by size and mtime)
     except ModelStoreError as e:
         raise EngineError(str(e)) from None
     if m is None:

@@ -25,24 +25,32 @@ def _fail(e) -> None:
 
 @models_app.command("list")
 def list_command(dir: DirOpt = None,
-                 check: bool = typer.Option(False, "--verify", help="Also check every file's sha256.")):
-    """Known and installed models, and where they live."""
-    from ..models import KNOWN, list_installed, models_root, verify
+                 check: bool = typer.Option(False, "--verify", help=(
+                     "Hash every file again (without it, files unchanged since they were last "
+                     "found good are not); exit 1 when a model is damaged or broken."))):
+    """Known and installed models, and where they live; a model whose files do not hash to
+    its manifest is shown damaged."""
+    from ..models import KNOWN, list_installed, models_root
+    from ..models.store import damaged, verify
 
     root = models_root(dir)
     table = Table("model", "installed", "family", "encoder MB", "decoder MB", "licence", "source",
                   title=text(f"models in {root}"))
-    seen = set()
+    seen, bad_models = set(), []
     for m in list_installed(dir):
         if isinstance(m, tuple):
             table.add_row(text(m[0]), text(("broken", "red")), "", "", "", "", text(m[1]))
             seen.add(m[0])
+            bad_models.append(m[0])
             continue
         seen.add(m.name)
-        state = text("yes")
-        if check:
-            bad = verify(m)
-            state = text("yes, verified") if not bad else text((f"sha256 differs: {', '.join(bad)}", "red"))
+        bad = verify(m) if check else damaged(m)
+        if bad:
+            bad_models.append(m.name)
+            fix = f"`hcdata models get {m.name}` repairs it" if m.name in KNOWN else "export it again"
+            state = text((f"damaged: sha256 of {', '.join(bad)} differs from the manifest ({fix})", "red"))
+        else:
+            state = text("yes, verified" if check else "yes")
         src = m.manifest.get("sources", {}).get("checkpoint", {}).get("from", "")
         table.add_row(text(m.name), state, text(m.manifest.get("family", "")),
                       f"{m.manifest['files']['encoder.onnx']['size'] / 1e6:.1f}",
@@ -53,6 +61,8 @@ def list_command(dir: DirOpt = None,
             table.add_row(text(name), text("no (`hcdata models get " + name + "`)"), "sam", "", "",
                           text(spec.licence), text(spec.checkpoint.sources[0].url))
     _out.print(table)
+    if check and bad_models:
+        fail(f"error: damaged or broken: {', '.join(bad_models)}", code=1)
 
 
 @models_app.command("get")

@@ -16,6 +16,7 @@ prompts on every image, both from PyTorch's embeddings (the decoder alone) and e
 """
 from __future__ import annotations
 
+import pickle
 import sys
 import time
 import warnings
@@ -55,10 +56,8 @@ def build_sam(arch: str, checkpoint: Path, code_wheel: Path | None = None):
     from the zip) or an installed ``mobile_sam``; ``vit_b``/``vit_l``/``vit_h``: the official
     ``segment_anything`` package. timm / torchvision stand in (hcdata.models.shim) while it loads.
     """
-    torch = _need("torch", "export")
-    checkpoint = Path(checkpoint)
-    if not checkpoint.is_file():
-        raise ExportError(f"{checkpoint}: checkpoint not found")
+    _need("torch", "export")
+    state = load_checkpoint(checkpoint)
     with stand_ins():
         if arch == "mobile_sam":
             if code_wheel is not None and str(code_wheel) not in sys.path:
@@ -77,14 +76,56 @@ def build_sam(arch: str, checkpoint: Path, code_wheel: Path | None = None):
             build = segment_anything.sam_model_registry[arch]
         else:
             raise ExportError(f"unknown architecture {arch!r}; {EXPORT_ARCHS_MSG}")
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                sam = build(checkpoint=str(checkpoint))
-        except (RuntimeError, KeyError, ValueError, OSError) as e:
-            msg = str(e).splitlines()[0][:300]
-            raise ExportError(f"{checkpoint}: not a {arch} checkpoint ({msg})") from None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sam = build(checkpoint=None)  # the weights are loaded here, from what we read ourselves
+    try:
+        sam.load_state_dict(state)
+    except (RuntimeError, KeyError, ValueError, TypeError) as e:
+        msg = " ".join(str(e).split())[:300]
+        raise ExportError(f"{checkpoint}: not a {arch} checkpoint ({msg})") from None
     return sam.eval(), SamOnnxModel
+
+
+def _load_failure(path: Path, e: Exception) -> str:
+    """torch.load's failure in a few words (its weights_only message runs to dozens of lines)."""
+    import zipfile
+
+    text = " ".join(str(e).split())
+    if isinstance(e, pickle.UnpicklingError):
+        with open(path, "rb") as f:
+            head = f.read(2)
+        if not zipfile.is_zipfile(path) and not head.startswith(b"\x80"):
+            return "neither a zip checkpoint nor a pickle"
+        detail = text.split("WeightsUnpickler error:", 1)[1] if "WeightsUnpickler error:" in text else ""
+        detail = detail.split(" Check the documentation")[0].strip()[:120]
+        return ("a pickle, but not tensors saved by torch.save (a foreign pickle, or objects that "
+                "would need code to load)" + (f": {detail}" if detail else ""))
+    return f"{type(e).__name__}: {text.split('. ')[0][:160]}"
+
+
+def load_checkpoint(checkpoint: Path) -> dict:
+    """The state dict in a PyTorch checkpoint, read with ``weights_only=True`` (tensors and
+    plain containers only: a pickle that would run code is refused, not run); ExportError in
+    one line naming the file for anything else (empty, random bytes, a foreign pickle)."""
+    import torch
+
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise ExportError(f"{checkpoint}: checkpoint not found")
+    if checkpoint.stat().st_size == 0:
+        raise ExportError(f"{checkpoint}: empty file, not a PyTorch checkpoint")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    except Exception as e:  # UnpicklingError (with an 80-line explanation), EOFError, zip errors, ...
+        why = _load_failure(checkpoint, e)
+        raise ExportError(f"{checkpoint}: not a PyTorch checkpoint that loads with weights_only=True "
+                          f"({why})") from None
+    if not isinstance(state, dict) or not state or not all(torch.is_tensor(v) for v in state.values()):
+        raise ExportError(f"{checkpoint}: not a state dict of tensors (a {type(state).__name__})")
+    return state
 
 
 class _Encoder:

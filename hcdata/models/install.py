@@ -80,17 +80,24 @@ def install_from_checkpoint(name: str, arch: str, checkpoint: Path, root: Path |
         tmp.mkdir()  # TemporaryDirectory cleans up what it created
     model = store.installed(name, root)
     assert model is not None
+    store.damaged(model)  # records the fresh files as verified: the first load hashes nothing
     return model
 
 
 def get(name: str, root: Path | None = None, source: str | None = None, force: bool = False,
         threads: int | None = None, quiet: bool = False) -> tuple[store.Installed, bool]:
-    """Install a known model (fetch, export, check); returns (model, whether it was done now)."""
+    """Install a known model (fetch, export, check); returns (model, whether it was done now).
+    An installed copy is kept only when every file still hashes to its manifest (unchanged
+    files are not hashed again, store.damaged); a damaged or broken one is installed again."""
     spec: ModelSpec | None = KNOWN.get(name)
     if spec is None:
         raise ModelsError(f"unknown model {name!r}; known: {', '.join(sorted(KNOWN))} "
                           "(`hcdata models export --checkpoint FILE` for your own)")
-    have = store.installed(name, root)
+    try:
+        have = store.installed(name, root, verify=not force)
+    except store.ModelStoreError as e:  # damaged, truncated or a garbage manifest: repair
+        _say(f"repairing {name}: {str(e).split('; ')[0]}", quiet)
+        have = None
     if have is not None and not force:
         return have, False
     folder = store.models_root(root) / name
@@ -100,17 +107,33 @@ def get(name: str, root: Path | None = None, source: str | None = None, force: b
     if spec.code is not None and not _installed_module(spec.arch):
         wheel, wh_src = fetch(spec.code, dl, user_sources(spec.code, source) if source else (), quiet)
 
-    def desc(f, src, path):
-        return {"file": f"downloads/{f.name}", "sha256": f.sha256, "size": f.size, "licence": f.licence,
-                "from": (src.url + (f"!{src.member}" if src.member else "")) if src else "already downloaded"}
+    before = _previous_sources(folder)
 
-    sources = {"checkpoint": desc(spec.checkpoint, ck_src, ck)}
+    def desc(key, f, src):
+        prev = before.get(key) if isinstance(before.get(key), dict) else {}
+        kept = prev.get("from") if prev.get("sha256") == f.sha256 and prev.get("from") else "already downloaded"
+        return {"file": f"downloads/{f.name}", "sha256": f.sha256, "size": f.size, "licence": f.licence,
+                "from": (src.url + (f"!{src.member}" if src.member else "")) if src else kept}
+
+    sources = {"checkpoint": desc("checkpoint", spec.checkpoint, ck_src)}
     if wheel is not None:
-        sources["code"] = desc(spec.code, wh_src, wheel)
+        sources["code"] = desc("code", spec.code, wh_src)
     model = install_from_checkpoint(name, spec.arch, ck, root, code_wheel=wheel, sources=sources,
                                     licence=spec.licence, description=spec.description,
                                     threads=threads, quiet=quiet)
     return model, True
+
+
+def _previous_sources(folder: Path) -> dict:
+    """The sources the last install recorded (a reinstall from the kept download says where that
+    download came from, not "already downloaded"); {} when there is no readable manifest."""
+    import json
+
+    try:
+        man = json.loads((folder / store.MANIFEST).read_text())
+        return man.get("sources", {}) if isinstance(man, dict) and isinstance(man.get("sources"), dict) else {}
+    except (OSError, ValueError):
+        return {}
 
 
 def _installed_module(arch: str) -> bool:

@@ -4,10 +4,15 @@
         encoder.onnx   [1,3,1024,1024] normalized, padded image -> image_embeddings [1,256,64,64]
         decoder.onnx   the official SAM multimask decoder (segment-anything's SamOnnxModel)
         manifest.json  name, family, licence, sources, sha256 + size of every file, the check
+        .verified.json which files were last found to hash to the manifest's sha256, by their
+                       size, mtime, ctime and inode (a cache: delete it any time)
         downloads/     the checkpoint (and the model code wheel) the export was made from
 
 A model counts as installed when its manifest parses and both ONNX files have the size the
-manifest records; :func:`verify` checks the sha256 too.
+manifest records. :func:`damaged` also checks every file's sha256 against the manifest, hashing
+only files changed since they were last found good (``.verified.json``); ``installed(...,
+verify=True)`` (what the labeller's engine loads through) refuses a damaged model, and
+:func:`verify` rehashes everything.
 """
 from __future__ import annotations
 
@@ -19,6 +24,7 @@ from pathlib import Path
 from hcdata import format as fmt
 
 MANIFEST = "manifest.json"
+VERIFIED = ".verified.json"
 MANIFEST_FORMAT = "hcdata-model"
 MANIFEST_VERSION = 1
 ENCODER, DECODER = "encoder.onnx", "decoder.onnx"
@@ -60,9 +66,10 @@ def check_name(name: str) -> str:
     return name
 
 
-def installed(name: str, root: Path | None = None) -> Installed | None:
+def installed(name: str, root: Path | None = None, verify: bool = False) -> Installed | None:
     """The installed model of that name, None when there is none; ModelStoreError when its
-    folder is there but broken."""
+    folder is there but broken, or (``verify``) when a file's sha256 is not the manifest's
+    (:func:`damaged`: a file unchanged since it was last found good is not hashed again)."""
     folder = models_root(root) / check_name(name)
     mpath = folder / MANIFEST
     if not mpath.is_file():
@@ -81,19 +88,76 @@ def installed(name: str, root: Path | None = None) -> Installed | None:
         if not p.is_file() or p.stat().st_size != want:
             raise ModelStoreError(f"{p}: missing or not the size its manifest records; reinstall "
                                   f"with `hcdata models get {name} --force`")
-    return Installed(name, folder, man)
+    model = Installed(name, folder, man)
+    if verify:
+        bad = damaged(model)
+        if bad:
+            raise ModelStoreError(damaged_message(model, bad))
+    return model
+
+
+def damaged_message(model: Installed, bad: list[str]) -> str:
+    fix = (f"`hcdata models get {model.name}` repairs it" if _known(model.name) else
+           f"export it again with `hcdata models export ... --name {model.name}`")
+    return (f"{model.folder / bad[0]}: sha256 differs from its manifest (damaged"
+            + (f"; also {', '.join(bad[1:])}" if bad[1:] else "") + f"); {fix}")
+
+
+def _known(name: str) -> bool:
+    from .registry import KNOWN
+
+    return name in KNOWN
+
+
+def _stamp(st: os.stat_result) -> list[int]:
+    return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+
+
+def _read_verified(folder: Path) -> dict:
+    try:
+        v = json.loads((folder / VERIFIED).read_text())
+        return v if isinstance(v, dict) else {}
+    except (OSError, ValueError):  # none yet, unreadable or garbage: a cache, start afresh
+        return {}
+
+
+def damaged(model: Installed, cached: bool = True) -> list[str]:
+    """The manifest's files whose sha256 differs from the manifest's, or that are missing
+    (empty: all good). With ``cached``, a file whose size, mtime, ctime and inode are those
+    recorded in ``.verified.json`` when it last hashed to the same manifest sha256 is not hashed
+    again; files found good are recorded there (atomically; a read-only folder just rehashes)."""
+    from .fetch import sha256_file
+
+    seen = _read_verified(model.folder) if cached else {}
+    good, bad = {}, []
+    for f, info in sorted(model.manifest.get("files", {}).items()):
+        p = model.folder / f
+        want = info.get("sha256") if isinstance(info, dict) else None
+        try:
+            st = p.stat()
+        except OSError:
+            bad.append(f)
+            continue
+        entry = {"sha256": want, "stamp": _stamp(st)}
+        if seen.get(f) == entry:
+            good[f] = entry
+            continue
+        if want is not None and p.is_file() and sha256_file(p) == want:
+            good[f] = {"sha256": want, "stamp": _stamp(p.stat())}
+        else:
+            bad.append(f)
+    if good != seen:
+        try:
+            fmt.atomic_write_bytes(model.folder / VERIFIED, (json.dumps(good, indent=1) + "\n").encode())
+        except OSError:
+            pass
+    return bad
 
 
 def verify(model: Installed) -> list[str]:
-    """Files whose sha256 differs from the manifest's (empty: all good)."""
-    from .fetch import sha256_file
-
-    bad = []
-    for f, info in model.manifest.get("files", {}).items():
-        p = model.folder / f
-        if not p.is_file() or sha256_file(p) != info.get("sha256"):
-            bad.append(f)
-    return bad
+    """Files whose sha256 differs from the manifest's (empty: all good): every file hashed
+    again, whatever ``.verified.json`` says (which is then brought up to date)."""
+    return damaged(model, cached=False)
 
 
 def list_installed(root: Path | None = None) -> list[Installed | tuple[str, str]]:
