@@ -222,8 +222,8 @@ def test_missing_photo_of_one_camera_is_recorded(tmp_path):
 def test_entry_is_claimed_before_the_finished_check(tmp_path, monkeypatch):
     """Two runs of one folder: the second run's early "finished?" look came before the first
     run published, so it ingested the entry again; and a run that met a held claim exited 0.
-    The check is now repeated under the claim; a held claim is "busy", exits 1 and is not a
-    failure of the input (not in failures.json)."""
+    The check is now repeated under the claim; an entry held elsewhere waits for the end of the
+    run, is then waited for, and if still held is "busy": exit 1, not a failure of the input."""
     import hcdata.ingest.run as run_mod
     from hcdata.ingest import IngestOptions, discover, ingest_all
     from hcdata.render.guard import scan_claim
@@ -238,13 +238,40 @@ def test_entry_is_claimed_before_the_finished_check(tmp_path, monkeypatch):
     assert [(r.status, r.reason) for r in res] == [("skipped", "already ingested (by another run)")]
     assert (meta.stat().st_ino, meta.stat().st_mtime_ns) == before  # not ingested twice
     monkeypatch.undo()
-    with scan_claim(out, "a_000000"):  # another run holds the entry
+    monkeypatch.setattr(run_mod, "BUSY_WAIT_S", 0.5)
+    with scan_claim(out, "a_000000"):  # another run holds the entry all along
         res = _ingest(a, out, "--force")
     assert res.exit_code == 1, res.output
-    assert "BUSY a_000000: another process is ingesting this entry" in res.output, res.output
+    assert "BUSY a_000000: another process is ingesting this entry (waited 0.5 s)" in res.output, res.output
     assert "0 ingested, 0 already done, 0 failed, 1 busy" in res.output, res.output
     assert not (out / "failures.json").exists() or json.loads((out / "failures.json").read_text()) == []
     assert (meta.stat().st_ino, meta.stat().st_mtime_ns) == before
+
+
+def test_entry_held_elsewhere_is_taken_up_when_released(tmp_path, monkeypatch):
+    """The other run lets go of an entry without finishing it (failed, killed): this run, coming
+    back to it after its other entries, ingests it, each entry once."""
+    import contextlib
+
+    import hcdata.ingest.run as run_mod
+    from hcdata.ingest import IngestOptions, discover, ingest_all
+    from hcdata.render.guard import scan_claim
+
+    a = _capture(tmp_path / "caps" / "a", n_frames=2)
+    out = tmp_path / "r"
+    monkeypatch.setattr(run_mod, "BUSY_WAIT_S", 60.0)
+    held = contextlib.ExitStack()
+    held.enter_context(scan_claim(out, "a_000000"))
+    seen = []
+
+    def on_result(r, done, total):
+        seen.append((r.scan_id, r.status, done, total))
+        if r.scan_id == "a_000001":
+            held.close()  # the other run gives up a_000000 once this run has done the rest
+
+    res = ingest_all(discover(a, "multiview"), out, IngestOptions(size=48), on_result=on_result)
+    assert seen == [("a_000001", "rendered", 1, 2), ("a_000000", "rendered", 2, 2)], seen
+    assert sorted(r.status for r in res) == ["rendered", "rendered"] and (out / "a_000000" / "meta.json").is_file()
 
 
 # ---------------------------------------------------------------- what held: keep it held

@@ -34,18 +34,34 @@ def _init(size: int, gl_threads: int | None = None) -> None:
     _RENDERER = FaceIdRenderer(size, size)
 
 
+# An entry another run holds is left for the end of this run, then waited for this long: it is
+# then finished (skipped), or failed or killed over there (ingested here), or still held (busy).
+BUSY_WAIT_S = 600.0
+
+
 def _guarded(args) -> ScanResult:
-    frame, out_root, opts, force = args
+    frame, out_root, opts, force, wait_s = args
     t0 = time.perf_counter()
+    while True:
+        try:
+            return _attempt(frame, out_root, opts, force, t0)
+        except ScanBusy:  # another run holds the claim: not touched, not a failure of the input
+            if time.perf_counter() - t0 >= wait_s:
+                waited = f" (waited {wait_s:g} s)" if wait_s else ""
+                return ScanResult(frame.scan_id, "busy", f"another process is ingesting this entry{waited}; "
+                                  "not touched (rerun when it has finished to check it)", time.perf_counter() - t0)
+            time.sleep(0.2)
+
+
+def _attempt(frame, out_root, opts, force, t0) -> ScanResult:
     try:
         n, warnings = ingest_entry(frame, out_root, opts, _RENDERER, skip_done=not force)
         if n is None:  # another run finished it while this one was on its way
             return ScanResult(frame.scan_id, "skipped", "already ingested (by another run)")
         return ScanResult(frame.scan_id, "rendered", seconds=time.perf_counter() - t0, n_views=n,
                           warnings=warnings)
-    except ScanBusy:  # another run holds the claim: not touched, not a failure of the input
-        return ScanResult(frame.scan_id, "busy", "another process is ingesting this entry right now; "
-                          "not touched (rerun when it has finished to check it)", time.perf_counter() - t0)
+    except ScanBusy:
+        raise
     except Exception as e:  # one bad frame never stops the others
         if fmt.is_disk_full(e):
             return ScanResult(frame.scan_id, "failed", f"disk full: {fmt.with_path(e, out_root)}",
@@ -63,7 +79,9 @@ def ingest_all(frames: list[CaptureFrame], out_root: Path, opts: IngestOptions, 
                part: tuple[int, int] | None = None, force: bool = False, on_result=None) -> list[ScanResult]:
     """Ingest every frame of this part not yet finished (all with ``force``); one result each:
     ``rendered``, ``skipped`` (finished before, or by another run meanwhile), ``failed`` (in
-    failures.json) or ``busy`` (another run holds the entry's claim right now)."""
+    failures.json) or ``busy`` (another run held the entry's claim all along). An entry held by
+    another run is put back until the rest is done, then waited for (BUSY_WAIT_S): finished
+    there, it is skipped here; failed or killed there, it is ingested here."""
     frames = select_part(frames, part)
     out_root = Path(out_root)
     out_root.mkdir(parents=True, exist_ok=True)
@@ -76,14 +94,36 @@ def ingest_all(frames: list[CaptureFrame], out_root: Path, opts: IngestOptions, 
         else:
             todo.append(f)
     total = len(frames)
-    if on_result:
-        for k, r in enumerate(results):
-            on_result(r, k + 1, total)
+    count, second_pass = [0], [False]
+
+    def report(r, *_) -> None:  # an entry held elsewhere is reported after the second pass only
+        if r.status == "busy" and not second_pass[0]:
+            return
+        count[0] += 1
+        if on_result:
+            on_result(r, count[0], total)
+
+    for r in results:
+        report(r)
     from hcdata.render.pool import run_tasks
 
-    tasks = [(f, out_root, opts, force) for f in todo]
-    results, fatal = run_tasks(_guarded, tasks, workers, _init, (opts.size,), _died,
-                               lambda: _RENDERER.close(), on_result, results, total)
+    def run(batch, wait_s):
+        return run_tasks(_guarded, [(f, out_root, opts, force, wait_s) for f in batch], workers, _init,
+                         (opts.size,), _died, lambda: _RENDERER.close(), report, [], total)
+
+    first, fatal = run(todo, 0.0)  # an entry another run holds is not waited for now ...
+    by_id = {f.scan_id: f for f in todo}
+    held = [by_id[r.scan_id] for r in first if r.status == "busy"]
+    results += [r for r in first if r.status != "busy"]
+    second_pass[0] = True
+    if fatal is None:  # ... but once everything else is done
+        if held:
+            later, fatal = run(held, BUSY_WAIT_S)
+            results += later
+    else:
+        for r in (r for r in first if r.status == "busy"):
+            results.append(r)
+            report(r)
     _write_failures(out_root, frames, results)
     if fatal is not None:
         raise OSError(f"{fatal.reason}; stopped (a rerun skips finished entries)")
