@@ -165,6 +165,9 @@ def test_photo_of_another_size_than_its_K_is_left_out(tmp_path):
     assert out[(CAMS[1], "*")].startswith("000000.png: photo is 80×60, most photos of this frame are 160×120"), out
     assert out[(CAMS[2], "*")].startswith("000000.png: photo is 200×120, most photos"), out
     assert {c["name"].split("_", 1)[1] for c in meta["cameras"]} == {CAMS[0], "CC32871A003"}
+    photo = a / "images" / CAMS[1] / "000000.png"
+    assert f"warning a_000000: camera {CAMS[1]} left out: {photo}: photo is 80×60" in res.output, res.output
+    assert len(meta["stats"]["warnings"]) == 2, meta["stats"]["warnings"]
     # with the size in the calibration, another aspect ratio leaves that camera out (it failed the entry)
     t = (a / "intri.yml").read_text()
     sizes = "".join(f"W_{c}: 160\nH_{c}: 120\n" for c in (*CAMS, "CC32871A003"))

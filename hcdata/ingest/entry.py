@@ -61,6 +61,7 @@ class EntryPlan:
     views: list[PhotoView] = field(default_factory=list)
     left_out: list[dict] = field(default_factory=list)
     crops: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # photos that do not fit their calibration
 
 
 @lru_cache(maxsize=8)
@@ -178,12 +179,14 @@ def plan_views(frame: CaptureFrame, cams: dict, norm_center, norm_scale, joints_
         cam, why = photo_camera(cams[name], w, h, expected)
         if cam is None:
             plan.left_out.append({"camera": name, "tier": "*", "reason": f"{frame.photos[name].name}: {why}"})
+            plan.warnings.append(f"camera {name} left out: {frame.photos[name]}: {why}")
             continue
         mask = _read(mpath, cv2.IMREAD_GRAYSCALE)
         mh, mw = mask.shape
         if abs(mw / w - mh / h) > 2.0 / min(w, h, mw, mh):
-            plan.left_out.append({"camera": name, "tier": "*", "reason": f"{mpath.name}: mask is {mw}×{mh}, "
-                                  f"its photo {w}×{h} (another aspect ratio)"})
+            why = f"mask is {mw}×{mh}, its photo {w}×{h} (another aspect ratio)"
+            plan.left_out.append({"camera": name, "tier": "*", "reason": f"{mpath.name}: {why}"})
+            plan.warnings.append(f"camera {name} left out: {mpath}: {why}")
             continue
         if mask.shape != (h, w):  # the same aspect at another resolution: resampled to the photo
             mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_LINEAR)
@@ -310,9 +313,11 @@ def entry_meta(frame: CaptureFrame, opts: IngestOptions, norm, plan: EntryPlan, 
     shares = list(on_mask.values())
     med = float(np.median(shares)) if shares else None
     low = sorted(v for v, x in on_mask.items() if x < LOW_VIEW_ON_MASK)
-    warnings = [f"views {', '.join(low)}: under {LOW_VIEW_ON_MASK:.0%} of the body's pixels inside the mask "
-                f"({', '.join(f'{on_mask[v]:.2f}' for v in low)}; median {med:.2f}): the photo, its K or its "
-                "pose does not match the calibration"] if low else []
+    warnings = list(plan.warnings)
+    if low:
+        warnings.append(f"views {', '.join(low)}: under {LOW_VIEW_ON_MASK:.0%} of the body's pixels inside the "
+                        f"mask ({', '.join(f'{on_mask[v]:.2f}' for v in low)}; median {med:.2f}): the photo, its K "
+                        "or its pose does not match the calibration")
     return {
         "format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "scan_id": frame.scan_id,
         "passes": list(CAPTURE_PASSES), "normalization": norm.to_json(),
