@@ -150,6 +150,13 @@ def test_held_truncated_garbage_and_missing_manifest(models):
     enc.write_bytes(enc.read_bytes()[:1000])
     with pytest.raises(EngineError, match="encoder.onnx: missing or not the size its manifest records"):
         make_engine()
+    good = (folder / "manifest.json").read_text()
+    for files in ([1], {"encoder.onnx": 5}, {"encoder.onnx": {"size": "x"}}):  # JSON, wrong shapes
+        (folder / "manifest.json").write_text(json.dumps({**json.loads(good), "files": files}))
+        with pytest.raises(EngineError, match="manifest.json: its 'files' are not"):
+            make_engine()
+        r = CliRunner().invoke(app, ["models", "list", "--verify", "--dir", str(models)])
+        assert r.exit_code == 1 and "Traceback" not in r.output and "broken" in r.output, r.output
     (folder / "manifest.json").write_bytes(b"\x00\xff garbage")
     with pytest.raises(EngineError, match="manifest.json: unreadable manifest"):
         make_engine()

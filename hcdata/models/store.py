@@ -77,17 +77,19 @@ def installed(name: str, root: Path | None = None, verify: bool = False) -> Inst
     try:
         man = json.loads(mpath.read_text())
     except (OSError, ValueError) as e:
-        raise ModelStoreError(f"{mpath}: unreadable manifest ({e}); reinstall with "
-                              f"`hcdata models get {name} --force`") from None
+        raise ModelStoreError(f"{mpath}: unreadable manifest ({e}); {_fix(name)}") from None
     if not isinstance(man, dict) or man.get("format") != MANIFEST_FORMAT:
-        raise ModelStoreError(f"{mpath}: not an hcdata model manifest")
-    files = man.get("files", {})
+        raise ModelStoreError(f"{mpath}: not an hcdata model manifest; {_fix(name)}")
+    files = man.get("files")
+    if not isinstance(files, dict) or not all(
+            isinstance(v, dict) and isinstance(v.get("size"), int) and isinstance(v.get("sha256"), str)
+            for v in files.values()):
+        raise ModelStoreError(f"{mpath}: its 'files' are not {{name: {{sha256, size}}}}; {_fix(name)}")
     for f in (ENCODER, DECODER):
         p = folder / f
         want = files.get(f, {}).get("size")
         if not p.is_file() or p.stat().st_size != want:
-            raise ModelStoreError(f"{p}: missing or not the size its manifest records; reinstall "
-                                  f"with `hcdata models get {name} --force`")
+            raise ModelStoreError(f"{p}: missing or not the size its manifest records; {_fix(name)}")
     model = Installed(name, folder, man)
     if verify:
         bad = damaged(model)
@@ -96,11 +98,14 @@ def installed(name: str, root: Path | None = None, verify: bool = False) -> Inst
     return model
 
 
+def _fix(name: str) -> str:
+    return (f"`hcdata models get {name}` repairs it" if _known(name) else
+            f"export it again with `hcdata models export ... --name {name}`")
+
+
 def damaged_message(model: Installed, bad: list[str]) -> str:
-    fix = (f"`hcdata models get {model.name}` repairs it" if _known(model.name) else
-           f"export it again with `hcdata models export ... --name {model.name}`")
     return (f"{model.folder / bad[0]}: sha256 differs from its manifest (damaged"
-            + (f"; also {', '.join(bad[1:])}" if bad[1:] else "") + f"); {fix}")
+            + (f", also {', '.join(bad[1:])}" if bad[1:] else "") + f"); {_fix(model.name)}")
 
 
 def _known(name: str) -> bool:
