@@ -305,3 +305,18 @@ def test_held_bad_files_fail_in_one_line(tmp_path, damage):
             "scaled": f"{a / 'extri.yml'}: camera {CAMS[0]}: rotation is not orthonormal with det +1",
             "zero_photo": f"{a / 'images' / CAMS[0] / '000000.png'}: missing or unreadable image"}[damage]
     assert reason.startswith(want) and "\n" not in reason, reason
+
+
+def test_held_what_a_killed_run_leaves_is_cleaned_up(tmp_path):
+    """kill -9 mid-run leaves a temp folder and a lock file nobody holds: the next run ingests
+    the entry, removes both, and publishes nothing half-written."""
+    a = _capture(tmp_path / "caps" / "a")
+    out = tmp_path / "r"
+    (out / ".tmp-a_000000-4242" / "rgb").mkdir(parents=True)
+    (out / ".tmp-a_000000-4242" / "rgb" / "full_x.png").write_bytes(b"half")
+    (out / ".lock-a_000000").write_text("")
+    (out / ".tmp-a_000000x-4242").mkdir()  # another entry's temp (a longer id): not touched
+    res = _ingest(a, out)
+    assert res.exit_code == 0 and "1 ingested" in res.output, res.output
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == [".tmp-a_000000x-4242"]
+    assert (out / "a_000000" / "meta.json").is_file()
