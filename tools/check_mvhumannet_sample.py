@@ -37,7 +37,9 @@ def main() -> None:
     if img is None:
         raise SystemExit(f"{a.data / a.photo}: missing or unreadable")
     h, w = img.shape[:2]
-    cam = photo_camera(cams[a.camera], w, h, a.data / a.photo)
+    cam, why = photo_camera(cams[a.camera], w, h)
+    if cam is None:
+        raise SystemExit(f"{a.data / a.photo}: {why}")
     v, _f = read_obj_vertices_faces(a.data / a.body)
     uv, z = geometry.project(cam.K, cam.w2c, v)
     # independent: the raw values through OpenCV (integer pixel centres)

@@ -263,7 +263,8 @@ def _ingest_claimed(frame: CaptureFrame, out_root: Path, opts: IngestOptions, re
     subject_h = subject_height(body)
     plan = plan_views(frame, cams, norm.center, norm.scale, body.joints, subject_h, opts)
     if not plan.views:
-        why = "; ".join(sorted({f"{x['camera']}: {x['reason']}" for x in plan.left_out})[:3])
+        told = [x for x in plan.left_out if x["reason"] != "no photo for this frame"] or plan.left_out
+        why = "; ".join(sorted({f"{x['camera']}: {x['reason']}" for x in told})[:3])
         raise ScanError(frame.root, f"frame {frame.frame}: no usable view ({why})")
     surf = body_surface(body)
     for stale in dead_temps(out_root, frame.scan_id):
