@@ -41,12 +41,14 @@ def annotate_command(
                                help="Embedding cache folder (default renders/<ID>/annotation/cache)."),
     threads: int = typer.Option(None, "--threads", min=1, help="onnxruntime intra-op threads (default: all cores)."),
     fresh: bool = typer.Option(False, "--fresh", help="Ignore the saved session (prompts.json) and start over."),
+    strict: bool = typer.Option(False, "--strict", help="--auto: exit 1 when any scan was skipped or failed "
+                                "(default: only when none was labelled)."),
     part: str = typer.Option(None, "--part", metavar="I/N", help="--auto without --scan: label only share i/n "
                              "of the scans (0-based, as `hcdata render --part`), for job arrays."),
     skip_done: bool = typer.Option(False, "--skip-done", help="--auto: skip scans --auto already labelled "
                                    "since they were rendered (resume)."),
-    keep_going: bool = typer.Option(False, "--keep-going", help="--auto: a scan that cannot be labelled (no "
-                                    "body prior, bad renders) is one line and skipped, exit 0 (job arrays)."),
+    keep_going: bool = typer.Option(False, "--keep-going", help="--auto: exit 0 even when no scan could be "
+                                    "labelled (a job array's share of bad scans must not stop the chain)."),
 ):
     """Label 28 body-part classes on a scan's views with SAM point prompts, 3D-consistent across views.
 
@@ -55,7 +57,7 @@ def annotate_command(
     annotation/prompts.json and annotation/record.json.
     """
     from hcdata.format import FormatError
-    from hcdata.renders import list_scans
+    from hcdata.renders import scan_entries
 
     from annotate.views import consistency
     from annotate.engines import EngineError, make_engine
@@ -63,54 +65,58 @@ def annotate_command(
     from annotate.state.prompts import loads_strict
     from annotate.session import Annotation, AnnotationError, resolve_scan_dir
 
+    errors = (AnnotationError, EngineError, FormatError, PrelabelError, OSError)
+
     def fail(e) -> None:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
 
     headless = auto or no_ui
+    unreadable: list[tuple[str, str]] = []
     try:
+        if scan is None and (no_ui or prompts is not None):
+            raise AnnotationError("--no-ui and --prompts need --scan ID")
         if (part or skip_done or keep_going) and not auto:
             raise AnnotationError("--part, --skip-done and --keep-going go with --auto")
         if part and scan is not None:
             raise AnnotationError("--part labels a share of all scans: leave out --scan")
-        from hcdata.cli.common import parse_part, share
+        if scan is not None:
+            ids = [scan]
+        else:
+            good, unreadable = scan_entries(renders)
+            ids = [p.name for p in good]
+            if part:  # job arrays: this task's share of every entry, readable or not
+                from hcdata.cli.common import parse_part, share
 
-        scan_dirs = share(list_scans(renders), parse_part(part))
-        ids = [scan] if scan is not None else [p.name for p in scan_dirs]
-        if not ids and part:
-            typer.echo(f"--part {part}: no scans in this share of {renders}", err=True)
-            return
-        if not ids:
+                mine = set(share([p.name for p in good] + [n for n, _ in unreadable], parse_part(part), key=str))
+                ids, unreadable = [i for i in ids if i in mine], [u for u in unreadable if u[0] in mine]
+                if not ids and not unreadable:
+                    typer.echo(f"--part {part}: no scans in this share of {renders}", err=True)
+                    return
+        if not ids and not (auto and unreadable):
             raise AnnotationError(f"{renders}: no finished scans (folders with meta.json)")
-        dirs = [resolve_scan_dir(renders, i) for i in ids] if headless else []
+        done = []
         if skip_done:
             from annotate.state.done import auto_labelled
 
-            for d in [d for d in dirs if auto_labelled(d)]:
-                typer.echo(f"{d.name}: already labelled by --auto (--skip-done)", err=True)
-            dirs = [d for d in dirs if not auto_labelled(d)]
-        if auto and prelabel is None and keep_going:
-            from hcdata.format import read_meta
+            done = [i for i in ids if auto_labelled(renders / i)]
+            for i in done:
+                typer.echo(f"{i}: already labelled by --auto (--skip-done)", err=True)
+            ids = [i for i in ids if i not in done]
+        if auto:
+            # --auto writes pre-labels only: no engine is ever asked for a mask, so none is
+            # loaded (a broken or truncated SAM install does not stop it); the record says so
+            from annotate.engines.classical import ClassicalEngine
 
-            for d in [d for d in dirs if "parts" not in read_meta(d).get("passes", [])]:
-                typer.echo(f"skipped {d.name}: no body prior (rendered without a body; `hcdata fit`, "
-                           f"then render again, or --prelabel MODEL)", err=True)
-            dirs = [d for d in dirs if "parts" in read_meta(d).get("passes", [])]
-        if auto and prelabel is None:
-            from hcdata.format import read_meta
-
-            bare = [d.name for d in dirs if "parts" not in read_meta(d).get("passes", [])]
-            if bare:
-                raise AnnotationError(
-                    f"--auto: {len(bare)} of {len(dirs)} scans have no body prior ({bare[0]}"
-                    f"{', ...' if len(bare) > 1 else ''}: rendered without a body), so their label maps "
-                    f"would be empty; run `hcdata fit SCANS` then `hcdata render SCANS` again, or pass "
-                    f"--prelabel MODEL")
-        engine = make_engine(encoder, decoder, models, threads, model=model, classical=classical)
+            engine = ClassicalEngine()
+            engine.source = "--auto: pre-labels only, no engine used"
+        else:
+            dirs = [resolve_scan_dir(renders, i) for i in ids] if no_ui else []
+            engine = make_engine(encoder, decoder, models, threads, model=model, classical=classical)
         if prelabel is not None and no_prior:
             raise PrelabelError("--prelabel and --no-prior exclude each other")
         segmenter = SapiensSegmenter.load(prelabel, threads) if prelabel is not None else None
-    except (AnnotationError, EngineError, FormatError, PrelabelError) as e:
+    except errors as e:
         fail(e)
 
     def open_session(scan_dir: Path) -> Annotation:
@@ -123,6 +129,10 @@ def annotate_command(
         ann.record["prelabel"] = prelabel_record(ann.scan.passes, not no_prior, segmenter)
         return ann
 
+    if auto:
+        _auto(renders, ids, unreadable, open_session, segmenter is not None, strict, errors, single=scan is not None,
+              done=len(done), keep_going=keep_going)
+        return
     typer.echo(f"engine: {engine.name}  ({engine.source})", err=True)
     if headless:
         for scan_dir in dirs:
@@ -136,15 +146,9 @@ def annotate_command(
                         msg = str(e)
                         raise AnnotationError(msg if msg.startswith(str(prompts))
                                               else f"{prompts}: {msg}") from None
-                if auto:  # pre-labels only; a saved prompts.json is left untouched
-                    ann.load_prompts({}, replace=True)
-                    ann.record["mode"] = f"auto ({ann.record['prelabel']['source']} pre-labels only)"
-                paths = ann.flush(all_views=True, prompts=not auto)
-            except (AnnotationError, EngineError, FormatError, PrelabelError) as e:
-                if not keep_going:
-                    fail(e)
-                typer.echo(f"skipped {scan_dir.name}: {e}", err=True)
-                continue
+                paths = ann.flush(all_views=True)
+            except errors as e:
+                fail(e)
             typer.echo(f"wrote {len(paths)} label maps to {scan_dir / 'labels'} "
                        f"in {time.perf_counter() - t0:.1f} s", err=True)
             for p in paths:
@@ -153,6 +157,9 @@ def annotate_command(
 
     from annotate.web.server import serve_background
     from annotate.web.workspace import Workspace
+
+    for n, why in unreadable:
+        typer.echo(f"left out {n}: {renders / n}: {why}", err=True)
 
     try:
         first = open_session(resolve_scan_dir(renders, scan)) if scan is not None else None
@@ -177,6 +184,63 @@ def annotate_command(
         srv.shutdown()
         ws.close()
         typer.echo(f"saved the open sessions' prompts under {renders}", err=True)
+
+
+def _auto(renders: Path, ids: list[str], unreadable: list, open_session, prelabel: bool, strict: bool,
+          errors: tuple, single: bool = False, done: int = 0, keep_going: bool = False) -> None:
+    """``--auto`` over scans: every scan with a pre-label source (its body prior, or --prelabel)
+    is labelled; the others are listed, one line each, with what to do. Exit 1 only when none
+    was labelled (or any was skipped, under --strict; scans already ``done``, --skip-done, count
+    as labelled, and ``keep_going`` never exits 1 for none). ``single`` (--scan ID): the one scan
+    asked for fails the run (one error line, exit 2), as --no-ui does."""
+    from hcdata.format import LABELS_DIR, folder_problem, read_meta
+    from hcdata.scans.fitstate import REFUSED_FIX, meta_fit_refusal
+
+    from annotate.session import AnnotationError, resolve_scan_dir
+
+    skipped = [(n, f"{renders / n}: {why}") for n, why in unreadable]
+    labelled = 0
+    typer.echo("engine: none (--auto writes the pre-labels only)", err=True)
+    for sid in ids:
+        t0 = time.perf_counter()
+        try:
+            scan_dir = resolve_scan_dir(renders, sid)
+            meta = read_meta(scan_dir)
+            for sub in (LABELS_DIR, "annotation"):  # where the maps and the record go
+                why = folder_problem(scan_dir / sub)
+                if why:
+                    raise AnnotationError(why)
+            if not prelabel and "parts" not in meta.get("passes", []):
+                refused = meta_fit_refusal(meta)
+                raise AnnotationError(
+                    f"no body prior: `hcdata fit` refused it ({refused}); {REFUSED_FIX}" if refused else
+                    "no body prior (rendered without a body): run `hcdata fit` then `hcdata render` "
+                    "again, or pass --prelabel MODEL")
+            ann = open_session(scan_dir)
+            ann.load_prompts({}, replace=True)  # pre-labels only; a saved prompts.json is left untouched
+            ann.record["mode"] = f"auto ({ann.record['prelabel']['source']} pre-labels only)"
+            paths = ann.flush(all_views=True, prompts=False)
+        except errors as e:
+            msg = " ".join(str(e).split())
+            if single:
+                typer.echo(f"error: {msg}" if sid in msg else f"error: {sid}: {msg}", err=True)
+                raise typer.Exit(2) from None
+            skipped.append((sid, msg))
+            typer.echo(f"skipped {sid}: {msg}", err=True)
+            continue
+        labelled += 1
+        typer.echo(f"wrote {len(paths)} label maps to {scan_dir / 'labels'} "
+                   f"in {time.perf_counter() - t0:.1f} s", err=True)
+        for p in paths:
+            typer.echo(str(p))
+    for n, why in unreadable:
+        typer.echo(f"skipped {n}: {renders / n}: {why}", err=True)
+    total = len(ids) + len(unreadable)
+    names = ", ".join(n for n, _ in skipped[:5]) + (", ..." if len(skipped) > 5 else "")
+    typer.echo(f"--auto: labelled {labelled} of {total} scans" +
+               (f"; skipped {len(skipped)}: {names}" if skipped else ""), err=True)
+    if (labelled + done == 0 and not keep_going) or (strict and skipped):
+        raise typer.Exit(1)
 
 
 def main() -> None:

@@ -10,6 +10,7 @@ import numpy as np
 
 from hcdata import format as fmt
 from hcdata import publish
+from hcdata.edits import stale_fused, stale_labels
 from hcdata.renders import RenderedScan
 
 from .surface import LabelsError, check_label_map
@@ -42,6 +43,9 @@ def available(scan: RenderedScan, name: str) -> bool:
     if name in CLASS_PASSES:
         return name in scan.passes
     d = scan.path / name
+    why = fmt.folder_problem(d)
+    if why:  # a set that is there but cannot be read is an error, not an absent set
+        raise LabelsError(why)
     return d.is_dir() and any((d / f"{v}.png").is_file() for v in scan.view_names)
 
 
@@ -54,6 +58,10 @@ def read_set(scan: RenderedScan, name: str) -> dict[str, np.ndarray]:
         views = scan.view_names
         return {v: check_label_map(fmt.pass_path(scan.path, name, v), scan.read(v, name),
                                    (scan.camera(v).height, scan.camera(v).width)) for v in views}
+    check_fresh(scan, name)
+    why = fmt.folder_problem(scan.path / name)
+    if why:
+        raise LabelsError(why)
     out = {}
     publish.recover(scan.path, name)  # a fusion killed mid-swap (hcdata.publish)
     with publish.scan_lock(scan.path, f"reading {name}", shared=True):  # never half of a swap
@@ -67,6 +75,15 @@ def read_set(scan: RenderedScan, name: str) -> dict[str, np.ndarray]:
                     raise LabelsError(str(e)) from None
                 out[v] = check_label_map(p, img, (cam.height, cam.width))
     return out
+
+
+def check_fresh(scan: RenderedScan, name: str) -> None:
+    """``labels`` and ``labels_fused`` (fused from labels/) must hold every edit the labeller
+    acknowledged (hcdata.edits): LabelsError in one line otherwise."""
+    if name in (fmt.LABELS_DIR, FUSED_DIR):
+        why = stale_labels(scan.path) or (stale_fused(scan.path) if name == FUSED_DIR else None)
+        if why:
+            raise LabelsError(why)
 
 
 def check_complete(scan: RenderedScan, name: str = FUSED_DIR, folder: Path | None = None) -> None:

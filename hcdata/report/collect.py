@@ -23,11 +23,13 @@ import numpy as np
 
 from hcdata import format as fmt
 from hcdata.classes import IGNORE, NUM_CLASSES
+from hcdata.edits import stale_fused, stale_labels
+from hcdata.scans.fitstate import meta_fit_refusal
 
 from .thumbs import write_thumb
 
 SCAN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")  # as hcdata annotate accepts
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: fit_refused, stale_labels
 LABEL_DIRS = ("labels", "labels_fused")
 
 
@@ -40,13 +42,18 @@ def _stat_sig(path: Path) -> list:
         st = path.stat()
     except FileNotFoundError:
         return [path.name, None]
+    except OSError as e:  # unreadable: never a cache hit, and the row says why
+        return [path.name, f"unreadable ({e.strerror})", fmt.utc_now()]
     return [path.name, st.st_size, st.st_mtime_ns]
 
 
 def _pngs(d: Path) -> list[Path]:
+    """The PNGs of a label folder ([] when there is none); an unreadable one raises OSError."""
     try:
         return sorted(Path(e.path) for e in os.scandir(d) if e.name.endswith(".png") and e.is_file())
     except FileNotFoundError:
+        if os.path.islink(d):
+            raise OSError(40, "a symlink that leads nowhere", str(d)) from None
         return []
 
 
@@ -125,16 +132,31 @@ def _scores(scores: dict | None) -> tuple[float | None, dict]:
     return cons, per_class
 
 
+def _fit_report_of(meta_path: Path) -> list[Path]:
+    """The body_fit.json beside the source mesh (a fit refused after the render), when meta.json
+    names a mesh; [] otherwise (the row reports a broken meta.json)."""
+    try:
+        mesh = json.loads(meta_path.read_text())["source"]["mesh"]
+        return [Path(mesh).parent / "body_fit.json"] if isinstance(mesh, str) and mesh else []
+    except (OSError, ValueError, KeyError, TypeError, RecursionError):
+        return []
+
+
 def scan_row(scan_dir: Path, out_dir: Path) -> dict:
     """The row of one finished scan folder (cached in out_dir/cache)."""
     scan_dir = Path(scan_dir)
     sid = scan_dir.name
     ann = scan_dir / "annotation"
-    label_files = {d: _pngs(scan_dir / d) for d in LABEL_DIRS}
+    try:
+        label_files = {d: _pngs(scan_dir / d) for d in LABEL_DIRS}
+    except OSError as e:  # labels/ a file, a symlink loop, unreadable: this row alone is invalid
+        why = f"{scan_dir}: {e.strerror or type(e).__name__}: {getattr(e, 'filename', '') or ''}".rstrip(": ")
+        return {"id": sid, "status": "invalid", "problems": [why], "failure": why}
     meta_path = scan_dir / fmt.META_FILE
     watched = [meta_path, scan_dir / fmt.BODY_FILE, ann / "record.json", ann / "fusion.json",
-               ann / "scores.json", *label_files["labels"], *label_files["labels_fused"]]
-    sig = [CACHE_VERSION] + [[str(p.relative_to(scan_dir))] + _stat_sig(p)[1:] for p in watched]
+               ann / "scores.json", ann / "prompts.json", ann / "prompts.journal",
+               *label_files["labels"], *label_files["labels_fused"], *_fit_report_of(meta_path)]
+    sig = [CACHE_VERSION] + [[os.path.relpath(p, scan_dir)] + _stat_sig(p)[1:] for p in watched]
     cache = out_dir / "cache" / f"{sid}.json"
     try:
         hit = json.loads(cache.read_text())
@@ -210,6 +232,8 @@ def _meta_row(scan_dir: Path, out_dir: Path, label_files: dict, meta: dict) -> d
         width=cams[0].get("width") if cams else None, height=cams[0].get("height") if cams else None,
         thumb_view=views[0] if views else None)
     row["body_size"] = _body_size(scan_dir / fmt.BODY_FILE, row["problems"]) if body else None
+    row["fit_refused"] = meta_fit_refusal(meta)
+    row["stale_labels"] = stale_labels(scan_dir) or stale_fused(scan_dir)
     vset = set(views)
     try:
         row["labelled"], row["class_pixels"] = _label_stats(label_files["labels"], vset)
@@ -284,22 +308,35 @@ def shard_info(shards: Path | None) -> tuple[dict, dict, dict | None]:
 
 def collect(renders: Path, out_dir: Path, workers: int = 2) -> tuple[list[dict], list[str]]:
     """Every scan's row (sorted by id) and the problems found (one line each)."""
+    from hcdata.renders import scan_entry_problem
+
     renders = Path(renders)
     problems: list[str] = []
-    dirs = []
+    dirs, unreadable = [], {}
     for e in sorted(os.scandir(renders), key=lambda e: e.name):
-        if not e.is_dir() or e.name.startswith("."):
+        if e.name.startswith("."):
+            continue
+        try:
+            is_dir = e.is_dir()
+        except OSError:  # a symlink loop: named below, like any unreadable scan folder
+            is_dir = True
+        if not is_dir and not e.is_symlink():
             continue
         if not valid_id(e.name):
             problems.append(f"{renders}/{e.name[:60]!r}: folder name is not a valid scan id, left out")
             continue
-        dirs.append(Path(e.path))
+        finished, why = scan_entry_problem(Path(e.path))
+        if why:  # one bad scan folder is a flagged row, never the end of the report
+            unreadable[e.name] = f"{e.path}: {why}"
+        elif is_dir:
+            dirs.append((Path(e.path), finished))
     try:
         failed = _failed_rows(renders)
     except (ValueError, OSError) as e:  # the scans still get their rows
         failed = {}
         problems.append(f"{str(e).splitlines()[0]} (failed renders not shown)")
-    done = [d for d in dirs if (d / fmt.META_FILE).is_file()]
+    done = [d for d, finished in dirs if finished]
+    dirs = [d for d, _ in dirs]
     if workers > 1 and len(done) > 8:
         # spawn, not fork: a caller that rendered or trained in this process holds threads
         # (GL, PNG writers, OpenCV, torch) whose locks a forked child inherits mid-use: the
@@ -315,6 +352,8 @@ def collect(renders: Path, out_dir: Path, workers: int = 2) -> tuple[list[dict],
         if d.name not in by_id and d.name not in failed:
             by_id[d.name] = {"id": d.name, "status": "incomplete", "problems": [],
                              "failure": "no meta.json: not rendered, or rendering did not finish"}
+    for sid, why in unreadable.items():
+        by_id[sid] = {"id": sid, "status": "invalid", "problems": [why], "failure": why}
     for sid, f in failed.items():  # a failed re-render keeps the old folder: show both
         row = by_id.setdefault(sid, f)
         if row is not f:

@@ -29,8 +29,9 @@ from hcdata import format as fmt
 from hcdata import publish
 from hcdata.format import sha256_file
 
-from .manifest import (DEFAULT_SEED, DEFAULT_VAL_RATIO, PackReport, flock, hash_split, load_manifest, new_manifest,
-                       entry_layout, part_of, read_val_list, rig_id, scan_entry, split_settings, supersede, write_manifest)
+from .manifest import (DEFAULT_SEED, DEFAULT_VAL_RATIO, PackReport, flock, hash_split, id_clash, load_manifest,
+                       new_manifest, entry_layout, part_of, read_val_list, rig_id, scan_entry, split_settings,
+                       supersede, write_manifest)
 from .merge import merge, merge_locked, part_manifests
 from .schema import INDEX_FILE, META_JSON, SCANS_GROUP, ShardError
 from .source import LABEL_CHOICES, LoadedScan, ScanInvalid, load_scan_for_pack, scan_sources, source_digest
@@ -269,7 +270,7 @@ def _apply_exclusions(m: dict, excluded: dict[str, str], path, report: PackRepor
     changed = old != record or any(sid in m["scans"] for sid in excluded)
     m["excluded"] = record
     for sid, why in sorted(excluded.items()):
-        if sid in m["scans"]:
+        if sid in m["scans"] and not id_clash(m["scans"][sid], renders_dir, sid):  # not another folder's
             supersede(m, sid)
             del m["scans"][sid]
             report.notes.append(f"excluded: {sid}: {why} (dropped from the manifest)")
@@ -282,20 +283,32 @@ def _plan(renders_dir: Path, prt, m: dict, known_other: dict, passes, repack_cha
           report: PackReport, excluded: set[str] = frozenset(), labels: str = "default") -> list[Path]:
     """The scan folders to pack: finished, in this part, not excluded, and new or changed (when
     repacking)."""
+    from hcdata.renders import scan_entry_problem
+
     todo: list[Path] = []
-    for d in sorted(p for p in renders_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
+    for d in sorted(p for p in renders_dir.iterdir() if not p.name.startswith(".")):
         sid = d.name
         if (prt is not None and part_of(sid, prt[1]) != prt[0]) or sid in excluded:
             continue
-        if not (d / fmt.META_FILE).is_file():
+        finished, why = scan_entry_problem(d)  # one unreadable folder or symlink loop: that scan alone
+        if why:
+            report.invalid.append((sid, f"{d}: {why}"))
+            continue
+        if not d.is_dir():
+            continue
+        if not finished:
             report.invalid.append((sid, "incomplete: no meta.json (not rendered, or rendering did not finish)"))
             continue
         entry = m["scans"].get(sid) or known_other["scans"].get(sid)
+        clash = id_clash(entry, renders_dir, sid) if entry is not None else None
+        if clash:  # another folder's scan of that id is packed: refused, never "changed"
+            report.invalid.append((sid, clash))
+            continue
         if entry is not None:
             try:
                 with publish.scan_lock(d, "pack", shared=True):  # not while labels_fused/ is swapped
                     digest = source_digest(scan_sources(d, entry["passes"] if passes is None else passes, labels))
-            except (ScanInvalid, fmt.FormatError) as e:
+            except (ScanInvalid, fmt.FormatError, OSError) as e:
                 report.invalid.append((sid, f"already packed, renders now invalid: {e}"))
                 continue
             if digest == entry["source_digest"]:
@@ -335,6 +348,8 @@ class _ShardSequence:
                 return e
             except fmt.FormatError as e:  # busy for the whole wait: a fusion that does not end
                 return ScanInvalid(str(e))
+            except OSError as e:  # unreadable mid-run (permissions, a symlink loop): this scan alone
+                return ScanInvalid(f"unreadable ({e})")
 
         report = self.report
         try:
@@ -380,7 +395,12 @@ class _ShardSequence:
         self.writer.add(scan)
         self.pending.append(scan)
         if scan.body is None:
+            from hcdata.scans.fitstate import meta_fit_refusal
+
             self.report.no_body.append(scan.scan_id)
+            why = meta_fit_refusal(scan.meta)
+            if why:
+                self.report.fit_refused[scan.scan_id] = why
         if scan.labels is None or not ((scan.labels > 0) & (scan.labels != 255)).any():
             self.report.no_labels.append(scan.scan_id)
         self.report.bytes_in += scan.nbytes
