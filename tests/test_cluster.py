@@ -249,11 +249,22 @@ def test_annotate_auto_part_and_skip_done(tmp_path):
     assert "a: already labelled by --auto" in r1.output and "c: already labelled" in r1.output
     assert (renders / "b" / "labels").is_dir() and r1.output.count("wrote ") == 1
     # a re-render (meta.json newer than the record) makes a scan due again
-    meta = renders / "a" / "meta.json"
-    st = (renders / "a" / "annotation" / "record.json").stat()
-    os.utime(meta, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))
+    st = (renders / "a" / "meta.json").stat()
+    os.utime(renders / "a" / "annotation" / "record.json", ns=(st.st_atime_ns, st.st_mtime_ns - 10 ** 9))
     r2 = CliRunner().invoke(app, base + ["--skip-done"])
     assert r2.output.count("wrote ") == 1 and "/a/labels" in r2.output.replace(os.sep, "/")
+    # a resubmitted task whose share is all done: nothing to label is success, not "none labelled"
+    r3 = CliRunner().invoke(app, base + ["--part", "0/2", "--skip-done"])
+    assert r3.exit_code == 0 and r3.output.count("wrote ") == 0, r3.output
+    # a share holding only a scan without a body prior: exit 1, unless --keep-going (job arrays)
+    d = make_toy_scan(renders, "d", size=32)
+    meta = json.loads((d / "meta.json").read_text())
+    meta["passes"] = [p for p in meta["passes"] if p != "parts"]
+    (d / "meta.json").write_text(json.dumps(meta))
+    r4 = CliRunner().invoke(app, base + ["--part", "3/4"])
+    assert r4.exit_code == 1 and "skipped d: no body prior" in r4.output, r4.output
+    r5 = CliRunner().invoke(app, base + ["--part", "3/4", "--keep-going"])
+    assert r5.exit_code == 0 and "skipped d: no body prior" in r5.output
 
 
 def test_fused_up_to_date(tmp_path):
