@@ -2,6 +2,16 @@
 
     python bench/bench_prelabel.py                 # seeds 11..16, one human each, 128², 36 views
     python bench/bench_prelabel.py --seeds 1-6 --size 128 --views full
+    python bench/bench_prelabel.py --renders DIR   # rendered scans with a body and gt_labels
+
+With --renders (scans rendered with a body, e.g. devdata fitted by `hcdata fit`, and a
+`gt_labels` pass): the zero-click chain `annotate --auto` -> `labels fuse` is run in memory for
+two priors: "stored" (the `prior` pass the scan was rendered with) and "now" (garment_prior of
+this tree, recomputed from the scan mesh and the renders' body.npz, timed). Each prior's label
+maps are fused over all views through the face_id pass (hcdata.labels.fuse.fuse_maps) and the
+fused labels scored against gt_labels: mIoU per scan, per-class IoU, the five largest
+confusions (true -> predicted, pixels) and the fusion agreement (share of labelled pixels whose
+fused class is the view's own).
 
 Renders N synthetic humans (hcdata synth: ground truth is their gt_parts.npy, rendered as the
 gt_labels pass), then scores each pre-label source over every chosen view: the body prior
@@ -68,7 +78,15 @@ def main() -> None:
     ap.add_argument("--fit-error", type=float, default=0.0,
                     help="mm: move the body off the true one by a smooth random field along its normals "
                          "(a fitted SMPL-X is never exact); 0 = the exact body")
+    ap.add_argument("--renders", type=Path, default=None,
+                    help="score rendered scans (body + gt_labels) instead of synthetic humans")
+    ap.add_argument("--scans", default="", help="with --renders: comma-separated scan ids (default all)")
     args = ap.parse_args()
+    if args.renders is not None:
+        from bench_prelabel_renders import run_renders
+
+        run_renders(args)
+        return
     if args.work is None:
         with tempfile.TemporaryDirectory(prefix="bench_prelabel_") as tmp:
             args.work = Path(tmp)
@@ -140,6 +158,20 @@ def run(args) -> None:
         cov = 1.0 - cm[:, NUM_CLASSES].sum() / max(cm.sum(), 1)
         acc = np.trace(cm[:, :NUM_CLASSES]) / max(cm.sum(), 1)
         print(f"{k:>8}: pixel accuracy {acc:.3f}, coverage (not 255) {cov:.3f}")
+    print_confusions(totals["garment"], "garment")
+
+
+def top_confusions(cm: np.ndarray, n: int = 5) -> list[tuple[str, str, int]]:
+    """The n largest off-diagonal cells: (true, predicted, pixels); predicted 255 = "undecided"."""
+    off = cm.copy()
+    np.fill_diagonal(off, 0)
+    order = np.argsort(off.ravel(), kind="stable")[::-1][:n]
+    name = lambda c: CLASS_NAMES[c] if c < NUM_CLASSES else "undecided"  # noqa: E731
+    return [(name(i // off.shape[1]), name(i % off.shape[1]), int(off.ravel()[i])) for i in order if off.ravel()[i] > 0]
+
+
+def print_confusions(cm: np.ndarray, label: str, n: int = 5) -> None:
+    print(f"five largest confusions ({label}): " + "; ".join(f"{t} -> {p} {k}" for t, p, k in top_confusions(cm, n)))
 
 
 if __name__ == "__main__":

@@ -45,6 +45,8 @@ class GarmentParams:
     majority_iters: int = 2  # then each face takes its neighbourhood's most common class
     n_body_samples: int = 200_000
     seed: int = 0
+    follow_colour: bool = True  # move class boundaries onto the scan's colour edges (regions.py)
+    head_rules: bool = True  # hair / face / headwear / glasses and gloves by region (head.py)
 
 
 _UPPER = ("Torso", "Left_Upper_Arm", "Right_Upper_Arm", "Left_Lower_Arm", "Right_Lower_Arm")
@@ -65,6 +67,8 @@ def _worn_class_table() -> np.ndarray:
 
 
 WORN_CLASS = _worn_class_table()
+SKIN_CLASSES = np.array(sorted({C[n] for n in _UPPER + _LOWER} | {C[n] for n in (
+    "Face_Neck", "Left_Hand", "Right_Hand", "Left_Foot", "Right_Foot")}), np.uint8)
 
 
 def face_albedo(surface) -> np.ndarray:
@@ -174,8 +178,8 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     noise = fit_noise(offset, part)
     p_eff = replace(p, offset_scale=max(p.offset_scale, p.noise_factor * noise),
                     skin_offset=max(p.skin_offset, 2.0 * noise))
-    skin = skin_colour(lab, offset, part, p_eff)
-    colour = np.linalg.norm(lab - skin, axis=1)
+    skin_lab = skin_colour(lab, offset, part, p_eff)
+    colour = np.linalg.norm(lab - skin_lab, axis=1)
     score = np.clip(offset / p_eff.offset_scale, -2.0, 4.0) + np.clip(colour / p.colour_scale, 0.0, 4.0)
     score = _smooth_faces(score, f if welded_faces is None else welded_faces, p.smooth_iters)
     worn = score > p.threshold
@@ -183,7 +187,20 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     collar = worn & (part == C["Face_Neck"]) & (centre[:, 1] < body.joints["neck"][1])
     out[collar] = C["Upper_Clothing"]
     out[offset > p.far] = IGNORE
-    out = majority_filter(out, f if welded_faces is None else welded_faces, p.majority_iters)
+    wf = f if welded_faces is None else np.asarray(welded_faces, np.int64)
+    out = majority_filter(out, wf, p.majority_iters)
+    wv = np.zeros((int(wf.max()) + 1, 3))  # welded vertex positions: wv[wf] == v[f]
+    wv[wf.ravel()] = v[f].reshape(-1, 3)
+    if p.follow_colour:
+        from .regions import follow_colour
+
+        classes = np.unique(out)
+        skin = np.isin(classes, SKIN_CLASSES)
+        out = follow_colour(out, wv, wf, lab, np.abs(score - p.threshold), skin[:, None] != skin[None, :])
+    if p.head_rules:
+        from .head import head_and_hands
+
+        out = head_and_hands(out, wv, wf, lab, offset, part, skin_lab, body, p_eff)
     if details is not None:
-        details.update(offset=offset, part=part, colour=colour, score=score, skin_lab=skin)
+        details.update(offset=offset, part=part, colour=colour, score=score, skin_lab=skin_lab)
     return out

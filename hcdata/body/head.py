@@ -1,0 +1,168 @@
+"""The head and the hands decided by colour region and position on the body.
+
+Rules on the labels the colour cut left (hcdata.body.regions), all from evidence a scan with a
+body fit has (the body's parts, its head joint and its left-right axis, the scan's albedo):
+
+- **Face zone**: the front of the head below the hairline (body geometry: in front of the head
+  joint, below it plus ``hairline`` head radii). A triangle there that the prior called Hair is a
+  facial feature (eyebrows, eyes, lips, a painted beard) when it lies on the skin or has the
+  skin's colour -> Face_Neck; off the skin it is a beard when hair-coloured -> Hair, else glasses
+  or a mask -> Apparel.
+- **The hair**: colour regions are the Hair triangles linked by edges of Lab distance <
+  ``link`` (a gradient stays one region, a cap's edge splits it). The hair is the region holding
+  most Hair triangles outside the face zone in a band around the head joint (the nape and sides: under a cap
+  or a helmet it is still hair), else outside the face zone; its median Lab is the hair colour.
+- **Headwear, collars**: Hair triangles outside the hair's region and farther than ``hair_dE``
+  from the hair colour, joined by adjacency into regions of at least ``min_region`` of the head
+  (a patterned visor is many colours): above the head joint less ``glasses_drop`` radii and
+  with a median colour outside the natural hair gamut (``hair_gamut``: a blue visor, a red cap;
+  ombre or streaked hair stays Hair) -> Apparel; below it, smaller than the hair and continuing the colour of the
+  Upper_Clothing it touches -> Upper_Clothing (a collar, a hood); else it stays Hair.
+- **Hands**: a hand's Apparel (a glove) is kept only where it covers at least ``glove_share``
+  of that hand and its median colour is farther than ``glove_dE`` from the skin colour;
+  otherwise the triangles go back to the hand (a hand in a pocket, a dark fingertip).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hcdata.classes import CLASS_ID as C
+
+
+@dataclass(frozen=True)
+class HeadParams:
+    hairline: float = 0.45  # the face zone ends this many head radii above the head joint
+    front: float = 0.25  # ... and starts this many head radii in front of it
+    hair_dE: float = 18.0  # Lab distance from the hair colour still called hair-coloured
+    link: float = 10.0  # Lab distance that still links two triangles into one colour region
+    min_region: float = 0.02  # headwear regions smaller than this share of the head stay Hair
+    glove_share: float = 0.4
+    glove_dE: float = 20.0
+    min_ref: int = 30  # fewest triangles for the nape/sides hair colour reference
+    nape_top: float = 0.2  # the nape/sides band: from this many head radii above the head joint
+    nape_bottom: float = 0.6  # ... to this many below (a collar lies lower, a cap higher)
+    skin_dE: float = 18.0  # a face-zone triangle this close to the skin colour is face
+    glasses_drop: float = 0.3  # headwear/glasses regions lie mostly above head joint - this * radius
+
+
+def _components(n: int, pairs: np.ndarray, keep_edge: np.ndarray) -> np.ndarray:
+    from scipy import sparse
+    from scipy.sparse.csgraph import connected_components
+
+    e = pairs[keep_edge]
+    g = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    return connected_components(g, directed=False)[1]
+
+
+def hair_gamut(lab: np.ndarray) -> bool:
+    """Could this Lab colour be natural hair? Near-grey (chroma < 12: black, grey, white) or a
+    brown/blonde/red hue (20..100 degrees) of chroma < 45. A blue, green, violet or vivid colour
+    is not."""
+    L, a, b = (float(x) for x in lab)
+    chroma = np.hypot(a, b)
+    hue = np.degrees(np.arctan2(b, a)) % 360
+    return bool(chroma < 12 or (chroma < 45 and 20 <= hue <= 100))
+
+
+def _touches_like(m: np.ndarray, cls: int, labels: np.ndarray, lab: np.ndarray, pairs: np.ndarray,
+                  dE: float) -> bool:
+    """Does the triangle set ``m`` share an edge with triangles of ``cls`` whose median colour is
+    within ``dE`` of its own (a collar continuing the shirt)?"""
+    inside = np.zeros(len(labels), bool)
+    inside[m] = True
+    a, b = inside[pairs[:, 0]], inside[pairs[:, 1]]
+    nb = np.concatenate([pairs[a & ~b, 1], pairs[b & ~a, 0]])
+    nb = nb[labels[nb] == cls]
+    if len(nb) == 0:
+        return False
+    return bool(np.linalg.norm(np.median(lab[m], axis=0) - np.median(lab[nb], axis=0)) < dE)
+
+
+def body_axes(body) -> tuple[np.ndarray, np.ndarray, float]:
+    """(head centre, forward unit vector, head radius) from the body's parts and joints: the head
+    joint's height, the centre across of the body's head above it."""
+    bv = np.asarray(body.vertices, np.float64)
+    parts = np.asarray(body.parts)
+    left = np.isin(parts, [C[n] for n in ("Left_Upper_Arm", "Left_Upper_Leg", "Left_Lower_Leg")])
+    right = np.isin(parts, [C[n] for n in ("Right_Upper_Arm", "Right_Upper_Leg", "Right_Lower_Leg")])
+    lr = bv[left].mean(0) - bv[right].mean(0) if left.any() and right.any() else np.array([1.0, 0, 0])
+    up = np.array([0.0, 1.0, 0.0])
+    fwd = np.cross(lr, up)
+    fwd /= max(np.linalg.norm(fwd), 1e-12)
+    head = np.asarray(body.joints["head"], np.float64).copy()
+    neck = np.asarray(body.joints["neck"], np.float64)
+    hv = bv[(parts == C["Face_Neck"]) & (bv[:, 1] > head[1])]
+    if len(hv):  # the skull's centre across (x, z): the head joint may sit forward, in the face
+        head[[0, 2]] = hv[:, [0, 2]].mean(0)
+        radius = float(np.median(np.linalg.norm((hv - head)[:, [0, 2]], axis=1)))
+    else:
+        radius = float(np.linalg.norm(head - neck))
+    return head, fwd, max(radius, 1e-6)
+
+
+def head_and_hands(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, lab: np.ndarray,
+                   offset: np.ndarray, part: np.ndarray, skin_lab: np.ndarray, body, gp,
+                   params: HeadParams | None = None, pairs: np.ndarray | None = None) -> np.ndarray:
+    """The rules above applied to F uint8 ``labels`` (a copy is returned). ``gp`` carries the
+    prior's effective ``offset_scale`` and ``skin_offset`` (GarmentParams after the fit noise)."""
+    from .regions import triangle_edges
+
+    hp = params or HeadParams()
+    out = np.asarray(labels, np.uint8).copy()
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    centre = v[f].mean(1)
+    if pairs is None:
+        pairs, _ = triangle_edges(f, v)
+    head, fwd, r = body_axes(body)
+    rel = centre - head
+    on_head = (part == C["Face_Neck"]) & (centre[:, 1] > np.asarray(body.joints["neck"])[1])
+    face_zone = on_head & (rel @ fwd > hp.front * r) & (rel[:, 1] < hp.hairline * r)
+    hair = out == C["Hair"]
+    on_skin = offset < max(gp.skin_offset, 0.5 * gp.offset_scale)
+    dE = np.linalg.norm(lab[pairs[:, 0]] - lab[pairs[:, 1]], axis=1)
+    comp = _components(len(f), pairs, hair[pairs[:, 0]] & hair[pairs[:, 1]] & (dE < hp.link))
+    # the hair itself: the colour region holding most hair outside the face zone below the head
+    # joint (the nape and sides, still hair under a cap or a helmet), else outside the face zone
+    ref = hair & ~face_zone & (rel[:, 1] < hp.nape_top * r) & (rel[:, 1] > -hp.nape_bottom * r)
+    if ref.sum() < hp.min_ref:
+        ref = hair & ~face_zone
+    if ref.sum() >= hp.min_ref:
+        ref_comp = np.bincount(comp[ref]).argmax()
+        ref_n = int((hair & (comp == ref_comp)).sum())
+        hair_lab = np.median(lab[hair & (comp == ref_comp)], axis=0)
+        hair_like = np.linalg.norm(lab - hair_lab, axis=1) < hp.hair_dE
+        feat = hair & face_zone & (comp != ref_comp)
+        skin_like = np.linalg.norm(lab - skin_lab, axis=1) < hp.skin_dE
+        out[feat & (on_skin | skin_like)] = C["Face_Neck"]  # eyebrows, eyes, lips, a painted beard
+        out[feat & ~on_skin & ~skin_like & ~hair_like] = C["Apparel"]  # glasses, a mask
+        # other regions on the head that are not hair-coloured (triangle by triangle, then joined
+        # by adjacency: a patterned visor is many colours): headwear and glasses above the head
+        # joint, a collar or a hood below it
+        head_n = max(int(on_head.sum()), 1)
+        far = (out == C["Hair"]) & (comp != ref_comp) & ~hair_like
+        high = rel[:, 1] > -hp.glasses_drop * r
+        for sel in (far & high, far & ~high):
+            keep = sel[pairs[:, 0]] & sel[pairs[:, 1]]
+            cc = _components(len(f), pairs, keep)
+            idx = np.flatnonzero(sel)
+            for c in np.unique(cc[idx]):
+                m = idx[cc[idx] == c]
+                if len(m) < hp.min_region * head_n:
+                    continue
+                if high[m[0]]:
+                    if not hair_gamut(np.median(lab[m], axis=0)):
+                        out[m] = C["Apparel"]
+                elif len(m) < ref_n and _touches_like(m, C["Upper_Clothing"], out, lab, pairs, hp.hair_dE):
+                    out[m] = C["Upper_Clothing"]
+    for hand in ("Left_Hand", "Right_Hand"):
+        on = part == C[hand]
+        glove = on & (out == C["Apparel"])
+        if not glove.any():
+            continue
+        share = glove.sum() / max(on.sum(), 1)
+        dE = np.linalg.norm(np.median(lab[glove], axis=0) - skin_lab)
+        if share < hp.glove_share or dE < hp.glove_dE:
+            out[glove] = C[hand]
+    return out

@@ -1,0 +1,132 @@
+"""Class boundaries that follow the scan's own colour edges: a graph cut on the triangle graph.
+
+The per-triangle prior (hcdata.body.garment) says roughly where each class is; the scan's
+albedo says where the colour changes. One multi-label energy over the scan triangles joins them:
+
+- unary: keeping the prior's class costs nothing; taking another class ``c`` costs
+  ``area * (base + d_c / band)``, with ``d_c`` the distance from the triangle to the nearest
+  triangle the prior gave ``c`` (so a class can only grow into its neighbourhood) and ``base``
+  higher where the prior was sure (the worn/skin score far from its threshold). Classes farther
+  than ``reach`` are not allowed at all.
+- pairwise (contrast-sensitive Potts): two triangles sharing an edge and taking different classes
+  pay ``length * strength * (exp(-dE^2 / (2 sigma^2)) + floor)``, with dE the CIE Lab distance of
+  their albedos: cutting along a colour edge is nearly free, cutting through flat colour is not.
+
+alpha-expansion (hcdata.body.graphcut) finds the labelling; a boundary then moves from the body
+part seam to the nearest strong colour edge within a few centimetres (the hem, the collar, the
+hairline, the top of the shoe) and jagged seams straighten. Lengths are normalized units
+(the scan's longest half-extent = 1). Deterministic.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hcdata.classes import IGNORE
+
+from .graphcut import FORBID, alpha_expansion
+
+
+@dataclass(frozen=True)
+class RegionParams:
+    band: float = 0.03  # growing this far into another class's neighbourhood costs one unit
+    reach: float = 0.25  # a class farther than this from a triangle is not allowed there
+    link: float = 6.0  # Lab distance that links two triangles into one colour region
+    region_weight: float = 1.0  # the distance cost shrinks by this times the region's share
+    base: float = 0.2  # the cost of any class change, per unit area
+    sure_weight: float = 0.5  # + this per unit of |score - threshold| (skin <-> worn changes)
+    strength: float = 0.06  # Potts weight per unit of boundary length (an area: unary units)
+    sigma: float = 6.0  # Lab distance at which an edge counts as a colour edge
+    floor: float = 0.02  # weight left on the strongest colour edge
+    max_cycles: int = 4
+
+
+def triangle_edges(faces: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(E×2 triangle pairs sharing a mesh edge, E edge lengths) over welded ``faces``; an edge
+    shared by more than two triangles links them in a chain (each pair once)."""
+    f = np.asarray(faces, np.int64)
+    F = len(f)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e.sort(1)
+    tri = np.tile(np.arange(F), 3)
+    order = np.lexsort((tri, e[:, 1], e[:, 0]))
+    e, tri = e[order], tri[order]
+    same = np.all(e[1:] == e[:-1], axis=1) & (tri[1:] != tri[:-1])
+    pairs = np.stack([tri[:-1][same], tri[1:][same]], 1)
+    ends = e[:-1][same]
+    length = np.linalg.norm(vertices[ends[:, 0]] - vertices[ends[:, 1]], axis=1)
+    return pairs, length
+
+
+def colour_regions(n: int, pairs: np.ndarray, lab: np.ndarray, link: float) -> np.ndarray:
+    """Region id per triangle: connected components of the edges whose Lab distance < link."""
+    from scipy import sparse
+    from scipy.sparse.csgraph import connected_components
+
+    e = pairs[np.linalg.norm(lab[pairs[:, 0]] - lab[pairs[:, 1]], axis=1) < link]
+    g = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    return connected_components(g, directed=False)[1]
+
+
+def region_shares(region: np.ndarray, k_of: np.ndarray, area: np.ndarray, K: int) -> np.ndarray:
+    """F×K: the area share of each class in each triangle's colour region."""
+    R = int(region.max()) + 1
+    acc = np.zeros((R, K))
+    np.add.at(acc, (region, k_of), area)
+    acc /= np.maximum(acc.sum(1, keepdims=True), 1e-30)
+    return acc[region]
+
+
+def _class_distances(centre: np.ndarray, labels: np.ndarray, classes: np.ndarray, reach: float) -> np.ndarray:
+    """F×K distance from each triangle to the nearest triangle of each class (inf past reach)."""
+    from scipy.spatial import cKDTree
+
+    out = np.full((len(centre), len(classes)), np.inf)
+    for k, c in enumerate(classes):
+        sel = labels == c
+        d, _ = cKDTree(centre[sel]).query(centre, k=1, distance_upper_bound=reach)
+        out[:, k] = d
+    return out
+
+
+def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, lab: np.ndarray,
+                  sure: np.ndarray, swap_sure: np.ndarray, params: RegionParams | None = None,
+                  details: dict | None = None) -> np.ndarray:
+    """Labels (F uint8, 255 allowed) moved onto the scan's colour edges by one graph cut.
+    ``faces`` are welded (their adjacency is the graph); ``lab`` F×3 albedo in Lab; ``sure`` F
+    >= 0: how sure the prior was (|score - threshold|), charged on changes where
+    ``swap_sure(init_class, new_class)`` (K×K bool over the classes present) is set."""
+    p = params or RegionParams()
+    labels = np.asarray(labels, np.uint8)
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    tri = v[f]
+    centre = tri.mean(1)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    classes = np.unique(labels)
+    if len(classes) < 2:
+        return labels.copy()
+    k_of = np.searchsorted(classes, labels)
+    dist = _class_distances(centre, labels, classes, p.reach)
+    pairs, length = triangle_edges(f, v)
+    share = region_shares(colour_regions(len(f), pairs, lab, p.link), k_of, area, len(classes))
+    sw = swap_sure[k_of]  # F×K
+    with np.errstate(invalid="ignore"):  # out of reach (inf) in a region all of that class
+        cost = (p.base + dist / p.band * (1.0 - p.region_weight * share)
+                + np.where(sw, p.sure_weight * np.asarray(sure)[:, None], 0.0))
+    cost[np.isnan(cost)] = np.inf
+    cost[:, classes == IGNORE] = np.inf  # nothing becomes undecided
+    cost[np.arange(len(f)), k_of] = 0.0
+    dE = np.linalg.norm(lab[pairs[:, 0]] - lab[pairs[:, 1]], axis=1)
+    w = length * p.strength * (np.exp(-dE ** 2 / (2 * p.sigma ** 2)) + p.floor)
+    # integers: one unit of cost on a triangle of median area ~ 100
+    scale = 100.0 / max(float(np.median(area[area > 0])) if (area > 0).any() else 1.0, 1e-12)
+    unary = np.full(cost.shape, FORBID, np.int64)
+    ok = np.isfinite(cost)
+    unary[ok] = np.minimum(np.round((cost * area[:, None] * scale)[ok]), FORBID - 1)
+    unary[np.arange(len(f)), k_of] = 0
+    weights = np.round(w * scale).astype(np.int64)
+    out_k = alpha_expansion(unary.astype(np.int64), pairs, weights, init=k_of, max_cycles=p.max_cycles)
+    if details is not None:
+        details.update(pairs=pairs, edge_weights=weights)
+    return classes[out_k].astype(np.uint8)
