@@ -26,6 +26,7 @@ _CAP_MAX = (1 << 31) - 1
 def energy(labels: np.ndarray, unary: np.ndarray, edges: np.ndarray, weights: np.ndarray) -> int:
     """E(labels) as defined above (an int)."""
     labels = np.asarray(labels, np.int64)
+    edges = np.asarray(edges, np.int64).reshape(-1, 2)
     u = int(unary[np.arange(len(labels)), labels].astype(np.int64).sum())
     if len(edges) == 0:
         return u
@@ -65,6 +66,7 @@ def expand(labels: np.ndarray, alpha: int, unary: np.ndarray, edges: np.ndarray,
            weights: np.ndarray) -> np.ndarray:
     """The best labelling reachable from ``labels`` by letting any node switch to ``alpha``."""
     labels = np.asarray(labels, np.int64)
+    edges = np.asarray(edges, np.int64).reshape(-1, 2)
     n = len(labels)
     free = (unary[:, alpha] < FORBID) & (labels != alpha)
     if not free.any():
