@@ -67,6 +67,8 @@ def _worn_class_table() -> np.ndarray:
 
 
 WORN_CLASS = _worn_class_table()
+WORN_CLASSES = np.array([C[n] for n in ("Upper_Clothing", "Lower_Clothing", "Left_Shoe", "Right_Shoe",
+                                        "Hair", "Apparel")], np.uint8)
 SKIN_CLASSES = np.array(sorted({C[n] for n in _UPPER + _LOWER} | {C[n] for n in (
     "Face_Neck", "Left_Hand", "Right_Hand", "Left_Foot", "Right_Foot")}), np.uint8)
 
@@ -165,6 +167,13 @@ def skin_colour(lab: np.ndarray, offset: np.ndarray, part: np.ndarray, p: Garmen
     return np.median(lab[sure], axis=0)
 
 
+def _pairs_area(wv: np.ndarray, wf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    from .regions import triangle_edges
+
+    tri = wv[wf]
+    return triangle_edges(wf, wv)[0], 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
 def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, body,
                   welded_faces: np.ndarray | None = None, params: GarmentParams | None = None,
                   details: dict | None = None) -> np.ndarray:
@@ -192,11 +201,12 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     wv = np.zeros((int(wf.max()) + 1, 3))  # welded vertex positions: wv[wf] == v[f]
     wv[wf.ravel()] = v[f].reshape(-1, 3)
     if p.follow_colour:
-        from .regions import follow_colour
+        from .regions import decide_pieces, follow_colour
 
         classes = np.unique(out)
         skin = np.isin(classes, SKIN_CLASSES)
         out = follow_colour(out, wv, wf, lab, np.abs(score - p.threshold), skin[:, None] != skin[None, :])
+        out = decide_pieces(out, *_pairs_area(wv, wf), WORN_CLASSES)
     if p.head_rules:
         from .head import head_and_hands
 

@@ -34,6 +34,7 @@ class RegionParams:
     reach: float = 0.25  # a class farther than this from a triangle is not allowed there
     link: float = 6.0  # Lab distance that links two triangles into one colour region
     region_weight: float = 1.0  # the distance cost shrinks by this times the region's share
+    piece_share: float = 0.5  # a mesh piece under this share of the surface counts as a region
     base: float = 0.2  # the cost of any class change, per unit area
     sure_weight: float = 0.5  # + this per unit of |score - threshold| (skin <-> worn changes)
     strength: float = 0.06  # Potts weight per unit of boundary length (an area: unary units)
@@ -78,6 +79,29 @@ def region_shares(region: np.ndarray, k_of: np.ndarray, area: np.ndarray, K: int
     return acc[region]
 
 
+def decide_pieces(labels: np.ndarray, pairs: np.ndarray, area: np.ndarray, worn: np.ndarray,
+                  piece_share: float = 0.5, dominant: float = 0.6, worn_share: float = 0.9) -> np.ndarray:
+    """A separate piece of surface (no edge to the rest: a garment modelled as its own mesh)
+    smaller than ``piece_share`` of the scan, at least ``worn_share`` of whose area has ``worn``
+    classes, takes the class holding at least ``dominant`` of its area: a garment is one region. One-piece
+    scans (photogrammetry) are never touched."""
+    out = np.asarray(labels, np.uint8).copy()
+    piece = colour_regions(len(out), pairs, np.zeros((len(out), 1)), np.inf)
+    total = float(area.sum())
+    order = np.argsort(piece, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(piece[order]) != 0])
+    for m in np.split(order, starts[1:]):
+        if area[m].sum() >= piece_share * total:
+            continue
+        acc = np.bincount(out[m], weights=area[m], minlength=256)
+        if acc[worn].sum() < worn_share * acc.sum():
+            continue
+        top = int(acc.argmax())
+        if acc[top] >= dominant * acc.sum():
+            out[m] = top
+    return out
+
+
 def _class_distances(centre: np.ndarray, labels: np.ndarray, classes: np.ndarray, reach: float) -> np.ndarray:
     """F×K distance from each triangle to the nearest triangle of each class (inf past reach)."""
     from scipy.spatial import cKDTree
@@ -110,6 +134,12 @@ def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, l
     dist = _class_distances(centre, labels, classes, p.reach)
     pairs, length = triangle_edges(f, v)
     share = region_shares(colour_regions(len(f), pairs, lab, p.link), k_of, area, len(classes))
+    # a separate piece of surface (a garment modelled as its own mesh) is one object too
+    piece = colour_regions(len(f), pairs, lab, np.inf)
+    piece_area = np.bincount(piece, weights=area)
+    small = piece_area[piece] < p.piece_share * area.sum()
+    if small.any():
+        share[small] = np.maximum(share[small], region_shares(piece, k_of, area, len(classes))[small])
     sw = swap_sure[k_of]  # F×K
     with np.errstate(invalid="ignore"):  # out of reach (inf) in a region all of that class
         cost = (p.base + dist / p.band * (1.0 - p.region_weight * share)
