@@ -20,7 +20,8 @@ body fit has (the body's parts, its head joint and its left-right axis, the scan
   Upper_Clothing it touches -> Upper_Clothing (a collar, a hood); else it stays Hair.
 - **Hands**: a hand's Apparel (a glove) is kept only where it covers at least ``glove_share``
   of that hand and its median colour is farther than ``glove_dE`` from the skin colour;
-  otherwise the triangles go back to the hand (a hand in a pocket, a dark fingertip).
+  otherwise the hand's triangles go back to the hand (a hand in a pocket, a dark fingertip) and
+  the forearm's, judged with it, become the sleeve (Upper_Clothing).
 """
 from __future__ import annotations
 
@@ -156,13 +157,16 @@ def head_and_hands(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, 
                         out[m] = C["Apparel"]
                 elif len(m) < ref_n and _touches_like(m, C["Upper_Clothing"], out, lab, pairs, hp.hair_dE):
                     out[m] = C["Upper_Clothing"]
-    for hand in ("Left_Hand", "Right_Hand"):
+    for side in ("Left", "Right"):
+        hand = side + "_Hand"
         on = part == C[hand]
-        glove = on & (out == C["Apparel"])
+        # the colour cut may have grown a glove up the wrist: the forearm's Apparel goes with it
+        glove = np.isin(part, [C[hand], C[side + "_Lower_Arm"]]) & (out == C["Apparel"])
         if not glove.any():
             continue
         share = glove.sum() / max(on.sum(), 1)
         dE = np.linalg.norm(np.median(lab[glove], axis=0) - skin_lab)
         if share < hp.glove_share or dE < hp.glove_dE:
-            out[glove] = C[hand]
+            out[glove & on] = C[hand]
+            out[glove & ~on] = C["Upper_Clothing"]  # worn on the forearm: a sleeve
     return out
