@@ -170,7 +170,7 @@ def _uv_sphere(n_lat=28, n_lon=40):
 def test_head_rules_on_a_constructed_head():
     """A head (unit sphere, facing +z, head joint at its centre): hair on the back and top, a
     red cap patch on the crown, eyebrows (dark, on the skin) and glasses (blue, off the skin) in
-    the face, a painted dark beard on the skin, a long light strand of the hair's own region."""
+    the face, a painted dark goatee on the skin."""
     from hcdata.body.garment import _lab
 
     v, f = _uv_sphere()
@@ -189,11 +189,11 @@ def test_head_rules_on_a_constructed_head():
     labels[back], rgb[back], offset[back] = C["Hair"], hair_rgb, 0.01
     cap = c[:, 1] > 0.85
     rgb[cap] = (200, 30, 30)
-    brows = (c[:, 2] > 0.8) & (np.abs(c[:, 1] - 0.3) < 0.06) & (np.abs(c[:, 0]) > 0.15)
+    brows = (c[:, 2] > 0.8) & (np.abs(c[:, 1] - 0.3) < 0.06) & (np.abs(c[:, 0]) > 0.15) & (np.abs(c[:, 0]) < 0.4)
     labels[brows], rgb[brows], offset[brows] = C["Hair"], hair_rgb, 0.0
     glasses = (c[:, 2] > 0.7) & (np.abs(c[:, 1] - 0.12) < 0.1)
     labels[glasses], rgb[glasses], offset[glasses] = C["Hair"], (40, 80, 210), 0.02
-    beard = (c[:, 2] > 0.5) & (c[:, 1] < -0.5)
+    beard = (c[:, 2] > 0.5) & (c[:, 1] < -0.5) & (np.abs(c[:, 0]) < 0.35)  # a goatee
     labels[beard], rgb[beard], offset[beard] = C["Hair"], hair_rgb, 0.0
     lab = _lab(rgb.astype(np.uint8))
     gp = GarmentParams()

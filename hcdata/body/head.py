@@ -4,10 +4,12 @@ Rules on the labels the colour cut left (hcdata.body.regions), all from evidence
 body fit has (the body's parts, its head joint and its left-right axis, the scan's albedo):
 
 - **Face zone**: the front of the head below the hairline (body geometry: in front of the head
-  joint, below it plus ``hairline`` head radii). A triangle there that the prior called Hair is a
+  joint, below ``hairline`` of the way from the head joint to the top of the body's head, within
+  ``face_half_width`` head radii of the middle: hair falling beside the face is not in it). A triangle there that the prior called Hair is a
   facial feature (eyebrows, eyes, lips, a painted beard) when it lies on the skin or has the
-  skin's colour -> Face_Neck; off the skin it is a beard when hair-coloured -> Hair, else glasses
-  or a mask -> Apparel.
+  skin's colour -> Face_Neck. Off the skin, by connected piece: wider than ``glasses_width``
+  head radii at eye height -> glasses (Apparel); hair-coloured and at least ``beard_min`` of the
+  head -> a beard (Hair); else a facial feature such as an eye -> Face_Neck.
 - **The hair**: colour regions are the Hair triangles linked by edges of Lab distance <
   ``link`` (a gradient stays one region, a cap's edge splits it). The hair is the region holding
   most Hair triangles outside the face zone in a band around the head joint (the nape and sides: under a cap
@@ -16,7 +18,8 @@ body fit has (the body's parts, its head joint and its left-right axis, the scan
   from the hair colour, joined by adjacency into regions of at least ``min_region`` of the head
   (a patterned visor is many colours): above the head joint less ``glasses_drop`` radii and
   with a median colour outside the natural hair gamut (``hair_gamut``: a blue visor, a red cap;
-  ombre or streaked hair stays Hair) -> Apparel; below it, smaller than the hair and continuing the colour of the
+  ombre or streaked hair stays Hair), or joined to glasses found in the face zone -> Apparel;
+  below it, smaller than the hair and continuing the colour of the
   Upper_Clothing it touches -> Upper_Clothing (a collar, a hood); else it stays Hair.
 - **Hands**: a hand's Apparel (a glove) is kept only where it covers at least ``glove_share``
   of that hand and its median colour is farther than ``glove_dE`` from the skin colour;
@@ -34,8 +37,9 @@ from hcdata.classes import CLASS_ID as C
 
 @dataclass(frozen=True)
 class HeadParams:
-    hairline: float = 0.45  # the face zone ends this many head radii above the head joint
+    hairline: float = 0.6  # the face zone ends this share of the way from head joint to head top
     front: float = 0.25  # ... and starts this many head radii in front of it
+    face_half_width: float = 0.65  # ... no farther than this many head radii to either side
     hair_dE: float = 18.0  # Lab distance from the hair colour still called hair-coloured
     link: float = 10.0  # Lab distance that still links two triangles into one colour region
     min_region: float = 0.02  # headwear regions smaller than this share of the head stay Hair
@@ -45,6 +49,8 @@ class HeadParams:
     nape_top: float = 0.2  # the nape/sides band: from this many head radii above the head joint
     nape_bottom: float = 0.6  # ... to this many below (a collar lies lower, a cap higher)
     skin_dE: float = 18.0  # a face-zone triangle this close to the skin colour is face
+    glasses_width: float = 0.9  # glasses span both eyes: this many head radii across
+    beard_min: float = 0.02  # a beard standing off the skin covers at least this share of the head
     glasses_drop: float = 0.3  # headwear/glasses regions lie mostly above head joint - this * radius
 
 
@@ -79,6 +85,10 @@ def _touches_like(m: np.ndarray, cls: int, labels: np.ndarray, lab: np.ndarray, 
     if len(nb) == 0:
         return False
     return bool(np.linalg.norm(np.median(lab[m], axis=0) - np.median(lab[nb], axis=0)) < dE)
+
+
+def up_axis() -> np.ndarray:
+    return np.array([0.0, 1.0, 0.0])
 
 
 def body_axes(body) -> tuple[np.ndarray, np.ndarray, float]:
@@ -119,7 +129,10 @@ def head_and_hands(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, 
     head, fwd, r = body_axes(body)
     rel = centre - head
     on_head = (part == C["Face_Neck"]) & (centre[:, 1] > np.asarray(body.joints["neck"])[1])
-    face_zone = on_head & (rel @ fwd > hp.front * r) & (rel[:, 1] < hp.hairline * r)
+    top = float(np.asarray(body.vertices)[:, 1].max()) - head[1]
+    across = np.abs(rel @ np.cross(up_axis(), fwd))
+    face_zone = (on_head & (rel @ fwd > hp.front * r) & (rel[:, 1] < hp.hairline * top)
+                 & (across < hp.face_half_width * r))
     hair = out == C["Hair"]
     on_skin = offset < max(gp.skin_offset, 0.5 * gp.offset_scale)
     dE = np.linalg.norm(lab[pairs[:, 0]] - lab[pairs[:, 1]], axis=1)
@@ -136,24 +149,37 @@ def head_and_hands(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, 
         hair_like = np.linalg.norm(lab - hair_lab, axis=1) < hp.hair_dE
         feat = hair & face_zone & (comp != ref_comp)
         skin_like = np.linalg.norm(lab - skin_lab, axis=1) < hp.skin_dE
-        out[feat & (on_skin | skin_like)] = C["Face_Neck"]  # eyebrows, eyes, lips, a painted beard
-        out[feat & ~on_skin & ~skin_like & ~hair_like] = C["Apparel"]  # glasses, a mask
+        out[feat & (on_skin | skin_like)] = C["Face_Neck"]  # eyebrows, lips, a painted beard
+        # what stands off the skin, by connected piece: thin and wide across the eyes = glasses;
+        # hair-coloured and big enough = a beard; else a facial feature (an eye)
+        lr = np.cross(up_axis(), fwd)
+        rest = feat & ~(on_skin | skin_like)
+        cc = _components(len(f), pairs, rest[pairs[:, 0]] & rest[pairs[:, 1]])
+        idx = np.flatnonzero(rest)
+        for c in np.unique(cc[idx]):
+            m = idx[cc[idx] == c]
+            width = np.ptp(rel[m] @ lr) / r
+            if width >= hp.glasses_width and rel[m, 1].mean() > -hp.glasses_drop * r:
+                out[m] = C["Apparel"]
+            elif not (hair_like[m].mean() > 0.5 and len(m) >= hp.beard_min * max(int(on_head.sum()), 1)):
+                out[m] = C["Face_Neck"]
         # other regions on the head that are not hair-coloured (triangle by triangle, then joined
         # by adjacency: a patterned visor is many colours): headwear and glasses above the head
         # joint, a collar or a hood below it
         head_n = max(int(on_head.sum()), 1)
         far = (out == C["Hair"]) & (comp != ref_comp) & ~hair_like
         high = rel[:, 1] > -hp.glasses_drop * r
-        for sel in (far & high, far & ~high):
+        glasses = on_head & (out == C["Apparel"])  # the glasses found above join their frame
+        for sel in ((far | glasses) & high, far & ~high):
             keep = sel[pairs[:, 0]] & sel[pairs[:, 1]]
             cc = _components(len(f), pairs, keep)
             idx = np.flatnonzero(sel)
             for c in np.unique(cc[idx]):
                 m = idx[cc[idx] == c]
-                if len(m) < hp.min_region * head_n:
+                if len(m) < hp.min_region * head_n and not glasses[m].any():
                     continue
                 if high[m[0]]:
-                    if not hair_gamut(np.median(lab[m], axis=0)):
+                    if glasses[m].any() or not hair_gamut(np.median(lab[m], axis=0)):
                         out[m] = C["Apparel"]
                 elif len(m) < ref_n and _touches_like(m, C["Upper_Clothing"], out, lab, pairs, hp.hair_dE):
                     out[m] = C["Upper_Clothing"]
