@@ -241,3 +241,15 @@ def test_a_hand_is_apparel_only_when_it_looks_like_a_glove():
     lab = np.tile(skin, (len(f), 1))
     out = head_and_hands(labels, v, f, lab, np.zeros(len(f)), part, skin, body, GarmentParams())
     assert (out == C["Left_Hand"]).all()
+
+
+def test_undecided_triangles_join_their_colour_region():
+    from hcdata.body.regions import fill_far
+
+    region = np.array([0, 0, 0, 0, 1, 1, 2, 2])
+    labels = np.array([3, 3, 3, 255, 22, 255, 255, 255], np.uint8)  # hair + ponytail, coat + hem, a bag
+    area = np.ones(8)
+    out = fill_far(labels, region, area, 0.7)
+    assert out.tolist() == [3, 3, 3, 3, 22, 22, 255, 255]
+    mixed = np.array([3, 22, 3, 255, 22, 255, 255, 255], np.uint8)  # no class holds 70 % of region 0
+    assert fill_far(mixed, region, area, 0.7)[3] == 255

@@ -14,7 +14,8 @@ albedo says where the colour changes. One multi-label energy over the scan trian
 
 alpha-expansion (hcdata.body.graphcut) finds the labelling; a boundary then moves from the body
 part seam to the nearest strong colour edge within a few centimetres (the hem, the collar, the
-hairline, the top of the shoe) and jagged seams straighten. Lengths are normalized units
+hairline, the top of the shoe) and jagged seams straighten. Triangles the prior left undecided
+(far off the body) take the class that dominates their colour region (``fill_far``). Lengths are normalized units
 (the scan's longest half-extent = 1). Deterministic.
 """
 from __future__ import annotations
@@ -34,6 +35,7 @@ class RegionParams:
     reach: float = 0.25  # a class farther than this from a triangle is not allowed there
     link: float = 6.0  # Lab distance that links two triangles into one colour region
     region_weight: float = 1.0  # the distance cost shrinks by this times the region's share
+    far_dominant: float = 0.7  # an undecided triangle joins a class this dominant in its region
     piece_share: float = 0.5  # a mesh piece under this share of the surface counts as a region
     base: float = 0.2  # the cost of any class change, per unit area
     sure_weight: float = 0.5  # + this per unit of |score - threshold| (skin <-> worn changes)
@@ -133,7 +135,8 @@ def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, l
     k_of = np.searchsorted(classes, labels)
     dist = _class_distances(centre, labels, classes, p.reach)
     pairs, length = triangle_edges(f, v)
-    share = region_shares(colour_regions(len(f), pairs, lab, p.link), k_of, area, len(classes))
+    region = colour_regions(len(f), pairs, lab, p.link)
+    share = region_shares(region, k_of, area, len(classes))
     # a separate piece of surface (a garment modelled as its own mesh) is one object too
     piece = colour_regions(len(f), pairs, lab, np.inf)
     piece_area = np.bincount(piece, weights=area)
@@ -159,4 +162,23 @@ def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, l
     out_k = alpha_expansion(unary.astype(np.int64), pairs, weights, init=k_of, max_cycles=p.max_cycles)
     if details is not None:
         details.update(pairs=pairs, edge_weights=weights)
-    return classes[out_k].astype(np.uint8)
+    return fill_far(classes[out_k].astype(np.uint8), region, area, p.far_dominant)
+
+
+def fill_far(labels: np.ndarray, region: np.ndarray, area: np.ndarray, dominant: float) -> np.ndarray:
+    """Undecided triangles (255: far off the body) take the class holding at least ``dominant``
+    of the decided area of their colour region: a ponytail continuing the hair, a coat's hem
+    continuing the coat. A region of its own colour (a held bag) stays undecided."""
+    out = labels.copy()
+    far = out == IGNORE
+    if not far.any() or far.all():
+        return out
+    dec = ~far
+    acc = np.zeros((int(region.max()) + 1, 256))
+    np.add.at(acc, (region[dec], out[dec]), area[dec])
+    tot = acc.sum(1)
+    top = acc.argmax(1)
+    ok = (tot > 0) & (acc[np.arange(len(acc)), top] >= dominant * np.maximum(tot, 1e-30))
+    take = far & ok[region]
+    out[take] = top[region[take]]
+    return out
