@@ -10,7 +10,8 @@ label or switch to alpha" exactly as one min cut, with the binary construction o
 Zabih (2004); the cut is scipy's max flow (Dinic, BSD licence: no extra dependency). Nodes that
 may not take alpha are fixed, and their pairwise terms fold into their neighbours' unaries, so a
 move on a label that lives on a few hundred triangles solves a graph of that size. Moves repeat
-in label order until a full cycle lowers nothing: a local minimum within a factor 2 of the
+in label order until a full cycle lowers nothing (a move is skipped while nothing it depends
+on changed since it last found nothing): a local minimum within a factor 2 of the
 optimum for Potts, exact for two labels. Deterministic: no randomness, fixed label order.
 """
 from __future__ import annotations
@@ -120,14 +121,30 @@ def alpha_expansion(unary: np.ndarray, edges: np.ndarray, weights: np.ndarray,
         raise ValueError("pairwise weights must be >= 0")
     labels = np.argmin(unary, 1) if init is None else np.asarray(init, np.int64).copy()
     best = energy(labels, unary, edges, weights)
-    order = np.arange(unary.shape[1]) if labels_order is None else np.asarray(labels_order)
+    n, K = unary.shape
+    order = np.arange(K) if labels_order is None else np.asarray(labels_order)
+    allowed = unary < FORBID
+    adj = sparse.coo_matrix((np.ones(2 * len(edges), bool), (np.r_[edges[:, 0], edges[:, 1]],
+                                                             np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)).tocsr()
+    # An expansion move depends only on the labels of the nodes that may take alpha and of their
+    # neighbours: one that found nothing stays fruitless until a later move changes one of those.
+    dirty = np.ones(K, bool)
     for _ in range(max_cycles):
         improved = False
         for alpha in order:
+            if not dirty[alpha]:
+                continue
+            dirty[alpha] = False
             cand = expand(labels, int(alpha), unary, edges, weights)
             e = energy(cand, unary, edges, weights)
             if e < best:
+                ch = np.flatnonzero(cand != labels)
+                touched = np.zeros(n, bool)
+                touched[ch] = True
+                touched[adj[ch].indices] = True
+                dirty |= allowed[touched].any(0)
+                dirty[alpha] = False  # a move's own result cannot be improved by itself
                 labels, best, improved = cand, e, True
-        if not improved:
+        if not improved or not dirty.any():
             break
     return labels

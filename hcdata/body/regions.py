@@ -32,7 +32,7 @@ from .graphcut import FORBID, alpha_expansion
 @dataclass(frozen=True)
 class RegionParams:
     band: float = 0.03  # growing this far into another class's neighbourhood costs one unit
-    reach: float = 0.25  # a class farther than this from a triangle is not allowed there
+    reach: float = 0.12  # a class farther than this from a triangle is not allowed there
     link: float = 6.0  # Lab distance that links two triangles into one colour region
     region_weight: float = 1.0  # the distance cost shrinks by this times the region's share
     far_dominant: float = 0.7  # an undecided triangle joins a class this dominant in its region
