@@ -195,6 +195,9 @@ def test_head_rules_on_a_constructed_head():
     labels[glasses], rgb[glasses], offset[glasses] = C["Hair"], (40, 80, 210), 0.02
     beard = (c[:, 2] > 0.5) & (c[:, 1] < -0.5) & (np.abs(c[:, 0]) < 0.35)  # a goatee
     labels[beard], rgb[beard], offset[beard] = C["Hair"], hair_rgb, 0.0
+    hairline = (c[:, 2] > 0.5) & (c[:, 1] > 0.45) & (c[:, 1] < 0.56) & ~back  # a soft hairline:
+    labels[hairline], offset[hairline] = C["Hair"], 0.01  # hair and skin blended, off the skin
+    rgb[hairline] = (hair_rgb + skin) // 2
     lab = _lab(rgb.astype(np.uint8))
     gp = GarmentParams()
     out = head_and_hands(labels, v, f, lab, offset, np.full(len(f), C["Face_Neck"], np.uint8),
@@ -203,6 +206,7 @@ def test_head_rules_on_a_constructed_head():
     assert (out[beard] == C["Face_Neck"]).all()  # a painted beard lies on the skin
     assert (out[glasses] == C["Apparel"]).mean() > 0.95
     assert (out[cap & back] == C["Apparel"]).mean() > 0.95
+    assert hairline.sum() > 10 and not (out[hairline] == C["Apparel"]).any()  # not glasses
     nape = back & ~cap & (c[:, 1] < 0.5)
     assert (out[nape] == C["Hair"]).all()
 

@@ -8,7 +8,8 @@ body fit has (the body's parts, its head joint and its left-right axis, the scan
   ``face_half_width`` head radii of the middle: hair falling beside the face is not in it). A triangle there that the prior called Hair is a
   facial feature (eyebrows, eyes, lips, a painted beard) when it lies on the skin or has the
   skin's colour -> Face_Neck. Off the skin, by connected piece: wider than ``glasses_width``
-  head radii at eye height -> glasses (Apparel); hair-coloured and at least ``beard_min`` of the
+  head radii at eye height and not a blend of hair and skin colour (farther than ``blend_dE``
+  from the Lab segment between them: a soft hairline is a blend) -> glasses (Apparel); hair-coloured and at least ``beard_min`` of the
   head -> a beard (Hair); else a facial feature such as an eye -> Face_Neck.
 - **The hair**: colour regions are the Hair triangles linked by edges of Lab distance <
   ``link`` (a gradient stays one region, a cap's edge splits it). The hair is the region holding
@@ -50,6 +51,7 @@ class HeadParams:
     nape_bottom: float = 0.6  # ... to this many below (a collar lies lower, a cap higher)
     skin_dE: float = 18.0  # a face-zone triangle this close to the skin colour is face
     glasses_width: float = 0.9  # glasses span both eyes: this many head radii across
+    blend_dE: float = 10.0  # a piece within this of the hair-skin blends is a hairline, not glasses
     beard_min: float = 0.02  # a beard standing off the skin covers at least this share of the head
     glasses_drop: float = 0.3  # headwear/glasses regions lie mostly above head joint - this * radius
 
@@ -85,6 +87,13 @@ def _touches_like(m: np.ndarray, cls: int, labels: np.ndarray, lab: np.ndarray, 
     if len(nb) == 0:
         return False
     return bool(np.linalg.norm(np.median(lab[m], axis=0) - np.median(lab[nb], axis=0)) < dE)
+
+
+def _segment_distance(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Lab distance from colour x to the segment a-b (the blends of two colours)."""
+    d = b - a
+    t = float(np.clip(np.dot(x - a, d) / max(float(np.dot(d, d)), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(x - (a + t * d)))
 
 
 def up_axis() -> np.ndarray:
@@ -159,7 +168,8 @@ def head_and_hands(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, 
         for c in np.unique(cc[idx]):
             m = idx[cc[idx] == c]
             width = np.ptp(rel[m] @ lr) / r
-            if width >= hp.glasses_width and rel[m, 1].mean() > -hp.glasses_drop * r:
+            blend = _segment_distance(np.median(lab[m], axis=0), hair_lab, skin_lab) < hp.blend_dE
+            if width >= hp.glasses_width and rel[m, 1].mean() > -hp.glasses_drop * r and not blend:
                 out[m] = C["Apparel"]
             elif not (hair_like[m].mean() > 0.5 and len(m) >= hp.beard_min * max(int(on_head.sum()), 1)):
                 out[m] = C["Face_Neck"]
