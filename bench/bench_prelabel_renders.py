@@ -19,6 +19,23 @@ from bench_prelabel import confusion, iou_table, miou, print_confusions
 from hcdata.classes import CLASS_NAMES, IGNORE, NUM_CLASSES, body_prior_labels
 
 
+FAMILIES = {"hair": ("Hair",), "face": ("Face_Neck", "Upper_Lip", "Lower_Lip", "Upper_Teeth", "Lower_Teeth", "Tongue"),
+            "upper": ("Upper_Clothing",), "lower": ("Lower_Clothing",), "shoes": ("Left_Shoe", "Right_Shoe"),
+            "apparel": ("Apparel",)}
+
+
+def family_iou(cm: np.ndarray) -> dict[str, float]:
+    """IoU of each class family (the issue's goal: hair, face, upper, lower, shoes, apparel),
+    classes merged within a family; nan where the family is neither in ground truth nor predicted."""
+    out = {}
+    for fam, names in FAMILIES.items():
+        ids = [CLASS_NAMES.index(n) for n in names]
+        tp = cm[np.ix_(ids, ids)].sum()
+        union = cm[ids].sum() + cm[:, ids].sum() - tp
+        out[fam] = float(tp / union) if union else float("nan")
+    return out
+
+
 def recompute_prior(scan) -> tuple[np.ndarray, float]:
     """(per-face prior of this tree, seconds) for a rendered scan, from its source mesh + body.npz."""
     from hcdata import format as fmt
@@ -99,4 +116,11 @@ def run_renders(args) -> None:
             print(f"{name:<16} {cell(ts)} {cell(tn)}   {gt_share[c]:.3f}")
     for k, cm in totals.items():
         print_confusions(cm, f"all scans, {k}")
+    print("class families (IoU, pooled over the scans; per scan in brackets):")
+    for k, cm in totals.items():
+        pooled = family_iou(cm)
+        per = [family_iou(r[1][k][0]) for r in rows]
+        print(f"  {k:>6}: " + "; ".join(
+            f"{fam} {pooled[fam]:.3f} [" + " ".join("-" if np.isnan(p[fam]) else f"{p[fam]:.2f}" for p in per) + "]"
+            for fam in FAMILIES))
     print(f"prior runtime per scan: {', '.join(f'{r[0]} {r[2]:.1f} s' for r in rows)}")

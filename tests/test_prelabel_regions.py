@@ -257,3 +257,18 @@ def test_undecided_triangles_join_their_colour_region():
     assert out.tolist() == [3, 3, 3, 3, 22, 22, 255, 255]
     mixed = np.array([3, 22, 3, 255, 22, 255, 255, 255], np.uint8)  # no class holds 70 % of region 0
     assert fill_far(mixed, region, area, 0.7)[3] == 255
+
+
+def test_one_side_per_shoe_from_the_body_side():
+    from hcdata.body.regions import shoe_sides
+
+    # two shoes of two triangles each (a strip of four triangles, the middle edge cut): the left
+    # one at +x, the right at -x; the part table gave each a mixed side
+    centre = np.array([[0.3, 0, 0], [0.35, 0, 0], [-0.3, 0, 0], [-0.35, 0, 0], [0.0, 1, 0]])
+    pairs = np.array([[0, 1], [2, 3], [1, 4]])
+    labels = np.array([C["Right_Shoe"], C["Left_Shoe"], C["Left_Shoe"], C["Right_Shoe"], C["Torso"]], np.uint8)
+    out = shoe_sides(labels, centre, pairs, np.zeros(3), np.array([1.0, 0, 0]))
+    assert out.tolist() == [C["Left_Shoe"]] * 2 + [C["Right_Shoe"]] * 2 + [C["Torso"]]
+    # a body facing the other way (its left at -x): the sides follow the body, not the world
+    out = shoe_sides(labels, centre, pairs, np.zeros(3), np.array([-1.0, 0, 0]))
+    assert out.tolist() == [C["Right_Shoe"]] * 2 + [C["Left_Shoe"]] * 2 + [C["Torso"]]

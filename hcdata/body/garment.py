@@ -167,6 +167,17 @@ def skin_colour(lab: np.ndarray, offset: np.ndarray, part: np.ndarray, p: Garmen
     return np.median(lab[sure], axis=0)
 
 
+def left_axis(body) -> np.ndarray:
+    """The body's right-to-left unit axis: the mean of its Left_* part vertices minus the Right_*."""
+    bv, parts = np.asarray(body.vertices, np.float64), np.asarray(body.parts)
+    left = np.isin(parts, [C[n] for n in ("Left_Upper_Arm", "Left_Upper_Leg", "Left_Lower_Leg")])
+    right = np.isin(parts, [C[n] for n in ("Right_Upper_Arm", "Right_Upper_Leg", "Right_Lower_Leg")])
+    if not left.any() or not right.any():
+        return np.array([1.0, 0.0, 0.0])
+    d = bv[left].mean(0) - bv[right].mean(0)
+    return d / max(np.linalg.norm(d), 1e-12)
+
+
 def _pairs_area(wv: np.ndarray, wf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     from .regions import triangle_edges
 
@@ -201,12 +212,14 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     wv = np.zeros((int(wf.max()) + 1, 3))  # welded vertex positions: wv[wf] == v[f]
     wv[wf.ravel()] = v[f].reshape(-1, 3)
     if p.follow_colour:
-        from .regions import decide_pieces, follow_colour
+        from .regions import decide_pieces, follow_colour, shoe_sides
 
         classes = np.unique(out)
         skin = np.isin(classes, SKIN_CLASSES)
         out = follow_colour(out, wv, wf, lab, np.abs(score - p.threshold), skin[:, None] != skin[None, :])
-        out = decide_pieces(out, *_pairs_area(wv, wf), WORN_CLASSES)
+        pairs, area = _pairs_area(wv, wf)
+        out = decide_pieces(out, pairs, area, WORN_CLASSES)
+        out = shoe_sides(out, centre, pairs, np.asarray(body.joints["pelvis"], np.float64), left_axis(body))
     if p.head_rules:
         from .head import head_and_hands
 

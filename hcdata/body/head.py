@@ -103,11 +103,11 @@ def up_axis() -> np.ndarray:
 def body_axes(body) -> tuple[np.ndarray, np.ndarray, float]:
     """(head centre, forward unit vector, head radius) from the body's parts and joints: the head
     joint's height, the centre across of the body's head above it."""
+    from .garment import left_axis
+
     bv = np.asarray(body.vertices, np.float64)
     parts = np.asarray(body.parts)
-    left = np.isin(parts, [C[n] for n in ("Left_Upper_Arm", "Left_Upper_Leg", "Left_Lower_Leg")])
-    right = np.isin(parts, [C[n] for n in ("Right_Upper_Arm", "Right_Upper_Leg", "Right_Lower_Leg")])
-    lr = bv[left].mean(0) - bv[right].mean(0) if left.any() and right.any() else np.array([1.0, 0, 0])
+    lr = left_axis(body)
     up = np.array([0.0, 1.0, 0.0])
     fwd = np.cross(lr, up)
     fwd /= max(np.linalg.norm(fwd), 1e-12)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hcdata.classes import IGNORE
+from hcdata.classes import CLASS_ID as C, IGNORE
 
 from .graphcut import FORBID, alpha_expansion
 
@@ -181,4 +181,31 @@ def fill_far(labels: np.ndarray, region: np.ndarray, area: np.ndarray, dominant:
     ok = (tot > 0) & (acc[np.arange(len(acc)), top] >= dominant * np.maximum(tot, 1e-30))
     take = far & ok[region]
     out[take] = top[region[take]]
+    return out
+
+
+def shoe_sides(labels: np.ndarray, centre: np.ndarray, pairs: np.ndarray, pelvis: np.ndarray,
+               left_dir: np.ndarray) -> np.ndarray:
+    """Left/Right_Shoe by the body's side, one side per connected shoe: each connected piece of
+    shoe triangles (either side) takes the side its centroid lies on along ``left_dir`` (the
+    body's own right-to-left axis) from ``pelvis``. A shoe the body part table split in two, or a
+    fit with the legs crossed, keeps one side per shoe."""
+    from scipy import sparse
+    from scipy.sparse.csgraph import connected_components
+
+    L, R = C["Left_Shoe"], C["Right_Shoe"]
+    out = np.asarray(labels, np.uint8).copy()
+    shoe = (out == L) | (out == R)
+    if not shoe.any():
+        return out
+    e = pairs[shoe[pairs[:, 0]] & shoe[pairs[:, 1]]]
+    n = len(out)
+    comp = connected_components(sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)),
+                                directed=False)[1]
+    idx = np.flatnonzero(shoe)
+    side = (centre[idx] - pelvis) @ left_dir
+    c = comp[idx]
+    acc = np.zeros(int(c.max()) + 1)
+    np.add.at(acc, c, side)
+    out[idx] = np.where(acc[c] > 0, L, R)
     return out
