@@ -264,7 +264,7 @@ def test_one_side_per_shoe_from_the_body_side():
 
     # two shoes of two triangles each (a strip of four triangles, the middle edge cut): the left
     # one at +x, the right at -x; the part table gave each a mixed side
-    centre = np.array([[0.3, 0, 0], [0.35, 0, 0], [-0.3, 0, 0], [-0.35, 0, 0], [0.0, 1, 0]])
+    centre = np.array([[0.3, 0, 0], [-0.05, 0, 0], [-0.3, 0, 0], [-0.35, 0, 0], [0.0, 1, 0]])  # a toe over the middle
     pairs = np.array([[0, 1], [2, 3], [1, 4]])
     labels = np.array([C["Right_Shoe"], C["Left_Shoe"], C["Left_Shoe"], C["Right_Shoe"], C["Torso"]], np.uint8)
     out = shoe_sides(labels, centre, pairs, np.zeros(3), np.array([1.0, 0, 0]))
