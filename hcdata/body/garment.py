@@ -10,12 +10,20 @@ The body prior alone calls a shirt "Torso". Here every scan triangle is decided 
 
 Offsets count in units of at least three times the fit's own noise (the spread of offsets on
 the hands, which are bare in nearly every scan), so an imperfect SMPL-X fit does not dress
-bare skin. The two are summed into one score, smoothed over the mesh (face -> vertex -> face averaging:
-a soft majority over neighbours), and a worn triangle becomes Upper_Clothing on the torso and
+bare skin. The two are summed into one score, smoothed over the mesh (face -> vertex -> face
+averaging: a soft majority over neighbours), and a worn triangle becomes Upper_Clothing on the torso and
 arms, Lower_Clothing on the legs, Left/Right_Shoe on the feet, Hair on the head above the neck,
 Apparel on the hands; a skin triangle keeps the body part. Triangles far off the body (a held
-object, a wide coat) stay undecided (255). It never reads ground truth. What it cannot know:
-a skin-coloured tight top, a held object against the body, socks vs shoes (docs/prelabel.md).
+object, a wide coat) are undecided (255).
+
+That per-triangle answer is then moved onto the scan's own colour edges (``follow_colour``):
+a graph cut on the triangle graph (regions.py, graphcut.py) puts the hem, the collar, the
+hairline and the top of the shoe where the colour changes, a separate mesh piece that is mostly
+one garment becomes that garment, undecided triangles join the class dominating their colour
+region, and each shoe takes one side from the body. The head and hands are then decided by
+region and position (``head_rules``, head.py): facial features are not Hair, glasses and
+headwear are Apparel, a hand is Apparel only when it looks like a glove. It never reads ground
+truth. What it cannot know: docs/prelabel.md.
 
     face_classes = garment_prior(vertices, faces, face_albedo(surface), body)   # F uint8
 """
@@ -182,7 +190,8 @@ def _pairs_area(wv: np.ndarray, wf: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     from .regions import triangle_edges
 
     tri = wv[wf]
-    return triangle_edges(wf, wv)[0], 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return triangle_edges(wf, wv)[0], area
 
 
 def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, body,

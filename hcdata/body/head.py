@@ -1,27 +1,29 @@
 """The head and the hands decided by colour region and position on the body.
 
 Rules on the labels the colour cut left (hcdata.body.regions), all from evidence a scan with a
-body fit has (the body's parts, its head joint and its left-right axis, the scan's albedo):
+body fit has (the body's parts, its head joint and left-right axis, the scan's albedo):
 
-- **Face zone**: the front of the head below the hairline (body geometry: in front of the head
-  joint, below ``hairline`` of the way from the head joint to the top of the body's head, within
-  ``face_half_width`` head radii of the middle: hair falling beside the face is not in it). A triangle there that the prior called Hair is a
-  facial feature (eyebrows, eyes, lips, a painted beard) when it lies on the skin or has the
-  skin's colour -> Face_Neck. Off the skin, by connected piece: wider than ``glasses_width``
-  head radii at eye height and not a blend of hair and skin colour (farther than ``blend_dE``
-  from the Lab segment between them: a soft hairline is a blend) -> glasses (Apparel); hair-coloured and at least ``beard_min`` of the
-  head -> a beard (Hair); else a facial feature such as an eye -> Face_Neck.
+- **Face zone**: the front of the head below the hairline: in front of the head centre by
+  ``front`` head radii, below ``hairline`` of the way from the head joint to the top of the
+  body's head, within ``face_half_width`` radii of the middle (hair falling beside the face,
+  and a beard along the jaw, are outside it).
 - **The hair**: colour regions are the Hair triangles linked by edges of Lab distance <
-  ``link`` (a gradient stays one region, a cap's edge splits it). The hair is the region holding
-  most Hair triangles outside the face zone in a band around the head joint (the nape and sides: under a cap
-  or a helmet it is still hair), else outside the face zone; its median Lab is the hair colour.
+  ``link`` (a gradient stays one region, a cap's edge splits it). The hair is the region
+  holding most Hair triangles outside the face zone in a band around the head joint (the nape
+  and sides: under a cap or a helmet it is still hair); its median Lab is the hair colour.
+- **Facial features**: a face-zone triangle called Hair outside the hair's region is a feature
+  (eyebrows, lips, a painted beard) when it lies on the skin or has the skin's colour ->
+  Face_Neck. Off the skin, by connected piece: wider than ``glasses_width`` head radii at eye
+  height and not a blend of hair and skin colour (farther than ``blend_dE`` from the Lab
+  segment between them: a soft hairline is a blend) -> glasses (Apparel); hair-coloured and at
+  least ``beard_min`` of the head -> a beard (Hair); else a feature such as an eye -> Face_Neck.
 - **Headwear, collars**: Hair triangles outside the hair's region and farther than ``hair_dE``
   from the hair colour, joined by adjacency into regions of at least ``min_region`` of the head
-  (a patterned visor is many colours): above the head joint less ``glasses_drop`` radii and
-  with a median colour outside the natural hair gamut (``hair_gamut``: a blue visor, a red cap;
-  ombre or streaked hair stays Hair), or joined to glasses found in the face zone -> Apparel;
-  below it, smaller than the hair and continuing the colour of the
-  Upper_Clothing it touches -> Upper_Clothing (a collar, a hood); else it stays Hair.
+  (a patterned visor is many colours). Above the head joint less ``glasses_drop`` radii, with
+  a median colour outside the natural hair gamut (``hair_gamut``: a blue visor, a red cap;
+  ombre or streaked hair stays Hair) or joined to glasses found in the face zone -> Apparel.
+  Below it, smaller than the hair and continuing the colour of the Upper_Clothing it touches
+  -> Upper_Clothing (a collar, a hood). Else it stays Hair.
 - **Hands**: a hand's Apparel (a glove) is kept only where it covers at least ``glove_share``
   of that hand and its median colour is farther than ``glove_dE`` from the skin colour;
   otherwise the hand's triangles go back to the hand (a hand in a pocket, a dark fingertip) and
