@@ -272,3 +272,26 @@ def test_one_side_per_shoe_from_the_body_side():
     # a body facing the other way (its left at -x): the sides follow the body, not the world
     out = shoe_sides(labels, centre, pairs, np.zeros(3), np.array([-1.0, 0, 0]))
     assert out.tolist() == [C["Right_Shoe"]] * 2 + [C["Left_Shoe"]] * 2 + [C["Torso"]]
+
+
+def test_coarse_graph_keeps_the_energy_of_cell_constant_labellings():
+    from hcdata.body.regions import _coarsen
+
+    rng = np.random.default_rng(5)
+    n, k = 200, 3
+    centre = rng.random((n, 3))
+    area = rng.random(n) + 0.1
+    k_of = rng.integers(0, k, n)
+    ua = rng.random((n, k)) * 10
+    pairs = np.array([(i, j) for i in range(n) for j in range(i + 1, min(n, i + 4))])
+    w = rng.random(len(pairs)) * 5
+    node, un, pn, wn = _coarsen(centre, area, k_of, ua, pairs, w, 30)
+    assert node.max() + 1 < n  # it did coarsen
+    for _ in range(5):
+        lab_c = rng.integers(0, k, node.max() + 1)
+        lab = lab_c[node]
+        fine = ua[np.arange(n), lab].sum() + w[lab[pairs[:, 0]] != lab[pairs[:, 1]]].sum()
+        coarse = un[np.arange(len(un)), lab_c].sum() + wn[lab_c[pn[:, 0]] != lab_c[pn[:, 1]]].sum()
+        assert np.isclose(fine, coarse)
+    # every cell holds one prior class
+    assert all(len(np.unique(k_of[node == c])) == 1 for c in range(node.max() + 1))

@@ -43,6 +43,8 @@ class RegionParams:
     sigma: float = 6.0  # Lab distance at which an edge counts as a colour edge
     floor: float = 0.02  # weight left on the strongest colour edge
     max_cycles: int = 4
+    cell: float = 0.004  # grid of the class distances (about 4.6 mm at 1.75 m)
+    max_nodes: int = 60_000  # a denser scan is cut on cells of the surface (``_coarsen``)
 
 
 def triangle_edges(faces: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -104,16 +106,30 @@ def decide_pieces(labels: np.ndarray, pairs: np.ndarray, area: np.ndarray, worn:
     return out
 
 
-def _class_distances(centre: np.ndarray, labels: np.ndarray, classes: np.ndarray, reach: float) -> np.ndarray:
-    """F×K distance from each triangle to the nearest triangle of each class (inf past reach)."""
+def _class_distances(centre: np.ndarray, labels: np.ndarray, classes: np.ndarray, reach: float,
+                     cell: float) -> np.ndarray:
+    """F×K distance from each triangle to the nearest triangle of each class (inf past reach),
+    on a grid of side ``cell``: queries from, and targets at, the mean centre of each occupied
+    cell (per class), so a dense scan costs what its surface area does (error < 2 cells)."""
     from scipy.spatial import cKDTree
 
-    out = np.full((len(centre), len(classes)), np.inf)
+    g = np.floor((centre - centre.min(0)) / cell).astype(np.int64)
+    _, q = np.unique(g, axis=0, return_inverse=True)
+    q = q.reshape(-1)
+    nq = int(q.max()) + 1
+    qc = np.zeros((nq, 3))
+    np.add.at(qc, q, centre)
+    qc /= np.bincount(q, minlength=nq)[:, None]
+    out = np.full((nq, len(classes)), np.inf)
     for k, c in enumerate(classes):
         sel = labels == c
-        d, _ = cKDTree(centre[sel]).query(centre, k=1, distance_upper_bound=reach)
-        out[:, k] = d
-    return out
+        cq = np.unique(q[sel])
+        tc = np.zeros((nq, 3))
+        np.add.at(tc, q[sel], centre[sel])
+        tc = tc[cq] / np.bincount(q[sel], minlength=nq)[cq][:, None]
+        out[:, k], _ = cKDTree(tc).query(qc, k=1, distance_upper_bound=reach)
+        out[cq, k] = 0.0  # a cell holding the class is at distance 0 from it
+    return out[q]
 
 
 def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, lab: np.ndarray,
@@ -133,7 +149,7 @@ def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, l
     if len(classes) < 2:
         return labels.copy()
     k_of = np.searchsorted(classes, labels)
-    dist = _class_distances(centre, labels, classes, p.reach)
+    dist = _class_distances(centre, labels, classes, p.reach, p.cell)
     pairs, length = triangle_edges(f, v)
     region = colour_regions(len(f), pairs, lab, p.link)
     share = region_shares(region, k_of, area, len(classes))
@@ -152,17 +168,51 @@ def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, l
     cost[np.arange(len(f)), k_of] = 0.0
     dE = np.linalg.norm(lab[pairs[:, 0]] - lab[pairs[:, 1]], axis=1)
     w = length * p.strength * (np.exp(-dE ** 2 / (2 * p.sigma ** 2)) + p.floor)
-    # integers: one unit of cost on a triangle of median area ~ 100
-    scale = 100.0 / max(float(np.median(area[area > 0])) if (area > 0).any() else 1.0, 1e-12)
-    unary = np.full(cost.shape, FORBID, np.int64)
-    ok = np.isfinite(cost)
-    unary[ok] = np.minimum(np.round((cost * area[:, None] * scale)[ok]), FORBID - 1)
-    unary[np.arange(len(f)), k_of] = 0
-    weights = np.round(w * scale).astype(np.int64)
-    out_k = alpha_expansion(unary.astype(np.int64), pairs, weights, init=k_of, max_cycles=p.max_cycles)
+    ua = cost * area[:, None]  # unary per triangle (inf: not allowed)
+    wa = w
+    node = np.arange(len(f))
+    if len(f) > p.max_nodes:  # dense scan: cut on ~max_nodes cells (same class, ~h x h of surface)
+        node, ua, pairs_n, wa = _coarsen(centre, area, k_of, ua, pairs, w, p.max_nodes)
+        first = np.zeros(int(node.max()) + 1, np.int64)
+        first[node[::-1]] = np.arange(len(node))[::-1]
+        init = k_of[first]
+    else:
+        pairs_n, init = pairs, k_of
+    # integers: one unit of cost on a node of median area ~ 100
+    node_area = np.bincount(node, weights=area)
+    scale = 100.0 / max(float(np.median(node_area[node_area > 0])) if (node_area > 0).any() else 1.0, 1e-12)
+    unary = np.full(ua.shape, FORBID, np.int64)
+    ok = np.isfinite(ua)
+    unary[ok] = np.minimum(np.round(ua[ok] * scale), FORBID - 1)
+    unary[np.arange(len(init)), init] = 0
+    weights = np.round(wa * scale).astype(np.int64)
+    out_k = alpha_expansion(unary, pairs_n, weights, init=init, max_cycles=p.max_cycles)[node]
     if details is not None:
         details.update(pairs=pairs, edge_weights=weights)
     return fill_far(classes[out_k].astype(np.uint8), region, area, p.far_dominant)
+
+
+def _coarsen(centre: np.ndarray, area: np.ndarray, k_of: np.ndarray, ua: np.ndarray, pairs: np.ndarray,
+             w: np.ndarray, max_nodes: int):
+    """Cells of a voxel grid (side h, about max_nodes cells over the surface), split by the
+    prior's class: (cell per triangle, summed unaries, cell pairs, summed weights). The energy of
+    any labelling that is constant on cells is the same on both graphs, so the cut is exact among
+    those; boundaries then follow colour edges to within a cell."""
+    h = np.sqrt(float(area.sum()) / max_nodes)
+    g = np.floor((centre - centre.min(0)) / h).astype(np.int64)
+    key = np.stack([g[:, 0], g[:, 1], g[:, 2], k_of], 1)
+    _, node = np.unique(key, axis=0, return_inverse=True)
+    node = node.reshape(-1)
+    n = int(node.max()) + 1
+    un = np.zeros((n, ua.shape[1]))
+    with np.errstate(invalid="ignore"):
+        np.add.at(un, node, ua)  # inf stays inf: a label one triangle may not take, the cell may not
+    a, b = node[pairs[:, 0]], node[pairs[:, 1]]
+    keep = a != b
+    lo, hi = np.minimum(a[keep], b[keep]), np.maximum(a[keep], b[keep])
+    pk, inv = np.unique(lo * n + hi, return_inverse=True)
+    wn = np.bincount(inv.reshape(-1), weights=w[keep])
+    return node, un, np.stack([pk // n, pk % n], 1), wn
 
 
 def fill_far(labels: np.ndarray, region: np.ndarray, area: np.ndarray, dominant: float) -> np.ndarray:
