@@ -13,9 +13,10 @@ body fit has (the body's parts, its head joint and left-right axis, the scan's a
   and sides: under a cap or a helmet it is still hair); its median Lab is the hair colour.
 - **Facial features**: a face-zone triangle called Hair outside the hair's region is a feature
   (eyebrows, lips, a painted beard) when it lies on the skin or has the skin's colour ->
-  Face_Neck. Off the skin, by connected piece: wider than ``glasses_width`` head radii at eye
-  height and not a blend of hair and skin colour (farther than ``blend_dE`` from the Lab
-  segment between them: a soft hairline is a blend) -> glasses (Apparel); hair-coloured and at
+  Face_Neck. Off the skin, by connected piece: wider than ``glasses_width`` head radii, its mean
+  not below ``glasses_drop`` radii under the head joint, and not a blend of hair and skin
+  colour (farther than ``blend_dE`` from the Lab segment between them: a soft hairline is a
+  blend) -> glasses (Apparel); hair-coloured and at
   least ``beard_min`` of the head -> a beard (Hair); else a feature such as an eye -> Face_Neck.
 - **Headwear, collars**: Hair triangles outside the hair's region and farther than ``hair_dE``
   from the hair colour, joined by adjacency into regions of at least ``min_region`` of the head
