@@ -11,7 +11,8 @@ this tree, recomputed from the scan mesh and the renders' body.npz, timed). Each
 maps are fused over all views through the face_id pass (hcdata.labels.fuse.fuse_maps) and the
 fused labels scored against gt_labels: mIoU per scan, per-class IoU, the five largest
 confusions (true -> predicted, pixels) and the fusion agreement (share of labelled pixels whose
-fused class is the view's own).
+fused class is the view's own). --subdivide N also times the prior on each scan subdivided
+1..N times (the cost on dense scans).
 
 Renders N synthetic humans (hcdata synth: ground truth is their gt_parts.npy, rendered as the
 gt_labels pass), then scores each pre-label source over every chosen view: the body prior
@@ -81,6 +82,8 @@ def main() -> None:
     ap.add_argument("--renders", type=Path, default=None,
                     help="score rendered scans (body + gt_labels) instead of synthetic humans")
     ap.add_argument("--scans", default="", help="with --renders: comma-separated scan ids (default all)")
+    ap.add_argument("--subdivide", type=int, default=0,
+                    help="with --renders: also time the prior on each scan subdivided 1..N times (x4 triangles each)")
     args = ap.parse_args()
     if args.renders is not None:
         from bench_prelabel_renders import run_renders

@@ -36,11 +36,9 @@ def family_iou(cm: np.ndarray) -> dict[str, float]:
     return out
 
 
-def recompute_prior(scan) -> tuple[np.ndarray, float]:
-    """(per-face prior of this tree, seconds) for a rendered scan, from its source mesh + body.npz."""
+def _scan_and_body(scan):
     from hcdata import format as fmt
     from hcdata.body.body import body_from_vertices
-    from hcdata.body.garment import face_albedo, garment_prior
     from hcdata.render.run import _scan_surface
     from hcdata.renders import Normalization
     from hcdata.scans import load_scan_mesh
@@ -52,9 +50,42 @@ def recompute_prior(scan) -> tuple[np.ndarray, float]:
     surf, _ = _scan_surface(mesh, Normalization.from_json(scan.meta["normalization"]))
     z = np.load(scan.path / fmt.BODY_FILE)
     body = body_from_vertices(z["vertices"].astype(np.float64), z["faces"], str(z["kind"]), parts=z["parts"])
+    return surf, body
+
+
+def recompute_prior(scan) -> tuple[np.ndarray, float]:
+    """(per-face prior of this tree, seconds) for a rendered scan, from its source mesh + body.npz."""
+    from hcdata.body.garment import face_albedo, garment_prior
+
+    surf, body = _scan_and_body(scan)
     t0 = time.perf_counter()
     prior = garment_prior(surf.vertices, surf.faces, face_albedo(surf), body, welded_faces=surf.welded_faces)
     return prior, time.perf_counter() - t0
+
+
+def time_subdivided(scan, levels: int) -> None:
+    """Seconds of garment_prior (with and without the colour regions and head rules) on the scan
+    and on it subdivided 1..levels times (trimesh: each triangle -> 4, albedo repeated)."""
+    import trimesh
+
+    from hcdata.body.garment import GarmentParams, face_albedo, garment_prior
+    from hcdata.render.shading import weld
+
+    surf, body = _scan_and_body(scan)
+    v, f, alb = surf.vertices, surf.faces, face_albedo(surf)
+    plain = GarmentParams(follow_colour=False, head_rules=False)
+    for level in range(levels + 1):
+        wf = weld(v, f)
+        t0 = time.perf_counter()
+        garment_prior(v, f, alb, body, welded_faces=wf)
+        t1 = time.perf_counter()
+        garment_prior(v, f, alb, body, welded_faces=wf, params=plain)
+        t2 = time.perf_counter()
+        print(f"  {scan.scan_id} x{4 ** level}: {len(f)} triangles, prior + regions {t1 - t0:.1f} s, "
+              f"per-triangle prior alone {t2 - t1:.1f} s", flush=True)
+        if level < levels:
+            v, f = trimesh.remesh.subdivide(v, f)
+            alb = np.repeat(alb, 4, axis=0)
 
 
 def run_renders(args) -> None:
@@ -96,6 +127,8 @@ def run_renders(args) -> None:
             totals[k] += cm
             res[k] = (cm, kept / max(lab_n, 1))
         rows.append((scan.scan_id, res, secs, surf.n_faces))
+        if args.subdivide:
+            time_subdivided(scan, args.subdivide)
         print(f"{scan.scan_id:<30} stored {miou(iou_table(res['stored'][0])):.3f}  now "
               f"{miou(iou_table(res['now'][0])):.3f}  (fg {miou(iou_table(res['stored'][0]), True):.3f} -> "
               f"{miou(iou_table(res['now'][0]), True):.3f})  agreement {res['now'][1]:.4f}  "
