@@ -220,6 +220,7 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     out = majority_filter(out, wf, p.majority_iters)
     wv = np.zeros((int(wf.max()) + 1, 3))  # welded vertex positions: wv[wf] == v[f]
     wv[wf.ravel()] = v[f].reshape(-1, 3)
+    pairs = None
     if p.follow_colour:
         from .regions import decide_pieces, follow_colour, shoe_sides
 
@@ -232,7 +233,7 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     if p.head_rules:
         from .head import head_and_hands
 
-        out = head_and_hands(out, wv, wf, lab, offset, part, skin_lab, body, p_eff)
+        out = head_and_hands(out, wv, wf, lab, offset, part, skin_lab, body, p_eff, pairs=pairs)
     if details is not None:
         details.update(offset=offset, part=part, colour=colour, score=score, skin_lab=skin_lab)
     return out
