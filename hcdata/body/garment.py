@@ -10,12 +10,20 @@ The body prior alone calls a shirt "Torso". Here every scan triangle is decided 
 
 Offsets count in units of at least three times the fit's own noise (the spread of offsets on
 the hands, which are bare in nearly every scan), so an imperfect SMPL-X fit does not dress
-bare skin. The two are summed into one score, smoothed over the mesh (face -> vertex -> face averaging:
-a soft majority over neighbours), and a worn triangle becomes Upper_Clothing on the torso and
+bare skin. The two are summed into one score, smoothed over the mesh (face -> vertex -> face
+averaging: a soft majority over neighbours), and a worn triangle becomes Upper_Clothing on the torso and
 arms, Lower_Clothing on the legs, Left/Right_Shoe on the feet, Hair on the head above the neck,
 Apparel on the hands; a skin triangle keeps the body part. Triangles far off the body (a held
-object, a wide coat) stay undecided (255). It never reads ground truth. What it cannot know:
-a skin-coloured tight top, a held object against the body, socks vs shoes (docs/prelabel.md).
+object, a wide coat) are undecided (255).
+
+That per-triangle answer is then moved onto the scan's own colour edges (``follow_colour``):
+a graph cut on the triangle graph (regions.py, graphcut.py) puts the hem, the collar, the
+hairline and the top of the shoe where the colour changes, a separate mesh piece that is mostly
+one garment becomes that garment, undecided triangles join the class dominating their colour
+region, and each shoe takes one side from the body. The head and hands are then decided by
+region and position (``head_rules``, head.py): facial features are not Hair, glasses and
+headwear are Apparel, a hand is Apparel only when it looks like a glove. It never reads ground
+truth. What it cannot know: docs/prelabel.md.
 
     face_classes = garment_prior(vertices, faces, face_albedo(surface), body)   # F uint8
 """
@@ -45,6 +53,8 @@ class GarmentParams:
     majority_iters: int = 2  # then each face takes its neighbourhood's most common class
     n_body_samples: int = 200_000
     seed: int = 0
+    follow_colour: bool = True  # move class boundaries onto the scan's colour edges (regions.py)
+    head_rules: bool = True  # hair / face / headwear / glasses and gloves by region (head.py)
 
 
 _UPPER = ("Torso", "Left_Upper_Arm", "Right_Upper_Arm", "Left_Lower_Arm", "Right_Lower_Arm")
@@ -65,6 +75,10 @@ def _worn_class_table() -> np.ndarray:
 
 
 WORN_CLASS = _worn_class_table()
+WORN_CLASSES = np.array([C[n] for n in ("Upper_Clothing", "Lower_Clothing", "Left_Shoe", "Right_Shoe",
+                                        "Hair", "Apparel")], np.uint8)
+SKIN_CLASSES = np.array(sorted({C[n] for n in _UPPER + _LOWER} | {C[n] for n in (
+    "Face_Neck", "Left_Hand", "Right_Hand", "Left_Foot", "Right_Foot")}), np.uint8)
 
 
 def face_albedo(surface) -> np.ndarray:
@@ -161,6 +175,25 @@ def skin_colour(lab: np.ndarray, offset: np.ndarray, part: np.ndarray, p: Garmen
     return np.median(lab[sure], axis=0)
 
 
+def left_axis(body) -> np.ndarray:
+    """The body's right-to-left unit axis: the mean of its Left_* part vertices minus the Right_*."""
+    bv, parts = np.asarray(body.vertices, np.float64), np.asarray(body.parts)
+    left = np.isin(parts, [C[n] for n in ("Left_Upper_Arm", "Left_Upper_Leg", "Left_Lower_Leg")])
+    right = np.isin(parts, [C[n] for n in ("Right_Upper_Arm", "Right_Upper_Leg", "Right_Lower_Leg")])
+    if not left.any() or not right.any():
+        return np.array([1.0, 0.0, 0.0])
+    d = bv[left].mean(0) - bv[right].mean(0)
+    return d / max(np.linalg.norm(d), 1e-12)
+
+
+def _pairs_area(wv: np.ndarray, wf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    from .regions import triangle_edges
+
+    tri = wv[wf]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return triangle_edges(wf, wv)[0], area
+
+
 def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, body,
                   welded_faces: np.ndarray | None = None, params: GarmentParams | None = None,
                   details: dict | None = None) -> np.ndarray:
@@ -174,8 +207,8 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     noise = fit_noise(offset, part)
     p_eff = replace(p, offset_scale=max(p.offset_scale, p.noise_factor * noise),
                     skin_offset=max(p.skin_offset, 2.0 * noise))
-    skin = skin_colour(lab, offset, part, p_eff)
-    colour = np.linalg.norm(lab - skin, axis=1)
+    skin_lab = skin_colour(lab, offset, part, p_eff)
+    colour = np.linalg.norm(lab - skin_lab, axis=1)
     score = np.clip(offset / p_eff.offset_scale, -2.0, 4.0) + np.clip(colour / p.colour_scale, 0.0, 4.0)
     score = _smooth_faces(score, f if welded_faces is None else welded_faces, p.smooth_iters)
     worn = score > p.threshold
@@ -183,7 +216,24 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     collar = worn & (part == C["Face_Neck"]) & (centre[:, 1] < body.joints["neck"][1])
     out[collar] = C["Upper_Clothing"]
     out[offset > p.far] = IGNORE
-    out = majority_filter(out, f if welded_faces is None else welded_faces, p.majority_iters)
+    wf = f if welded_faces is None else np.asarray(welded_faces, np.int64)
+    out = majority_filter(out, wf, p.majority_iters)
+    wv = np.zeros((int(wf.max()) + 1, 3))  # welded vertex positions: wv[wf] == v[f]
+    wv[wf.ravel()] = v[f].reshape(-1, 3)
+    pairs = None
+    if p.follow_colour:
+        from .regions import decide_pieces, follow_colour, shoe_sides
+
+        classes = np.unique(out)
+        skin = np.isin(classes, SKIN_CLASSES)
+        out = follow_colour(out, wv, wf, lab, np.abs(score - p.threshold), skin[:, None] != skin[None, :])
+        pairs, area = _pairs_area(wv, wf)
+        out = decide_pieces(out, pairs, area, WORN_CLASSES)
+        out = shoe_sides(out, centre, pairs, np.asarray(body.joints["pelvis"], np.float64), left_axis(body))
+    if p.head_rules:
+        from .head import head_and_hands
+
+        out = head_and_hands(out, wv, wf, lab, offset, part, skin_lab, body, p_eff, pairs=pairs)
     if details is not None:
-        details.update(offset=offset, part=part, colour=colour, score=score, skin_lab=skin)
+        details.update(offset=offset, part=part, colour=colour, score=score, skin_lab=skin_lab)
     return out
