@@ -20,6 +20,8 @@ from hcdata.classes import IGNORE, body_prior_labels
 
 from annotate.engines import Prediction
 from annotate.engines.choice import choose
+from annotate.state import edits
+from annotate.state.edits import grown_box
 
 
 class _LRU(OrderedDict):
@@ -90,15 +92,16 @@ def prompt_chain(pts: list[dict]) -> tuple:
 
 def chain_inputs(chain: tuple, lifted=None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """coords N×2, labels N (1/0) and the latest box (or None) of a chain; a lifted element
-    ("lift", view, digest) stands for its sampled points (``lifted(el)`` gives them)."""
+    ("lift", view, digest) or a pre-label head ("pre", cls) stands for its sampled points
+    (``lifted(el)`` gives them)."""
     pts = []
     box = None  # the latest box: a box prompt, or a lifted mask's box
     for c in chain:
-        if c[0] == "lift":
+        if c[0] in ("lift", "pre"):
             lp = lifted(c)
             pts.extend((x, y, True) for x, y in lp.points)
-            if lp.box is not None:
-                box = np.asarray(lp.box, np.float64)
+            if lp.box is not None:  # a pre-label box grows to hold the clicks (edits.py)
+                box = grown_box(lp.box, chain) if c[0] == "pre" else np.asarray(lp.box, np.float64)
         elif c[0] == "box":
             box = np.array(c[1:], np.float64)
         else:
@@ -163,6 +166,8 @@ class Composer:
         self.last_share: dict[str, float] = {}  # labelled share per view, as last composed
         self._chains = _LRU(4096)  # (view, point ids) -> chain: prompts never change in place
         self._groups: dict[str, list] = {}  # view -> objects(view), until its prompts change
+        self._removal_cands = _LRU(self.OBJECT_PREFIXES)  # (view, x, y) -> candidate Crops
+        self._removals = _LRU(self.OBJECT_PREFIXES)  # (view, x, y, keep) -> Crop
 
     def plain_chain(self, view: str, pts: list[dict]) -> tuple:
         """prompt_chain, memoized on the points' ids (a stored prompt is never mutated)."""
@@ -193,18 +198,24 @@ class Composer:
         """The object's prediction: SAM is run along the click chain, feeding each step's
         low-res mask into the next (one decoder call per new click; prefixes are cached, and
         ``known``, the object's previous result, is a prefix too)."""
-        chain = self.chain_of(view, pts)
-        if not any(c[0] in ("box", "lift") or c[2] for c in chain):
+        chain = self.object_chain(view, pts)
+        if not any(c[0] in ("box", "lift", "pre") or c[2] for c in chain):
             return None
         emb = self.embedding(view)
         region = self.pixels(view)["alpha"]
 
         def lifted(el):
-            return self.lift_prompt(view, el)
+            return self.pre_prompt(view, el[1]) if el[0] == "pre" else self.lift_prompt(view, el)
+
+        keep = tuple((c[0], c[1]) for c in chain if c[0] not in ("pre", "lift", "box") and c[2])
+
+        def removal(x, y):
+            return self.removal_at(view, x, y, keep)
 
         if self.engine.family == "classical":
             coords, labels, box = chain_inputs(chain, lifted)
-            return self.engine.predict(emb, coords, labels, None, region, box=box)
+            pred = self.engine.predict(emb, coords, labels, None, region, box=box)
+            return edits.edited(pred, chain, removal, region)
         start, low = 0, None
         for i in range(len(chain) - 1, 0, -1):
             if known is not None and known.low is not None and known.chain == chain[:i]:
@@ -214,6 +225,8 @@ class Composer:
             if low is not None:
                 start = i
                 break
+        if start == 0 and chain[0][0] == "pre":  # the pre-label region is the first mask prompt
+            start, low = 1, lifted(chain[0]).mask_input
         for i in range(start, len(chain)):
             coords, labels, box = chain_inputs(chain[: i + 1], lifted)
             if i == 0 and chain[0][0] == "lift":  # the source's projected mask as SAM's mask prompt
@@ -226,12 +239,48 @@ class Composer:
                 pred = with_projection(pred, lifted(chain[0]), region)
             low = pred.low_res[pred.best].copy()  # not a view: it would pin all K candidates
             self._low.put((view, chain[: i + 1]), low)
-        return pred
+        return edits.edited(pred, chain, removal, region)
+
+    def object_chain(self, view: str, pts: list[dict]) -> tuple:
+        """The object's chain: its prompts (lifted entries resolved), headed by ("pre", cls) when
+        it is object 0 of a class the pre-labels hold and its first entry is a click (edits.py)."""
+        chain = self.chain_of(view, pts)
+        if (pts and "lift" not in pts[0] and int(pts[0].get("object", 0)) == 0
+                and self.pre_prompt(view, int(pts[0]["class"])) is not None):
+            return (("pre", int(pts[0]["class"])),) + chain
+        return chain
+
+    def pre_prompt(self, view: str, cls: int):
+        """The pre-label region of ``cls`` in the view as a mask prompt (None: too small; none
+        without the pre-label layer)."""
+        px = self.pixels(view)
+        pre = px.setdefault("pre", {})
+        if cls not in pre:
+            region = (self.base_labels(view) == cls) & px["alpha"] if self.use_prior else None
+            pre[cls] = None if region is None else edits.pre_prompt(region, px["alpha"], self.engine.family)
+        return pre[cls]
+
+    def removal_at(self, view: str, x: float, y: float, keep: tuple) -> np.ndarray:
+        """The region a negative click at (x, y) removes (edits.removal_region): one decoder
+        call per point, cached."""
+        pkey = (view, round(float(x), 3), round(float(y), 3))
+        hit = self._removals.get(pkey + (keep,))
+        if hit is None:
+            cands = self._removal_cands.get(pkey)
+            px = self.pixels(view)
+            if cands is None:
+                pred = self.engine.predict(self.embedding(view), np.array([[x, y]], np.float64),
+                                           np.ones(1, np.float32), None, px["alpha"])
+                cands = [Crop(pred.mask(i)) for i in range(pred.n)]
+                self._removal_cands.put(pkey, cands)
+            hit = Crop(edits.removal_region((c.full() for c in cands), x, y, keep, px["alpha"]))
+            self._removals.put(pkey + (keep,), hit)
+        return hit.full()
 
     def object_masks(self, view: str, key: str, pts: list[dict], idx: int | None) -> ObjectMasks | None:
         """The object's cached result, recomputed only when its chain changed (or a candidate
         not made yet is asked for: one decoder call through the prefix cache)."""
-        chain = self.chain_of(view, pts)
+        chain = self.object_chain(view, pts)
         ent = self._objects.get((view, key))
         if ent is None or ent.chain != chain:
             ent = self._recent.get((view, key, chain))
@@ -308,18 +357,57 @@ class Composer:
             m = px["alpha"] & (warped != IGNORE)
             lab[m] = warped[m]
         base = lab.copy()
-        for _key, cls, crop, _i, _n in self.mask_crops(view):
+        crops = self.mask_crops(view)
+        pre = self.base_labels(view)
+        for key, cls, crop, _i, _n in crops:  # an object that started from the pre-labels owns them
+            ent = self._objects.get((view, key))
+            if ent is not None and ent.chain and ent.chain[0][0] == "pre":
+                gone = (pre == cls) & (lab == cls)
+                crop.window(gone)[...] &= ~crop.m
+                lab[gone] = IGNORE  # docs/annotate.md: the layer beneath, else unlabelled
+        for _key, cls, crop, _i, _n in crops:
             crop.window(lab)[crop.m] = cls  # masks are already clipped to alpha
         for s in vs["strokes"]:
-            if "lift" in s:  # a stroke of another view, seen through the surface
-                crop = self.lifted_stroke_crop(view, s)
-                if crop is None:
-                    continue
-            else:
-                crop = self.stroke_crop(view, s, lab.shape)  # clipped to alpha
+            crop = self._stroke_crop_any(view, s, lab.shape)
+            if crop is None:
+                continue
             win = crop.window(lab)
             win[crop.m] = crop.window(base)[crop.m] if s["class"] is None else s["class"]
+        self._keep_promises(view, lab, base, crops)
         return lab
+
+    def _stroke_crop_any(self, view: str, s: dict, shape):
+        if "lift" in s:  # a stroke of another view, seen through the surface
+            return self.lifted_stroke_crop(view, s)
+        return self.stroke_crop(view, s, shape)  # clipped to alpha
+
+    def _keep_promises(self, view: str, lab: np.ndarray, under: np.ndarray, crops) -> None:
+        """Every own click keeps its promise in the composed map (edits.keep_promises)."""
+        by_key = {k: c for k, _cls, c, _i, _n in crops}
+        objs = dict(self.objects(view))
+
+        def key_of(p):
+            return self.object_key(p["class"], p.get("object", 0))
+
+        def object_mask(p):
+            c = by_key.get(key_of(p))
+            return None if c is None else c.full()
+
+        def removal(p):
+            ent = self._objects.get((view, key_of(p)))
+            chain = ent.chain if ent is not None else self.object_chain(view, objs.get(key_of(p), []))
+            keep = tuple((c[0], c[1]) for c in chain if c[0] not in ("pre", "lift", "box") and c[2])
+            return self.removal_at(view, p["x"], p["y"], keep)
+
+        def covers(s, iy, ix):
+            c = self._stroke_crop_any(view, s, lab.shape)
+            if c is None:
+                return False
+            h, w = c.m.shape
+            return c.y0 <= iy < c.y0 + h and c.x0 <= ix < c.x0 + w and bool(c.m[iy - c.y0, ix - c.x0])
+
+        vs = self.state["views"][view]
+        edits.keep_promises(lab, under, vs["points"], vs["strokes"], object_mask, removal, covers)
 
     def own_labels(self, view: str) -> np.ndarray:
         with self.lock:

@@ -1,0 +1,161 @@
+"""Pre-labels as editable starting masks, and what a click guarantees (issue 26).
+
+What the annotator sees as class C in a view is one editable object: the pre-label region of C
+(layer 2 of compose.py) is the starting mask of object (C, 0). Its first click prompts SAM with
+that region (a ``("pre", C)`` element heading the object's chain: the region's interior-most
+point, its box, grown to hold the later positive clicks, and the region as ``mask_input``), and
+the object's mask then *replaces* the region: pre-label pixels of C the object no longer covers
+fall back to the layer beneath (the propagated prior where it labels them) or to unlabelled (255).
+
+A click is a promise about its pixel, kept whatever SAM answers:
+
+* a **negative** click for C removes C around the point: the removal region is SAM's segment of
+  the thing under the point (its single-point candidates, the largest that holds the point, holds
+  none of the object's positive points and covers at most ``MAX_REMOVE_SHARE`` of the person),
+  plus a disc of radius ``R_MIN`` of the image's long side; it is taken out of the object's mask (SAM's answer and the
+  pre-label region alike, since the region is part of the object), and, in the composed map, out
+  of whatever else still shows C there (the propagated prior, another object of C, an older stroke);
+* a **positive** click for C gives its pixel class C: when SAM's mask misses the point, a disc
+  of radius ``R_MIN`` around it joins the mask; when an object above C covers it, C's mask shows
+  through in the connected part of the overlap that holds the point.
+
+Points are kept in the order they were made (ids count up across points and strokes): a later
+click or stroke on the same pixel wins.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from hcdata.classes import IGNORE
+
+from annotate.engines import Prediction
+from annotate.views import surface
+
+R_MIN = 0.005  # of the image's long side (2.6 px at 512²): the least a click changes around it
+MAX_REMOVE_SHARE = 0.5  # a removal candidate covering more of the person is the person
+MIN_REGION = surface.MIN_PIXELS  # a pre-label region smaller than this starts no object
+BOX_MARGIN = 8.0  # px around a positive click outside the pre-label box
+
+
+def id_number(pid) -> int:
+    """The counter behind an id ("p12", "s13"): the order edits were made in (-1 if none)."""
+    s = str(pid or "")
+    digits = s[len(s.rstrip("0123456789")):]
+    return int(digits) if digits else -1
+
+
+def disc(shape, x: float, y: float, r: float | None = None) -> np.ndarray:
+    """Pixels whose centres lie within r of (x, y) (default R_MIN of the long side, at least
+    the pixel itself)."""
+    h, w = shape
+    r = max(0.5, R_MIN * max(h, w)) if r is None else r
+    yy, xx = np.ogrid[:h, :w]
+    return (xx + 0.5 - x) ** 2 + (yy + 0.5 - y) ** 2 <= r * r
+
+
+def pixel_of(shape, x: float, y: float) -> tuple[int, int]:
+    h, w = shape
+    return min(max(int(np.floor(y)), 0), h - 1), min(max(int(np.floor(x)), 0), w - 1)
+
+
+def pre_prompt(region: np.ndarray, alpha: np.ndarray, family: str) -> surface.MaskPrompt | None:
+    """The pre-label region of a class as the head of its object's chain (None: too small)."""
+    if int(region.sum()) < MIN_REGION:
+        return None
+    lp = surface.prompt_from_projection(region, alpha, family)
+    return None if lp.empty else lp
+
+
+def grown_box(box, chain) -> np.ndarray:
+    """A pre-label box grown to hold the chain's positive clicks (a click that extends the class
+    beyond its pre-label region must not be cut off by the region's box)."""
+    b = np.asarray(box, np.float64).copy()
+    for c in chain:
+        if c[0] in ("pre", "lift", "box") or not c[2]:
+            continue
+        b[0], b[1] = min(b[0], c[0] - BOX_MARGIN), min(b[1], c[1] - BOX_MARGIN)
+        b[2], b[3] = max(b[2], c[0] + BOX_MARGIN), max(b[3], c[1] + BOX_MARGIN)
+    return b
+
+
+def removal_region(candidates, x: float, y: float, keep, alpha: np.ndarray) -> np.ndarray:
+    """What a negative click at (x, y) takes away: of ``candidates`` (the engine's masks for a
+    single positive point there), the largest that holds the point, none of ``keep`` (the
+    object's positive points, (x, y) pairs) and at most MAX_REMOVE_SHARE of the person; plus a
+    disc of R_MIN."""
+    shape = alpha.shape
+    iy, ix = pixel_of(shape, x, y)
+    keep_px = [pixel_of(shape, kx, ky) for kx, ky in keep]
+    cap = MAX_REMOVE_SHARE * max(int(alpha.sum()), 1)
+    best, best_n = None, 0
+    for cand in candidates:
+        m = cand & alpha
+        n = int(m.sum())
+        if not m[iy, ix] or n > cap or n <= best_n or any(m[a, b] for a, b in keep_px):
+            continue
+        best, best_n = m, n
+    out = disc(shape, x, y)
+    if best is not None:
+        out |= best
+    for a, b in keep_px:  # a disc never takes a positive point's pixel either
+        out[a, b] = False
+    return out & alpha
+
+
+def edit_mask(mask: np.ndarray, chain: tuple, removal, alpha: np.ndarray) -> np.ndarray:
+    """An object's mask with its clicks' promises kept, in chain order: a negative click's
+    removal region out, a positive click's pixel in (a disc of R_MIN when SAM missed it)."""
+    m = mask & alpha
+    for c in chain:
+        if c[0] in ("pre", "lift", "box"):
+            continue
+        x, y, positive = c
+        iy, ix = pixel_of(m.shape, x, y)
+        if positive:
+            if not m[iy, ix]:
+                m = m | (disc(m.shape, x, y) & alpha)
+        else:
+            m = m & ~removal(x, y)
+    return m
+
+
+def edited(pred: Prediction, chain: tuple, removal, alpha: np.ndarray) -> Prediction:
+    """``pred`` with every candidate passed through edit_mask (the chain's logits unchanged: the
+    next click continues from SAM's own answer; the promises are re-applied on top)."""
+    if not any(c[0] not in ("pre", "lift", "box") for c in chain):
+        return pred
+    return Prediction(None, pred.scores, pred.low_res, pred.best,
+                      make=lambda i: edit_mask(pred.mask(i), chain, removal, alpha), n=pred.n)
+
+
+def keep_promises(lab: np.ndarray, under: np.ndarray, points: list[dict], strokes: list[dict],
+                  object_mask, removal, stroke_covers) -> None:
+    """The composed map (in place) with every own click's promise kept, oldest first, unless a
+    later stroke covers its pixel. ``under``: layers 1-3 (what a removed pixel falls back to
+    where it is another class); ``object_mask(point)``: the mask of the point's object (or None);
+    ``removal(point)``: a negative click's removal region; ``stroke_covers(stroke, iy, ix)``."""
+    later_strokes = sorted(((id_number(s.get("id")), s) for s in strokes), key=lambda t: t[0])
+    for p in points:
+        if "lift" in p or "box" in p:
+            continue
+        cls = int(p["class"])
+        iy, ix = pixel_of(lab.shape, p["x"], p["y"])
+        if bool(p["positive"]) == (lab[iy, ix] == cls):
+            continue
+        n = id_number(p.get("id"))
+        if any(k > n and stroke_covers(s, iy, ix) for k, s in later_strokes):
+            continue
+        if p["positive"]:
+            m = object_mask(p)
+            hidden = (m & (lab != cls)) if m is not None else None
+            if hidden is None or not hidden[iy, ix]:
+                lab[iy, ix] = cls
+                continue
+            _n, comp = cv2.connectedComponents(hidden.astype(np.uint8), connectivity=4)
+            lab[comp == comp[iy, ix]] = cls
+        else:
+            shows = lab == cls
+            gone = removal(p) & shows
+            gone[iy, ix] = True
+            lab[gone] = np.where(under[gone] != cls, under[gone], IGNORE)

@@ -1,0 +1,133 @@
+"""Pre-labels as editable starting masks (annotate/state/edits.py, issue 26), on the toy scan with
+the tests' tiny SAM-shaped decoder: its masks are discs around positive points (and the box),
+cut by discs around negative points, so every expected pixel below is computed by hand from
+the fixture's radii (tests/_annot_fixtures.py), not by the code under test."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import _annot_fixtures as F  # noqa: E402
+
+from annotate.engines.sam_onnx import OnnxSamEngine  # noqa: E402
+from annotate.session import Annotation  # noqa: E402
+from hcdata.classes import CLASS_ID, IGNORE  # noqa: E402
+
+HAIR, UPPER = CLASS_ID["Hair"], CLASS_ID["Upper_Clothing"]
+V = "full_000"
+HAT_CLICK = (47.5, 11.5)  # on the hat sphere (rows 8-15 at 96²)
+COLLAR_CLICK = (47.5, 38.5)  # on the torso, just under the head
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    return F.export_tiny_sam(tmp_path_factory.mktemp("m"))
+
+
+class Spy(OnnxSamEngine):
+    """The engine, recording each decoder call's prompts."""
+
+    def __init__(self, *a):
+        super().__init__(*a)
+        self.calls = []
+
+    def predict(self, emb, coords, labels, mask_input=None, region=None, box=None):
+        self.calls.append((np.array(coords), np.array(labels), None if mask_input is None
+                           else np.array(mask_input), box))
+        return super().predict(emb, coords, labels, mask_input, region, box=box)
+
+
+def collar_scan(tmp_path, models, spy=False):
+    """The toy scan with pre-labels that call the hat and a collar band of the torso Hair
+    (what the garment prior did on the RenderPeople scan of issue 26)."""
+    scan = F.make_toy_scan(tmp_path / "renders")
+    ann = Annotation(scan, (Spy if spy else OnnxSamEngine)(*models), autosave=False, resume=False)
+    px = ann.pixels(V)
+    a, parts = px["alpha"], px["parts"]
+    pre = np.where(a, parts, 0).astype(np.uint8)
+    band = np.zeros_like(a)
+    band[36:42, :] = True
+    band &= a & (parts == F.TORSO)
+    pre[a & (parts == 255)] = HAIR
+    pre[band] = HAIR
+    for v in ann.views:
+        ann.prelabels[v] = pre if v == V else np.where(ann.pixels(v)["alpha"], ann.pixels(v)["parts"], 0).astype(np.uint8)
+    return ann, band
+
+
+def test_negative_click_removes_prelabel_region_around_it(tmp_path, models):
+    """The collar case: pre-label Hair on a band of the shirt, a positive Hair click on the head,
+    then a negative Hair click on the band: the band's Hair goes around the point (more than a
+    handful of pixels), not just what SAM's mask held there."""
+    ann, band = collar_scan(tmp_path, models)
+    assert (ann.labels(V)[band] == HAIR).all()
+    ann.click(V, *HAT_CLICK, True, HAIR)
+    before = int((ann.labels(V)[band] == HAIR).sum())
+    ann.click(V, *COLLAR_CLICK, False, HAIR)
+    lab = ann.labels(V)
+    # the removal region: the largest single-point candidate at the negative point (radius 72
+    # in the 1024 frame) that does not hold the positive hat click
+    removed = F.expected_disc(96, 96, *COLLAR_CLICK, F.RADII[3]) & band
+    assert removed.sum() > 40
+    assert not (lab[removed] == HAIR).any()
+    after = int((lab[band] == HAIR).sum())
+    assert before - after >= int(removed.sum())
+    # what it gave up is unlabelled (the pre-labels held Hair there and nothing lies beneath)
+    assert (lab[removed] == IGNORE).all()
+    # the positive click's pixel keeps its class
+    assert lab[int(HAT_CLICK[1]), int(HAT_CLICK[0])] == HAIR
+
+
+def test_positive_click_prompts_with_prelabel_region(tmp_path, models):
+    """The first click on a class the pre-labels hold is decoded with the class's region as the
+    mask prompt (+ on it, − on the rest of the person, 256² over the 1024 frame) and its box."""
+    ann, band = collar_scan(tmp_path, models, spy=True)
+    ann.embedding(V)
+    ann.engine.calls.clear()
+    ann.click(V, *HAT_CLICK, True, HAIR, propagate=False)
+    ann.labels(V)
+    coords, labels, mi, box = ann.engine.calls[0]
+    assert mi is not None and box is not None
+    s = 1024 / 96 / 4  # image px -> low-res cells
+    hat_cell = mi[int(11.5 * s), int(47.5 * s)]
+    band_cell = mi[int(38.5 * s), int(47.5 * s)]
+    face_cell = mi[int(25.5 * s), int(47.5 * s)]  # the head sphere: Face_Neck in the pre-labels
+    assert hat_cell > 0 and band_cell > 0 and face_cell < 0
+    assert [47.5, 11.5] in coords.tolist() and labels[-1] == 1
+    # the box holds the pre-label region (hat rows 8.., band rows ..41)
+    assert box[1] <= 8 and box[3] >= 42
+
+
+def test_click_promises_hold_after_every_click(tmp_path, models):
+    """After any click, the clicked pixel has the clicked class when positive and does not when
+    negative (whatever the decoder answered, whatever lies above), seeded random clicks over
+    four classes, strokes among them."""
+    ann, _band = collar_scan(tmp_path, models)
+    a = ann.pixels(V)["alpha"]
+    ys, xs = np.nonzero(a)
+    rng = np.random.default_rng(5)
+    classes = [HAIR, F.TORSO, F.HEAD, UPPER]
+    for i in range(24):
+        k = int(rng.integers(len(ys)))
+        x, y = xs[k] + 0.5, ys[k] + 0.5
+        cls = classes[int(rng.integers(len(classes)))]
+        positive = bool(rng.random() < 0.6)
+        if i % 7 == 3:  # a stroke of another class right where the next click lands
+            ann.stroke(V, classes[(classes.index(cls) + 1) % 4], 3.0, [[x - 2, y], [x + 2, y]])
+        ann.click(V, x, y, positive, cls)
+        lab = ann.labels(V)
+        got = lab[int(y), int(x)]
+        assert (got == cls) == positive, (i, x, y, cls, positive, got)
+
+
+def test_later_stroke_wins_over_click(tmp_path, models):
+    """A stroke made after a click, over its pixel, is the newer word: the click does not
+    override it."""
+    ann, _band = collar_scan(tmp_path, models)
+    ann.click(V, 47.5, 60.5, True, F.TORSO, propagate=False)
+    ann.stroke(V, UPPER, 2.0, [[46.5, 60.5], [48.5, 60.5]], lift=False)
+    assert ann.labels(V)[60, 47] == UPPER
