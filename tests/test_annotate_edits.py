@@ -59,7 +59,7 @@ def collar_scan(tmp_path, models, spy=False):
     return ann, band
 
 
-def test_negative_click_removes_prelabel_region_around_it(tmp_path, models):
+def test_negative_click_removes_prelabel_region_around_it(tmp_path, models, seeding):
     """The collar case: pre-label Hair on a band of the shirt, a positive Hair click on the head,
     then a negative Hair click on the band: the band's Hair goes around the point (more than a
     handful of pixels), not just what SAM's mask held there."""
@@ -82,9 +82,21 @@ def test_negative_click_removes_prelabel_region_around_it(tmp_path, models):
     assert lab[int(HAT_CLICK[1]), int(HAT_CLICK[0])] == HAIR
 
 
-def test_positive_click_prompts_with_prelabel_region(tmp_path, models):
-    """The first click on a class the pre-labels hold is decoded with the class's region as the
-    mask prompt (+ on it, − on the rest of the person, 256² over the 1024 frame) and its box."""
+@pytest.fixture(params=[False, True], ids=["added", "seeded"])
+def seeding(request, monkeypatch):
+    from annotate.state import edits
+
+    monkeypatch.setattr(edits, "SEED_WITH_PRELABEL", request.param)
+    return request.param
+
+
+def test_positive_click_prompts_with_prelabel_region(tmp_path, models, monkeypatch):
+    """Seeded: the first click on a class the pre-labels hold is decoded with the class's region
+    as the mask prompt (+ on it, − on the rest of the person, 256² over the 1024 frame) and its
+    box; and the object then owns the region."""
+    from annotate.state import edits
+
+    monkeypatch.setattr(edits, "SEED_WITH_PRELABEL", True)
     ann, band = collar_scan(tmp_path, models, spy=True)
     ann.embedding(V)
     ann.engine.calls.clear()
@@ -102,7 +114,7 @@ def test_positive_click_prompts_with_prelabel_region(tmp_path, models):
     assert box[1] <= 8 and box[3] >= 42
 
 
-def test_click_promises_hold_after_every_click(tmp_path, models):
+def test_click_promises_hold_after_every_click(tmp_path, models, seeding):
     """After any click, the clicked pixel has the clicked class when positive and does not when
     negative (whatever the decoder answered, whatever lies above), seeded random clicks over
     four classes, strokes among them."""

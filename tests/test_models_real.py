@@ -44,7 +44,7 @@ def test_installed_mobile_sam_segments_a_photo():
 
 
 def test_installed_mobile_sam_labels_the_toy_scan_through_the_session(tmp_path):
-    """The scan-level annotator (annotate/simulate_session.py) with the real model on the tests'
+    """The scan-level annotator (annotate/simulate/oracle.py) with the real model on the tests'
     textured toy scan, 4 views at 128², no prior: a per-image tool gets every sphere; the tool's
     defaults (masks lifted, here through depth: the toy has no face_id pass) never undo into a
     worse scan. Measured when written: 1.0 and 0.79 after 15 clicks."""
@@ -57,7 +57,7 @@ def test_installed_mobile_sam_labels_the_toy_scan_through_the_session(tmp_path):
 
     from annotate.engines import OnnxSamEngine
     from annotate.session import Annotation
-    from annotate.simulate_session import simulate_session
+    from annotate.simulate import simulate_session
 
     m = _model()
     curves = {}

@@ -1,4 +1,4 @@
-"""The scan-level annotator (annotate/simulate_session.py): its gains against the mIoU recomputed
+"""The scan-level annotators (annotate/simulate/: the gain oracle, the plain annotator): its gains against the mIoU recomputed
 from scratch, its click rule on masks with known interior points, and a run through the real
 session on the toy scan."""
 from __future__ import annotations
@@ -15,14 +15,8 @@ import _annot_fixtures as F  # noqa: E402
 
 from annotate.engines import OnnxSamEngine  # noqa: E402
 from annotate.session import Annotation  # noqa: E402
-from annotate.simulate_session import (  # noqa: E402
-    Truth,
-    _regions,
-    confusion,
-    miou,
-    next_scan_click,
-    simulate_session,
-)
+from annotate.simulate import Truth, confusion, miou, simulate_session  # noqa: E402
+from annotate.simulate.oracle import _regions, next_scan_click  # noqa: E402
 from hcdata.classes import CLASS_ID, IGNORE  # noqa: E402
 
 
@@ -179,7 +173,7 @@ class OverreachingSession(FakeAnn):
 
 
 def test_a_click_that_makes_the_scan_worse_is_undone_and_the_class_given_up():
-    from annotate.simulate_session import GIVE_UP
+    from annotate.simulate.oracle import GIVE_UP
 
     gt = np.full((12, 12), 1, np.uint8)
     for y in (0, 4, 8):
@@ -199,7 +193,7 @@ def test_a_click_that_makes_the_scan_worse_is_undone_and_the_class_given_up():
 
 
 def test_stroke_over_a_band_covers_it_with_the_tools_own_brush():
-    from annotate.simulate_session import stroke_over
+    from annotate.simulate.oracle import stroke_over
     from annotate.state.compose import stroke_mask
 
     band = np.zeros((16, 40), bool)
@@ -224,7 +218,8 @@ class BrushSession(OverreachingSession):
 
 
 def test_a_class_given_up_on_clicks_is_painted_with_the_brush():
-    from annotate.simulate_session import GIVE_UP, ScanStroke
+    from annotate.simulate import ScanStroke
+    from annotate.simulate.oracle import GIVE_UP
 
     gt = np.full((12, 12), 1, np.uint8)
     for y in (0, 4, 8):
@@ -236,3 +231,52 @@ def test_a_class_given_up_on_clicks_is_painted_with_the_brush():
     assert kinds == [False] * GIVE_UP + [True] * 3  # clicks undone, then one stroke per square
     assert run.strokes == 3 and run.curve[-1] == 1.0 and s.strokes_lifted
     assert run.noc(0.99, 10) == GIVE_UP + 3
+
+
+def _fake_ann(views, points=None):
+    return types.SimpleNamespace(views=views, state={"views": {v: {"points": (points or {}).get(v, [])}
+                                                               for v in views}})
+
+
+def test_plain_annotator_clicks_the_largest_4_connected_wrong_region():
+    """Two diagonal 5×5 squares touching at a corner are one region 8-connected (50 px) but two
+    4-connected (25 each); a 6×6 square (36 px) in the second view is then the largest: the
+    click lands on its interior-most pixel (hand: the centre 2×2 block's first pixel, row-major)."""
+    from annotate.simulate.plain import PlainAnnotator
+
+    gt = {v: np.zeros((20, 20), np.uint8) for v in ("a", "b")}
+    lab = {v: np.zeros((20, 20), np.uint8) for v in ("a", "b")}
+    gt["a"][2:7, 2:7] = 5
+    gt["a"][7:12, 7:12] = 5
+    gt["b"][10:16, 3:9] = 7
+    truth = Truth.from_maps(gt, {v: np.ones((20, 20), bool) for v in gt})
+    c = PlainAnnotator().next(_fake_ann(["a", "b"]), truth, lab)
+    assert (c.view, c.cls, c.positive) == ("b", 7, True)
+    assert (c.x, c.y) == (5.5, 12.5)  # pixel (row 12, col 5): first of the centre block
+
+
+def test_plain_annotator_negative_where_the_shown_class_was_clicked_in_that_view():
+    """The region shows class 3 where it should be 5: a positive 5 unless 3 was clicked there
+    (its own point; a lifted entry does not count)."""
+    from annotate.simulate.plain import PlainAnnotator
+
+    gt = {"a": np.full((9, 9), 5, np.uint8)}
+    lab = {"a": np.full((9, 9), 3, np.uint8)}
+    truth = Truth.from_maps(gt, {"a": np.ones((9, 9), bool)})
+    lifted = {"a": [{"lift": {"view": "b"}, "class": 3}]}
+    c = PlainAnnotator().next(_fake_ann(["a"], lifted), truth, lab)
+    assert (c.cls, c.positive, c.x, c.y) == (5, True, 4.5, 4.5)
+    own = {"a": [{"id": "p1", "x": 1.5, "y": 1.5, "positive": True, "class": 3}]}
+    c = PlainAnnotator().next(_fake_ann(["a"], own), truth, lab)
+    assert (c.cls, c.positive) == (3, False)
+
+
+def test_plain_run_never_undoes(models, tmp_path):
+    """Through the real tool: the plain annotator's curve is the score after every click (no
+    undo), and a run stops at the cap."""
+    scan = F.make_toy_scan(tmp_path / "renders")
+    ann = Annotation(scan, OnnxSamEngine(*models), autosave=False, resume=False)
+    truth = toy_truth(ann)
+    run = simulate_session(ann, truth, target=1.01, cap=4, annotator="plain")
+    assert len(run.clicks) == 4 and not any(c.undone for c in run.clicks)
+    assert run.curve[-1] == pytest.approx(miou_by_hand(truth.gt, {v: ann.labels(v) for v in ann.views}))

@@ -1,20 +1,27 @@
 """Pre-labels as editable starting masks, and what a click guarantees (issue 26).
 
 What the annotator sees as class C in a view is one editable object: the pre-label region of C
-(layer 2 of compose.py) is the starting mask of object (C, 0). Its first click prompts SAM with
-that region (a ``("pre", C)`` element heading the object's chain: the region's interior-most
-point, its box, grown to hold the later positive clicks, and the region as ``mask_input``), and
-the object's mask then *replaces* the region: pre-label pixels of C the object no longer covers
-fall back to the layer beneath (the propagated prior where it labels them) or to unlabelled (255).
+(layer 2 of compose.py) and the mask of object (C, 0) together. A positive click adds SAM's
+answer to it; a negative click takes C away around the point from both, so the pixels the
+pre-labels gave C can be removed with the one tool that means "not this". Removed pixels fall
+back to the layer beneath (the propagated prior where it labels them), else to unlabelled (255).
+
+Seeding (``SEED_WITH_PRELABEL``, off by default): the object's first click prompts SAM with the
+pre-label region (a ``("pre", C)`` element heading the chain: the region's interior-most point,
+its box, grown to hold the later positive clicks, and the region as ``mask_input``), and the
+object's mask then *replaces* the region. Measured on the RenderPeople scan of devdata
+(docs/label_effort.md): a first positive click there gained fewer correct pixels seeded than
+unseeded (mean 8.9k against 10.8k over 31 class-views; Hair in face_000 IoU 0.21 against 0.75):
+SAM keeps to a poor pre-label region it is given. So the default adds SAM's unseeded answer.
 
 A click is a promise about its pixel, kept whatever SAM answers:
 
 * a **negative** click for C removes C around the point: the removal region is SAM's segment of
   the thing under the point (its single-point candidates, the largest that holds the point, holds
   none of the object's positive points and covers at most ``MAX_REMOVE_SHARE`` of the person),
-  plus a disc of radius ``R_MIN`` of the image's long side; it is taken out of the object's mask (SAM's answer and the
-  pre-label region alike, since the region is part of the object), and, in the composed map, out
-  of whatever else still shows C there (the propagated prior, another object of C, an older stroke);
+  plus a disc of radius ``R_MIN`` of the image's long side; it is taken out of the object's mask,
+  and, in the composed map, out of whatever else shows C there: the pre-label region, the
+  propagated prior, another object of C, an older stroke;
 * a **positive** click for C gives its pixel class C: when SAM's mask misses the point, a disc
   of radius ``R_MIN`` around it joins the mask; when an object above C covers it, C's mask shows
   through in the connected part of the overlap that holds the point.
@@ -32,6 +39,8 @@ from hcdata.classes import IGNORE
 from annotate.engines import Prediction
 from annotate.views import surface
 
+SEED_WITH_PRELABEL = False  # see the module docstring (measured)
+PROMISES = True  # False: the tool before issue 26 (a click edits only SAM's mask; benchmarks)
 R_MIN = 0.005  # of the image's long side (2.6 px at 512²): the least a click changes around it
 MAX_REMOVE_SHARE = 0.5  # a removal candidate covering more of the person is the person
 MIN_REGION = surface.MIN_PIXELS  # a pre-label region smaller than this starts no object
@@ -123,7 +132,7 @@ def edit_mask(mask: np.ndarray, chain: tuple, removal, alpha: np.ndarray) -> np.
 def edited(pred: Prediction, chain: tuple, removal, alpha: np.ndarray) -> Prediction:
     """``pred`` with every candidate passed through edit_mask (the chain's logits unchanged: the
     next click continues from SAM's own answer; the promises are re-applied on top)."""
-    if not any(c[0] not in ("pre", "lift", "box") for c in chain):
+    if not PROMISES or not any(c[0] not in ("pre", "lift", "box") for c in chain):
         return pred
     return Prediction(None, pred.scores, pred.low_res, pred.best,
                       make=lambda i: edit_mask(pred.mask(i), chain, removal, alpha), n=pred.n)
@@ -135,6 +144,8 @@ def keep_promises(lab: np.ndarray, under: np.ndarray, points: list[dict], stroke
     later stroke covers its pixel. ``under``: layers 1-3 (what a removed pixel falls back to
     where it is another class); ``object_mask(point)``: the mask of the point's object (or None);
     ``removal(point)``: a negative click's removal region; ``stroke_covers(stroke, iy, ix)``."""
+    if not PROMISES:
+        return
     later_strokes = sorted(((id_number(s.get("id")), s) for s in strokes), key=lambda t: t[0])
     for p in points:
         if "lift" in p or "box" in p:

@@ -31,14 +31,10 @@ from annotate.engines import Embedding, Engine
 from annotate.engines.choice import choose
 from annotate.views.surface import mask_input_logits
 
+from annotate.simulate.regions import Click, iou, next_click
+from annotate.simulate.scan import ScanClick
+
 CAP = 20  # clicks per class per view (NoC papers)
-
-
-@dataclass
-class Click:
-    x: float  # continuous image coordinates: pixel (ix, iy) has its centre at (ix + .5, iy + .5)
-    y: float
-    positive: bool
 
 
 @dataclass
@@ -61,67 +57,6 @@ class ViewResult:
     # never did): NoC at lower thresholds from the same click sequence, as RITM counts them
     reached: dict[float, dict[int, int]] = field(default_factory=dict)
     engine_failures: int = 0  # predict calls the engine raised on
-
-
-def iou(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> float:
-    """IoU of two boolean masks over the valid pixels (1.0 when both are empty)."""
-    if valid is not None:
-        pred, gt = pred & valid, gt & valid
-    union = int((pred | gt).sum())
-    return 1.0 if union == 0 else float((pred & gt).sum()) / union
-
-
-def next_click(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> Click | None:
-    """The protocol's next click for a binary prediction against a binary ground truth."""
-    pred, gt = pred.astype(bool), gt.astype(bool)
-    if valid is not None:
-        pred, gt = pred & valid, gt & valid
-    best = None  # (area, -sign order, region, positive)
-    for positive, err in ((True, gt & ~pred), (False, pred & ~gt)):
-        if not err.any():
-            continue
-        _n, comp, stats, _ = cv2.connectedComponentsWithStats(err.astype(np.uint8), connectivity=8)
-        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-        area = int(stats[k, cv2.CC_STAT_AREA])
-        if best is None or area > best[0]:  # equal areas: the false negative (checked first)
-            best = (area, comp == k, positive)
-    if best is None:
-        return None
-    _, region, positive = best
-    x, y = interior_point(region)
-    return Click(x, y, positive)
-
-
-def depth_inside(region: np.ndarray) -> np.ndarray:
-    """Exact Euclidean distance of each region pixel to the nearest pixel outside it, the image
-    border counting as outside (the region padded by one background pixel, as RITM does)."""
-    padded = np.pad(region.astype(np.uint8), 1)
-    return cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-
-
-def interior_point(region: np.ndarray) -> tuple[float, float]:
-    """The region's interior-most pixel centre (ties: the first in row-major order)."""
-    dist = depth_inside(region)
-    iy, ix = np.unravel_index(int(np.argmax(dist)), dist.shape)
-    return ix + 0.5, iy + 0.5
-
-
-def interior_points(mask: np.ndarray, n: int = 3, min_area: int = 4) -> list[Click]:
-    """Positive points on a known mask: the interior-most point of each of its ``n`` largest
-    connected parts (same rule as the clicks, so a propagated prompt sits where a person would
-    click)."""
-    mask = mask.astype(bool)
-    if not mask.any():
-        return []
-    _count, comp, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable")[:n] + 1
-    out = []
-    for k in order:
-        if stats[k, cv2.CC_STAT_AREA] < min_area and out:
-            break
-        x, y = interior_point(comp == k)
-        out.append(Click(x, y, True))
-    return out
 
 
 class _Object:
@@ -233,3 +168,45 @@ def simulate_view(engine: Engine, emb: Embedding, alpha: np.ndarray, gt: np.ndar
     ious = {c: iou(lab == c, gt == c, valid) for c in order}
     failures = sum(ob.failures for ob in objects.values())
     return ViewResult(lab, clicks, ious, capped, reached, failures)
+
+
+class RitmAnnotator:
+    """The per-object protocol through the real session, as a strategy of simulate_session:
+    views in ``ann.views`` order; in each, every ground-truth class largest first, clicked by
+    :func:`next_click` (largest 8-connected false-negative / false-positive region of the class,
+    positive / negative) until its IoU in that view reaches ``target`` or ``per_class`` clicks.
+    ``fuse``: a view is marked done (its labels fill the others' unlabelled pixels,
+    prompts.DEFAULT_FILL) when the annotator moves on from it."""
+
+    undo = False
+
+    def __init__(self, target: float = 0.9, per_class: int = CAP, fuse: bool = False):
+        self.target, self.per_class, self.fuse = target, per_class, fuse
+        self.vi, self.done_classes, self.count = 0, set(), {}
+
+    def next(self, ann, truth, maps):
+        while self.vi < len(ann.views):
+            v = ann.views[self.vi]
+            gt, valid = truth.gt[v], truth.valid[v]
+            classes, counts = np.unique(gt[valid], return_counts=True)
+            for c in [int(c) for c in classes[np.lexsort((classes, -counts))]]:
+                if c in self.done_classes:
+                    continue
+                lab = maps[v] == c
+                if self.count.get(c, 0) >= self.per_class or iou(lab, gt == c, valid) >= self.target:
+                    self.done_classes.add(c)
+                    continue
+                k = next_click(lab, gt == c, valid)
+                if k is None:
+                    self.done_classes.add(c)
+                    continue
+                self.count[c] = self.count.get(c, 0) + 1
+                return ScanClick(v, k.x, k.y, k.positive, c, 0.0)
+            if self.fuse:
+                ann.set_done(v, True)
+                maps.update({u: ann.labels(u) for u in ann.views})
+            self.vi, self.done_classes, self.count = self.vi + 1, set(), {}
+        return None
+
+    def told(self, c, undone: bool) -> None:
+        pass
