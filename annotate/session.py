@@ -59,6 +59,26 @@ __all__ = [
 ]
 
 
+LITTLE = 0.01  # a click that changed less of the region it aimed at gets a hint in the UI
+
+
+def changed_share(before: np.ndarray, after: np.ndarray, x: float, y: float) -> dict:
+    """How much a click changed of the region it aimed at: the 4-connected region of the
+    clicked pixel's label in the map as it was shown; ``share`` = changed pixels in that region
+    / its size, ``pixels`` = changed pixels in the whole view; ``little`` below LITTLE."""
+    import cv2
+
+    h, w = before.shape
+    iy, ix = min(max(int(y), 0), h - 1), min(max(int(x), 0), w - 1)
+    same = (before == before[iy, ix]).astype(np.uint8)
+    _n, comp = cv2.connectedComponents(same, connectivity=4)
+    region = comp == comp[iy, ix]
+    diff = before != after
+    share = float((diff & region).sum()) / max(int(region.sum()), 1)
+    return {"share": round(share, 5), "region": int(region.sum()), "pixels": int(diff.sum()),
+            "little": share < LITTLE}
+
+
 class Annotation(Composer, Lifting, Propagation, Persistence):
     """State and logic of one scan's annotation; thread-safe (one lock around the state)."""
 
@@ -315,8 +335,12 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
                     self._set(other, "choices", self.object_key(cls, obj), MISSING)
                     added.append({"view": other, "id": q["id"], "x": ox, "y": oy})
             self.record["n_clicks"] = self.record.get("n_clicks", 0) + 1
+            before = self._labels.get(view)  # what the annotator saw (composed for the last reply)
             touched = self._commit()
-            return {"id": pid, "propagated": added, "touched": touched}
+            out = {"id": pid, "propagated": added, "touched": touched}
+            if before is not None:
+                out["changed"] = changed_share(before, self.labels(view), x, y)
+            return out
 
     def preview(self, view: str, x: float, y: float, positive: bool, cls, obj: int = 0, box=None):
         """The mask the object would get with one more point (or box), without changing anything:

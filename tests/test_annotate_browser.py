@@ -73,8 +73,15 @@ def test_click_undo_switch_class_save(tmp_path):
             page.wait_for_function("() => ui.state.points.length === 1")
             page.mouse.click(*at(x + 2, y), button="right")  # negative point: a hole
             page.wait_for_function("() => ui.state.points.length === 2")
-            assert label(x, y) != CLASS_ID["Apparel"] and label(x - 4, y) == CLASS_ID["Apparel"]
+            # the newer (negative) click's hole takes the older positive point's pixel too
+            assert label(x + 2, y) != CLASS_ID["Apparel"] and label(x, y) != CLASS_ID["Apparel"]
+            assert label(x - 4, y) == CLASS_ID["Apparel"]
             assert page.locator("#points li").count() == 2
+            assert page.is_hidden("#hint")  # the hole changed a fifth of the mask: no hint
+            page.mouse.click(*at(x, y + 14), button="right")  # "not Apparel" where none is
+            page.wait_for_function("() => ui.state.points.length === 3")
+            page.wait_for_function("() => !$('hint').hidden")  # it changed nothing: say so
+            assert "brush" in page.text_content("#hint") and "0.00 %" in page.text_content("#hint")
             page.click("#save")
             page.wait_for_function("() => $('status').textContent.startsWith('saved 4 label maps')")
             page.screenshot(path=str(tmp_path / "ui.png"))

@@ -143,3 +143,21 @@ def test_later_stroke_wins_over_click(tmp_path, models):
     ann.click(V, 47.5, 60.5, True, F.TORSO, propagate=False)
     ann.stroke(V, UPPER, 2.0, [[46.5, 60.5], [48.5, 60.5]], lift=False)
     assert ann.labels(V)[60, 47] == UPPER
+
+
+def test_changed_share_of_the_region_a_click_aimed_at():
+    """The share is of the 4-connected region of the clicked pixel's label as it was shown:
+    a 10×20 block of class 3 beside a diagonal neighbour (not 4-connected to it)."""
+    from annotate.session import changed_share
+
+    before = np.zeros((30, 30), np.uint8)
+    before[5:15, 5:25] = 3  # 200 px
+    before[15, 25] = 3  # touches the block's corner only
+    after = before.copy()
+    after[6, 6] = 7
+    c = changed_share(before, after, 10.5, 10.5)
+    assert (c["region"], c["pixels"], c["share"], c["little"]) == (200, 1, 0.005, True)
+    after[7, 5:9] = 7  # 5 px of the block changed now: 2.5 %
+    after[0, 0] = 7  # outside the region: counted in pixels, not in the share
+    c = changed_share(before, after, 10.5, 10.5)
+    assert (c["pixels"], c["share"], c["little"]) == (6, 0.025, False)

@@ -26,8 +26,9 @@ A click is a promise about its pixel, kept whatever SAM answers:
   of radius ``R_MIN`` around it joins the mask; when an object above C covers it, C's mask shows
   through in the connected part of the overlap that holds the point.
 
-Points are kept in the order they were made (ids count up across points and strokes): a later
-click or stroke on the same pixel wins.
+Promises are kept in the order the clicks were made (ids count up across points and strokes),
+so the newer word wins: a later stroke over a click's pixel, a later click claiming it, or a
+later negative click of the same object whose answer no longer holds an earlier positive point.
 """
 from __future__ import annotations
 
@@ -116,13 +117,15 @@ def edit_mask(mask: np.ndarray, chain: tuple, removal, alpha: np.ndarray) -> np.
     """An object's mask with its clicks' promises kept, in chain order: a negative click's
     removal region out, a positive click's pixel in (a disc of R_MIN when SAM missed it)."""
     m = mask & alpha
-    for c in chain:
+    last_neg = max((i for i, c in enumerate(chain) if c[0] not in ("pre", "lift", "box") and not c[2]),
+                   default=-1)
+    for i, c in enumerate(chain):
         if c[0] in ("pre", "lift", "box"):
             continue
         x, y, positive = c
         iy, ix = pixel_of(m.shape, x, y)
-        if positive:
-            if not m[iy, ix]:
+        if positive:  # a later negative click of the object may take the pixel (the newer word)
+            if i > last_neg and not m[iy, ix]:
                 m = m | (disc(m.shape, x, y) & alpha)
         else:
             m = m & ~removal(x, y)
@@ -159,10 +162,9 @@ def keep_promises(lab: np.ndarray, under: np.ndarray, points: list[dict], stroke
             continue
         if p["positive"]:
             m = object_mask(p)
-            hidden = (m & (lab != cls)) if m is not None else None
-            if hidden is None or not hidden[iy, ix]:
-                lab[iy, ix] = cls
-                continue
+            if m is None or not m[iy, ix]:
+                continue  # a later negative click of its own object took the pixel
+            hidden = m & (lab != cls)
             _n, comp = cv2.connectedComponents(hidden.astype(np.uint8), connectivity=4)
             lab[comp == comp[iy, ix]] = cls
         else:

@@ -16,6 +16,8 @@ API (all JSON; ``S`` = scan id, ``V`` = view name):
                                            unlabelled regions, per-view summary
   GET  /api/scan/S/view/V/review           disagreement with labels_fused (or the other views)
   POST /api/scan/S/view/V/click            {x, y, positive, class, object?, propagate?, box?, lift?}
+                                           -> the view state + "changed": {share, region, pixels,
+                                           little}: how much of the region it aimed at changed
   POST /api/scan/S/view/V/preview          {x, y, positive?, class, object?, box?} -> mask only
   POST /api/scan/S/view/V/delete           {id}
   POST /api/scan/S/view/V/cycle            {class, object?, step?}

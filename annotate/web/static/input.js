@@ -79,6 +79,7 @@ function onDown(e) {
     act("POST", `/view/${ui.view}/click`, body, (st) => {
       ui.pending = ui.pending.filter((p) => p !== pend);
       if (st && st.propagated) status(`saved · ${body.lift ? "mask lifted" : "point propagated"} to ${st.propagated.length} views`);
+      showHint(st);
       draw();
     });
   } else if (ui.tool === "box") {
@@ -87,6 +88,17 @@ function onDown(e) {
     ui.stroke = { radius: Number($("brush").value), points: [[x, y]] };
     draw();
   }
+}
+
+function showHint(st) {
+  // A click that changed under 1 % of the region it aimed at: say what else there is.
+  const h = $("hint");
+  const c = st && st.changed;
+  if (!c || !c.little) { h.hidden = true; h.textContent = ""; return; }
+  const pct = (100 * c.share).toFixed(c.share < 0.001 ? 2 : 1);
+  h.textContent = `That click changed ${pct} % of the region (${c.pixels} px). ` +
+    "Paint it with the brush (B), try the next mask (M), or draw a box (C).";
+  h.hidden = false;
 }
 
 function onMove(e) {
