@@ -161,3 +161,26 @@ def test_changed_share_of_the_region_a_click_aimed_at():
     after[0, 0] = 7  # outside the region: counted in pixels, not in the share
     c = changed_share(before, after, 10.5, 10.5)
     assert (c["pixels"], c["share"], c["little"]) == (6, 0.025, False)
+
+
+def test_lifted_box_yields_to_a_positive_click_outside_it(tmp_path, models):
+    """A lifted mask's box bounds the decodes of its object in the target view only while the
+    annotator's positive clicks there lie inside it (the tiny decoder paints the box, so the
+    box's presence shows in the mask too)."""
+    scan = F.make_toy_scan(tmp_path / "renders")
+    ann = Annotation(scan, Spy(*models), autosave=False, resume=False, prior=False)
+    ann.click("full_000", 62.5, 60.5, True, F.TORSO)  # the torso beside the hand: lifted to full_090
+    ann.labels("full_090")
+    lifted_box = ann.engine.calls[-1][3]
+    assert lifted_box is not None
+    inside = ((lifted_box[0] + lifted_box[2]) / 2, (lifted_box[1] + lifted_box[3]) / 2)
+    ann.click("full_090", *inside, True, F.TORSO, propagate=False)
+    ann.labels("full_090")
+    assert ann.engine.calls[-1][3] is not None
+    ys, xs = np.nonzero(ann.pixels("full_090")["alpha"])
+    far = max(zip(xs, ys), key=lambda p: max(lifted_box[0] - p[0], p[0] - lifted_box[2],
+                                             lifted_box[1] - p[1], p[1] - lifted_box[3]))
+    assert not (lifted_box[0] <= far[0] + 0.5 <= lifted_box[2] and lifted_box[1] <= far[1] + 0.5 <= lifted_box[3])
+    ann.click("full_090", far[0] + 0.5, far[1] + 0.5, True, F.TORSO, propagate=False)
+    ann.labels("full_090")
+    assert ann.engine.calls[-1][3] is None

@@ -19,8 +19,7 @@ from hcdata.classes import IGNORE, body_prior_labels
 
 from annotate.engines import Prediction
 from annotate.engines.choice import choose
-from annotate.state import edits
-from annotate.state.edits import grown_box
+from annotate.state import agreement, edits
 from annotate.state.strokes import stroke_mask  # noqa: F401 (annotate.session imports it from here)
 
 
@@ -100,8 +99,8 @@ def chain_inputs(chain: tuple, lifted=None) -> tuple[np.ndarray, np.ndarray, np.
         if c[0] in ("lift", "pre"):
             lp = lifted(c)
             pts.extend((x, y, True) for x, y in lp.points)
-            if lp.box is not None:  # a pre-label box grows to hold the clicks (edits.py)
-                box = grown_box(lp.box, chain) if c[0] == "pre" else np.asarray(lp.box, np.float64)
+            if lp.box is not None:  # a carried box yields to a positive click outside it
+                box = edits.box_for_clicks(lp.box, chain)
         elif c[0] == "box":
             box = np.array(c[1:], np.float64)
         else:
@@ -118,17 +117,42 @@ def chain_inputs(chain: tuple, lifted=None) -> tuple[np.ndarray, np.ndarray, np.
 LIFT_AGREE = 0.5
 
 
-def with_projection(pred: Prediction, lp, region: np.ndarray) -> Prediction:
+PRE_AGREE = 0.5  # a lifted choice this far from the view's pre-label region of its class (IoU)
+# is weighed against it by agreement with the view's image (agreement.py)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return int((a & b).sum()) / max(int((a | b).sum()), 1)
+
+
+def with_projection(pred: Prediction, lp, region: np.ndarray, pre: np.ndarray | None = None,
+                    terms=None, family: str = "sam") -> Prediction:
     """``pred`` (SAM's answer to a lifted prompt ``lp``) with the projected mask itself as one
     more candidate, the chosen one when SAM's choice disagrees with it (IoU < LIFT_AGREE); the
-    "next mask" key cycles through it too."""
+    "next mask" key cycles through it too. ``pre``: the view's pre-label region of the class
+    (or None), one more candidate; where the choice so far disagrees with it (IoU < PRE_AGREE),
+    SAM's answer, the projection and the pre-label region are ranked by agreement with the
+    view's image (``terms()``: agreement.image_terms of the view) and the best is chosen."""
+    from annotate.views.surface import mask_input_logits
+
     proj = lp.mask & region
     m = pred.mask(pred.best)
-    agree = int((m & proj).sum()) / max(int((m | proj).sum()), 1)
     n = pred.n
-    low = np.concatenate([pred.low_res, lp.mask_input[None].astype(pred.low_res.dtype)], 0)
-    return Prediction(None, np.append(pred.scores, 0.0), low, pred.best if agree >= LIFT_AGREE else n,
-                      make=lambda i: proj if i == n else pred.mask(i), n=n + 1)
+    choice = pred.best if _iou(m, proj) >= LIFT_AGREE else n
+    extra = [lp.mask_input[None].astype(pred.low_res.dtype)]
+    if pre is not None:
+        extra.append(mask_input_logits(pre, region, family)[None].astype(pred.low_res.dtype))
+        chosen = m if choice == pred.best else proj
+        if _iou(chosen, pre) < PRE_AGREE:
+            t = terms()
+            ranked = [(agreement.score(t, c), -k, i) for k, (i, c) in
+                      enumerate(((choice, chosen), (n if choice == pred.best else pred.best,
+                                                     proj if choice == pred.best else m), (n + 1, pre)))]
+            choice = max(ranked)[2]
+    low = np.concatenate([pred.low_res] + extra, 0)
+    extra_masks = {n: proj, n + 1: pre}
+    return Prediction(None, np.append(pred.scores, [0.0] * len(extra)), low, choice,
+                      make=lambda i: extra_masks[i] if i >= n else pred.mask(i), n=n + len(extra))
 
 
 class ObjectMasks:
@@ -236,7 +260,8 @@ class Composer:
             pred.best = choose(pred, int(pts[0]["class"]), region,
                                self.base_labels(view) if self.use_prior else None)
             if i == 0 and chain[0][0] == "lift":
-                pred = with_projection(pred, lifted(chain[0]), region)
+                pred = with_projection(pred, lifted(chain[0]), region, self.pre_region(view, pts),
+                                       lambda: self.image_terms(view), self.engine.family)
             low = pred.low_res[pred.best].copy()  # not a view: it would pin all K candidates
             self._low.put((view, chain[: i + 1]), low)
         return edits.edited(pred, chain, removal, region)
@@ -260,6 +285,21 @@ class Composer:
             region = (self.base_labels(view) == cls) & px["alpha"] if self.use_prior else None
             pre[cls] = None if region is None else edits.pre_prompt(region, px["alpha"], self.engine.family)
         return pre[cls]
+
+    def pre_region(self, view: str, pts: list[dict]) -> np.ndarray | None:
+        """The pre-label region of an object's class when it is object 0 and large enough
+        (else None): one more candidate of a lifted entry (with_projection)."""
+        if not edits.PROMISES or not self.use_prior or not pts or int(pts[0].get("object", 0)) != 0:
+            return None
+        px = self.pixels(view)
+        m = (self.base_labels(view) == int(pts[0]["class"])) & px["alpha"]
+        return m if int(m.sum()) >= edits.MIN_REGION else None
+
+    def image_terms(self, view: str) -> dict:
+        px = self.pixels(view)
+        if "terms" not in px:
+            px["terms"] = agreement.image_terms(px["rgb"], px["alpha"])
+        return px["terms"]
 
     def removal_at(self, view: str, x: float, y: float, keep: tuple) -> np.ndarray:
         """The region a negative click at (x, y) removes (edits.removal_region): one decoder

@@ -8,7 +8,7 @@ back to the layer beneath (the propagated prior where it labels them), else to u
 
 Seeding (``SEED_WITH_PRELABEL``, off by default): the object's first click prompts SAM with the
 pre-label region (a ``("pre", C)`` element heading the chain: the region's interior-most point,
-its box, grown to hold the later positive clicks, and the region as ``mask_input``), and the
+its box while the positive clicks lie inside it, and the region as ``mask_input``), and the
 object's mask then *replaces* the region. Measured on the RenderPeople scan of devdata
 (docs/label_effort.md): a first positive click there gained fewer correct pixels seeded than
 unseeded (mean 8.9k against 10.8k over 31 class-views; Hair in face_000 IoU 0.21 against 0.75):
@@ -41,11 +41,11 @@ from annotate.engines import Prediction
 from annotate.views import surface
 
 SEED_WITH_PRELABEL = False  # see the module docstring (measured)
-PROMISES = True  # False: the tool before issue 26 (a click edits only SAM's mask; benchmarks)
+PROMISES = True  # False: the tool before issue 26 (benchmarks): a click edits only SAM's mask,
+# a carried box bounds every decode, a lifted mask is not weighed against the pre-labels
 R_MIN = 0.005  # of the image's long side (2.6 px at 512²): the least a click changes around it
 MAX_REMOVE_SHARE = 0.5  # a removal candidate covering more of the person is the person
 MIN_REGION = surface.MIN_PIXELS  # a pre-label region smaller than this starts no object
-BOX_MARGIN = 8.0  # px around a positive click outside the pre-label box
 
 
 def id_number(pid) -> int:
@@ -77,15 +77,18 @@ def pre_prompt(region: np.ndarray, alpha: np.ndarray, family: str) -> surface.Ma
     return None if lp.empty else lp
 
 
-def grown_box(box, chain) -> np.ndarray:
-    """A pre-label box grown to hold the chain's positive clicks (a click that extends the class
-    beyond its pre-label region must not be cut off by the region's box)."""
-    b = np.asarray(box, np.float64).copy()
+def box_for_clicks(box, chain) -> np.ndarray | None:
+    """A carried box (a lifted mask's, a pre-label region's) as long as every positive click of
+    the chain lies inside it; None once one lies outside: the click says the class reaches
+    beyond the box, which would otherwise bound every later decode of the object."""
+    b = np.asarray(box, np.float64)
+    if not PROMISES:
+        return b
     for c in chain:
         if c[0] in ("pre", "lift", "box") or not c[2]:
             continue
-        b[0], b[1] = min(b[0], c[0] - BOX_MARGIN), min(b[1], c[1] - BOX_MARGIN)
-        b[2], b[3] = max(b[2], c[0] + BOX_MARGIN), max(b[3], c[1] + BOX_MARGIN)
+        if not (b[0] <= c[0] <= b[2] and b[1] <= c[1] <= b[3]):
+            return None
     return b
 
 
