@@ -449,6 +449,27 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
             self._commit()
             return self.state["views"][view]["prior_from"]
 
+    def drop_carried(self, view: str) -> dict | None:
+        """Take back the latest change carried into ``view`` from another view (a lifted mask,
+        a lifted stroke or a propagated point; the newest by id), in this view only: an edit
+        of this view, so Ctrl+Z here brings it back. None when nothing was carried here."""
+        from annotate.state.edits import id_number
+
+        with self.lock:
+            self.check_view(view)
+            vs = self.state["views"][view]
+            items = [(id_number(it.get("id")), lst, i) for lst in ("points", "strokes")
+                     for i, it in enumerate(vs[lst]) if "lift" in it or "from" in it]
+            if not items:
+                return None
+            _n, lst, i = max(items)
+            item = vs[lst][i]
+            self._begin(view, "drop carried")
+            self._remove(view, lst, i)
+            self._commit()
+            src = item.get("from", item.get("lift", {})).get("view")
+            return {"dropped": item["id"], "from": src}
+
     def undo(self, view: str | None = None) -> list[str]:
         """Undo the latest edit made in ``view`` (any view for None); returns the views it changed."""
         return self._step(self.history.undo, view)

@@ -184,3 +184,21 @@ def test_lifted_box_yields_to_a_positive_click_outside_it(tmp_path, models):
     ann.click("full_090", far[0] + 0.5, far[1] + 0.5, True, F.TORSO, propagate=False)
     ann.labels("full_090")
     assert ann.engine.calls[-1][3] is None
+
+
+def test_a_carried_change_is_undone_in_one_view_only(tmp_path, models):
+    """drop_carried takes back the lifted mask in one target view and leaves the source and the
+    other targets as they were; it is an edit of that view, so undo there brings it back."""
+    scan = F.make_toy_scan(tmp_path / "renders")
+    ann = Annotation(scan, OnnxSamEngine(*models), autosave=False, resume=False, prior=False)
+    ann.click("full_000", 62.5, 60.5, True, UPPER)
+    lifted = {v: ann.labels(v).copy() for v in ann.views}
+    assert (lifted["full_090"] == UPPER).sum() > 20
+    out = ann.drop_carried("full_090")
+    assert out["from"] == "full_000"
+    assert not (ann.labels("full_090") == UPPER).any()
+    for v in ("full_000", "full_180"):
+        np.testing.assert_array_equal(ann.labels(v), lifted[v])
+    ann.undo("full_090")
+    np.testing.assert_array_equal(ann.labels("full_090"), lifted["full_090"])
+    assert ann.drop_carried("full_000") is None  # nothing was carried into the source

@@ -20,6 +20,8 @@ API (all JSON; ``S`` = scan id, ``V`` = view name):
                                            little}: how much of the region it aimed at changed
   POST /api/scan/S/view/V/preview          {x, y, positive?, class, object?, box?} -> mask only
   POST /api/scan/S/view/V/delete           {id}
+  POST /api/scan/S/view/V/uncarry          {}: take back the latest change carried into V
+                                           (an edit of V: undo there brings it back)
   POST /api/scan/S/view/V/cycle            {class, object?, step?}
   POST /api/scan/S/view/V/stroke           {class|null, radius, points, lift?}
   POST /api/scan/S/view/V/done             {done}
@@ -262,7 +264,7 @@ class Handler(BaseHTTPRequestHandler):
         if method == "GET" and action == "review":
             return self._json(review_state(ann, view))
         if method != "POST":
-            raise HttpError(405 if action in {"click", "delete", "cycle", "stroke", "done", "prior",
+            raise HttpError(405 if action in {"click", "delete", "cycle", "stroke", "done", "prior", "uncarry",
                                               "preview"} else 404, "not found")
         try:
             extra = {}
@@ -276,6 +278,8 @@ class Handler(BaseHTTPRequestHandler):
                                    _flag(body, "positive", True), body["class"],
                                    _int_field(body, "object", 0, 0, 999), box=body.get("box"))
                 return self._json({"view": view, "mask": None if mask is None else pack(mask)})
+            elif action == "uncarry":
+                extra = {"uncarried": ann.drop_carried(view)}
             elif action == "delete":
                 extra = {"touched": ann.delete_point(view, str(body["id"]))}
             elif action == "cycle":

@@ -90,6 +90,13 @@ function onDown(e) {
   }
 }
 
+function uncarry() {
+  act("POST", `/view/${ui.view}/uncarry`, {}, (st) => {
+    const u = st && st.uncarried;
+    status(u ? `took back ${u.dropped} (carried from ${u.from}) in ${ui.view}` : `nothing carried into ${ui.view}`);
+  });
+}
+
 function showHint(st) {
   // A click that changed under 1 % of the region it aimed at: say what else there is.
   const h = $("hint");
@@ -225,6 +232,7 @@ function bindEvents() {
   $("tool-brush").onclick = () => setTool("brush");
   $("tool-eraser").onclick = () => setTool("eraser");
   $("undo").onclick = () => history("undo");
+  $("uncarry").onclick = uncarry;
   $("redo").onclick = () => history("redo");
   $("cycle").onclick = cycle;
   $("newobj").onclick = () => { ui.object += 1; listPoints(); };
@@ -258,6 +266,7 @@ function bindEvents() {
       if (e.key === "Enter" || e.key === "Escape") { e.preventDefault(); return; }
     }
     const k = e.key.toLowerCase();
+    if (e.altKey && k === "z") { uncarry(); e.preventDefault(); return; }
     if (e.ctrlKey || e.metaKey) {
       if (k === "z" && !e.shiftKey) history("undo");
       else if (k === "y" || (k === "z" && e.shiftKey)) history("redo");
