@@ -96,9 +96,11 @@ def time_vit_b_encoder(sam, runs: int = 2) -> list[float]:
 
 
 def bench_decoder(name: str, enc, dec: Path | None, scan: Path, clicks: int, lift: bool = False,
-                  pace: float = 0.05) -> dict:
+                  pace: float = 0.05, negative: bool = False) -> dict:
     """``enc``: an encoder path (with ``dec``) or an engine. ``lift``: clicks lift their mask into
-    the other views (the UI default) instead of only the clicked view."""
+    the other views (the UI default) instead of only the clicked view. ``negative``: each timed
+    click is a negative one on the mask of an untimed positive click before it (a negative click
+    also asks the decoder for the segment it removes, docs/annotate.md)."""
     engine = enc if dec is None else OnnxSamEngine(enc, dec)
     ann = Annotation(scan, engine, resume=False)
     view = ann.views[0]
@@ -148,12 +150,19 @@ def bench_decoder(name: str, enc, dec: Path | None, scan: Path, clicks: int, lif
         return data, float(timing["decode"]) / 1e3
 
     http_s, overhead, nbytes = [], [], 0
-    for i, (x, y) in enumerate(pts[:3] + pts):
-        body = {"x": x, "y": y, "positive": True, "class": 1, "propagate": False, "lift": lift}
+    seq = pts[:3] + pts
+    for i, (x, y) in enumerate(seq):
+        body = {"x": x, "y": y, "positive": not negative, "class": 1, "propagate": False, "lift": lift}
+        if negative:  # untimed: the positive click whose mask the negative one cuts
+            px, py = seq[i - 1]
+            post(f"/view/{view}/click", dict(body, x=px, y=py, positive=True))
+            time.sleep(pace)
         t0 = time.perf_counter()
         data, dec_s = post(f"/view/{view}/click", body)
         dt = time.perf_counter() - t0
         post("/undo", {})  # untimed: the next click starts a fresh one-point prompt again
+        if negative:
+            post("/undo", {})
         time.sleep(pace)  # human pace: the autosave after each reply is done before the next click
         if i >= 3:
             http_s.append(dt)
@@ -207,6 +216,8 @@ def main() -> None:
                 rows.append(bench_decoder(args.model, real, None, scan, args.clicks))
                 rows.append(bench_decoder(args.model + " lift", real, None, scan, args.clicks, lift=True,
                                           pace=args.pace))
+                rows.append(bench_decoder(args.model + " negative", real, None, scan, args.clicks,
+                                          pace=args.pace, negative=True))
         print(f"{'decoder':18s} {'bare ms':>8s} {'predict':>8s} {'HTTP ms':>8s} {'HTTP p95':>8s} "
               f"{'HTTP/bare':>9s} {'overhead':>9s} {'ovh p90':>8s} {'reply KB':>9s} {'encode s':>8s}")
         for r in rows:
