@@ -19,7 +19,8 @@ A click is a promise about its pixel, kept whatever SAM answers:
 * a **negative** click for C removes C around the point: the removal region is SAM's segment of
   the thing under the point (its single-point candidates, the largest that holds the point, holds
   none of the object's positive points and covers at most ``MAX_REMOVE_SHARE`` of the person),
-  plus a disc of radius ``R_MIN`` of the image's long side; it is taken out of the object's mask,
+  plus a disc of radius ``R_MIN`` of the image's long side (one more decoder call, made only
+  where something still shows C at the point); it is taken out of the object's mask,
   and, in the composed map, out of whatever else shows C there: the pre-label region, the
   propagated prior, another object of C, an older stroke;
 * a **positive** click for C gives its pixel class C: when SAM's mask misses the point, a disc
@@ -118,8 +119,10 @@ def removal_region(candidates, x: float, y: float, keep, alpha: np.ndarray) -> n
 
 def edit_mask(mask: np.ndarray, chain: tuple, removal, alpha: np.ndarray) -> np.ndarray:
     """An object's mask with its clicks' promises kept, in chain order: a negative click's
-    removal region out, a positive click's pixel in (a disc of R_MIN when SAM missed it)."""
+    removal region out where SAM's answer still holds its pixel, a positive click's pixel in (a disc
+    of R_MIN when SAM missed it)."""
     m = mask & alpha
+    seeded = bool(chain) and chain[0][0] == "pre"
     last_neg = max((i for i, c in enumerate(chain) if c[0] not in ("pre", "lift", "box") and not c[2]),
                    default=-1)
     for i, c in enumerate(chain):
@@ -130,8 +133,8 @@ def edit_mask(mask: np.ndarray, chain: tuple, removal, alpha: np.ndarray) -> np.
         if positive:  # a later negative click of the object may take the pixel (the newer word)
             if i > last_neg and not m[iy, ix]:
                 m = m | (disc(m.shape, x, y) & alpha)
-        else:
-            m = m & ~removal(x, y)
+        elif m[iy, ix] or seeded:  # SAM kept the negative pixel (or holds the pre-label region):
+            m = m & ~removal(x, y)  # take its segment out; where SAM honoured it, its answer stands
     return m
 
 
