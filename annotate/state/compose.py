@@ -13,13 +13,14 @@ from __future__ import annotations
 
 from collections import OrderedDict
 
-import cv2
 import numpy as np
 
 from hcdata.classes import IGNORE, body_prior_labels
 
 from annotate.engines import Prediction
 from annotate.engines.choice import choose
+from annotate.state import agreement, edits
+from annotate.state.strokes import stroke_mask  # noqa: F401 (annotate.session imports it from here)
 
 
 class _LRU(OrderedDict):
@@ -90,15 +91,16 @@ def prompt_chain(pts: list[dict]) -> tuple:
 
 def chain_inputs(chain: tuple, lifted=None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """coords N×2, labels N (1/0) and the latest box (or None) of a chain; a lifted element
-    ("lift", view, digest) stands for its sampled points (``lifted(el)`` gives them)."""
+    ("lift", view, digest) or a pre-label head ("pre", cls) stands for its sampled points
+    (``lifted(el)`` gives them)."""
     pts = []
     box = None  # the latest box: a box prompt, or a lifted mask's box
     for c in chain:
-        if c[0] == "lift":
+        if c[0] in ("lift", "pre"):
             lp = lifted(c)
             pts.extend((x, y, True) for x, y in lp.points)
-            if lp.box is not None:
-                box = np.asarray(lp.box, np.float64)
+            if lp.box is not None:  # a carried box yields to a positive click outside it
+                box = edits.box_for_clicks(lp.box, chain)
         elif c[0] == "box":
             box = np.array(c[1:], np.float64)
         else:
@@ -115,17 +117,42 @@ def chain_inputs(chain: tuple, lifted=None) -> tuple[np.ndarray, np.ndarray, np.
 LIFT_AGREE = 0.5
 
 
-def with_projection(pred: Prediction, lp, region: np.ndarray) -> Prediction:
+PRE_AGREE = 0.5  # a lifted choice this far from the view's pre-label region of its class (IoU)
+# is weighed against it by agreement with the view's image (agreement.py)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return int((a & b).sum()) / max(int((a | b).sum()), 1)
+
+
+def with_projection(pred: Prediction, lp, region: np.ndarray, pre: np.ndarray | None = None,
+                    terms=None, family: str = "sam") -> Prediction:
     """``pred`` (SAM's answer to a lifted prompt ``lp``) with the projected mask itself as one
     more candidate, the chosen one when SAM's choice disagrees with it (IoU < LIFT_AGREE); the
-    "next mask" key cycles through it too."""
+    "next mask" key cycles through it too. ``pre``: the view's pre-label region of the class
+    (or None), one more candidate; where the choice so far disagrees with it (IoU < PRE_AGREE),
+    SAM's answer, the projection and the pre-label region are ranked by agreement with the
+    view's image (``terms()``: agreement.image_terms of the view) and the best is chosen."""
+    from annotate.views.surface import mask_input_logits
+
     proj = lp.mask & region
     m = pred.mask(pred.best)
-    agree = int((m & proj).sum()) / max(int((m | proj).sum()), 1)
     n = pred.n
-    low = np.concatenate([pred.low_res, lp.mask_input[None].astype(pred.low_res.dtype)], 0)
-    return Prediction(None, np.append(pred.scores, 0.0), low, pred.best if agree >= LIFT_AGREE else n,
-                      make=lambda i: proj if i == n else pred.mask(i), n=n + 1)
+    choice = pred.best if _iou(m, proj) >= LIFT_AGREE else n
+    extra = [lp.mask_input[None].astype(pred.low_res.dtype)]
+    if pre is not None:
+        extra.append(mask_input_logits(pre, region, family)[None].astype(pred.low_res.dtype))
+        chosen = m if choice == pred.best else proj
+        if _iou(chosen, pre) < PRE_AGREE:
+            t = terms()
+            ranked = [(agreement.score(t, c), -k, i) for k, (i, c) in
+                      enumerate(((choice, chosen), (n if choice == pred.best else pred.best,
+                                                     proj if choice == pred.best else m), (n + 1, pre)))]
+            choice = max(ranked)[2]
+    low = np.concatenate([pred.low_res] + extra, 0)
+    extra_masks = {n: proj, n + 1: pre}
+    return Prediction(None, np.append(pred.scores, [0.0] * len(extra)), low, choice,
+                      make=lambda i: extra_masks[i] if i >= n else pred.mask(i), n=n + len(extra))
 
 
 class ObjectMasks:
@@ -163,6 +190,8 @@ class Composer:
         self.last_share: dict[str, float] = {}  # labelled share per view, as last composed
         self._chains = _LRU(4096)  # (view, point ids) -> chain: prompts never change in place
         self._groups: dict[str, list] = {}  # view -> objects(view), until its prompts change
+        self._removal_cands = _LRU(self.OBJECT_PREFIXES)  # (view, x, y) -> candidate Crops
+        self._removals = _LRU(self.OBJECT_PREFIXES)  # (view, x, y, keep) -> Crop
 
     def plain_chain(self, view: str, pts: list[dict]) -> tuple:
         """prompt_chain, memoized on the points' ids (a stored prompt is never mutated)."""
@@ -193,18 +222,24 @@ class Composer:
         """The object's prediction: SAM is run along the click chain, feeding each step's
         low-res mask into the next (one decoder call per new click; prefixes are cached, and
         ``known``, the object's previous result, is a prefix too)."""
-        chain = self.chain_of(view, pts)
-        if not any(c[0] in ("box", "lift") or c[2] for c in chain):
+        chain = self.object_chain(view, pts)
+        if not any(c[0] in ("box", "lift", "pre") or c[2] for c in chain):
             return None
         emb = self.embedding(view)
         region = self.pixels(view)["alpha"]
 
         def lifted(el):
-            return self.lift_prompt(view, el)
+            return self.pre_prompt(view, el[1]) if el[0] == "pre" else self.lift_prompt(view, el)
+
+        keep = tuple((c[0], c[1]) for c in chain if c[0] not in ("pre", "lift", "box") and c[2])
+
+        def removal(x, y):
+            return self.removal_at(view, x, y, keep)
 
         if self.engine.family == "classical":
             coords, labels, box = chain_inputs(chain, lifted)
-            return self.engine.predict(emb, coords, labels, None, region, box=box)
+            pred = self.engine.predict(emb, coords, labels, None, region, box=box)
+            return edits.edited(pred, chain, removal, region)
         start, low = 0, None
         for i in range(len(chain) - 1, 0, -1):
             if known is not None and known.low is not None and known.chain == chain[:i]:
@@ -214,6 +249,8 @@ class Composer:
             if low is not None:
                 start = i
                 break
+        if start == 0 and chain[0][0] == "pre":  # the pre-label region is the first mask prompt
+            start, low = 1, lifted(chain[0]).mask_input
         for i in range(start, len(chain)):
             coords, labels, box = chain_inputs(chain[: i + 1], lifted)
             if i == 0 and chain[0][0] == "lift":  # the source's projected mask as SAM's mask prompt
@@ -223,15 +260,68 @@ class Composer:
             pred.best = choose(pred, int(pts[0]["class"]), region,
                                self.base_labels(view) if self.use_prior else None)
             if i == 0 and chain[0][0] == "lift":
-                pred = with_projection(pred, lifted(chain[0]), region)
+                pred = with_projection(pred, lifted(chain[0]), region, self.pre_region(view, pts),
+                                       lambda: self.image_terms(view), self.engine.family)
             low = pred.low_res[pred.best].copy()  # not a view: it would pin all K candidates
             self._low.put((view, chain[: i + 1]), low)
-        return pred
+        return edits.edited(pred, chain, removal, region)
+
+    def object_chain(self, view: str, pts: list[dict]) -> tuple:
+        """The object's chain: its prompts (lifted entries resolved); with
+        edits.SEED_WITH_PRELABEL headed by ("pre", cls) when it is object 0 of a class the
+        pre-labels hold and its first entry is a click."""
+        chain = self.chain_of(view, pts)
+        if (edits.SEED_WITH_PRELABEL and pts and "lift" not in pts[0] and int(pts[0].get("object", 0)) == 0
+                and self.pre_prompt(view, int(pts[0]["class"])) is not None):
+            return (("pre", int(pts[0]["class"])),) + chain
+        return chain
+
+    def pre_prompt(self, view: str, cls: int):
+        """The pre-label region of ``cls`` in the view as a mask prompt (None: too small; none
+        without the pre-label layer)."""
+        px = self.pixels(view)
+        pre = px.setdefault("pre", {})
+        if cls not in pre:
+            region = (self.base_labels(view) == cls) & px["alpha"] if self.use_prior else None
+            pre[cls] = None if region is None else edits.pre_prompt(region, px["alpha"], self.engine.family)
+        return pre[cls]
+
+    def pre_region(self, view: str, pts: list[dict]) -> np.ndarray | None:
+        """The pre-label region of an object's class when it is object 0 and large enough
+        (else None): one more candidate of a lifted entry (with_projection)."""
+        if not edits.PROMISES or not self.use_prior or not pts or int(pts[0].get("object", 0)) != 0:
+            return None
+        px = self.pixels(view)
+        m = (self.base_labels(view) == int(pts[0]["class"])) & px["alpha"]
+        return m if int(m.sum()) >= edits.MIN_REGION else None
+
+    def image_terms(self, view: str) -> dict:
+        px = self.pixels(view)
+        if "terms" not in px:
+            px["terms"] = agreement.image_terms(px["rgb"], px["alpha"])
+        return px["terms"]
+
+    def removal_at(self, view: str, x: float, y: float, keep: tuple) -> np.ndarray:
+        """The region a negative click at (x, y) removes (edits.removal_region): one decoder
+        call per point, cached."""
+        pkey = (view, round(float(x), 3), round(float(y), 3))
+        hit = self._removals.get(pkey + (keep,))
+        if hit is None:
+            cands = self._removal_cands.get(pkey)
+            px = self.pixels(view)
+            if cands is None:
+                pred = self.engine.predict(self.embedding(view), np.array([[x, y]], np.float64),
+                                           np.ones(1, np.float32), None, px["alpha"])
+                cands = [Crop(pred.mask(i)) for i in range(pred.n)]
+                self._removal_cands.put(pkey, cands)
+            hit = Crop(edits.removal_region((c.full() for c in cands), x, y, keep, px["alpha"]))
+            self._removals.put(pkey + (keep,), hit)
+        return hit.full()
 
     def object_masks(self, view: str, key: str, pts: list[dict], idx: int | None) -> ObjectMasks | None:
         """The object's cached result, recomputed only when its chain changed (or a candidate
         not made yet is asked for: one decoder call through the prefix cache)."""
-        chain = self.chain_of(view, pts)
+        chain = self.object_chain(view, pts)
         ent = self._objects.get((view, key))
         if ent is None or ent.chain != chain:
             ent = self._recent.get((view, key, chain))
@@ -308,18 +398,57 @@ class Composer:
             m = px["alpha"] & (warped != IGNORE)
             lab[m] = warped[m]
         base = lab.copy()
-        for _key, cls, crop, _i, _n in self.mask_crops(view):
+        crops = self.mask_crops(view)
+        pre = self.base_labels(view)
+        for key, cls, crop, _i, _n in crops:  # an object that started from the pre-labels owns them
+            ent = self._objects.get((view, key))
+            if ent is not None and ent.chain and ent.chain[0][0] == "pre":
+                gone = (pre == cls) & (lab == cls)
+                crop.window(gone)[...] &= ~crop.m
+                lab[gone] = IGNORE  # docs/annotate.md: the layer beneath, else unlabelled
+        for _key, cls, crop, _i, _n in crops:
             crop.window(lab)[crop.m] = cls  # masks are already clipped to alpha
         for s in vs["strokes"]:
-            if "lift" in s:  # a stroke of another view, seen through the surface
-                crop = self.lifted_stroke_crop(view, s)
-                if crop is None:
-                    continue
-            else:
-                crop = self.stroke_crop(view, s, lab.shape)  # clipped to alpha
+            crop = self._stroke_crop_any(view, s, lab.shape)
+            if crop is None:
+                continue
             win = crop.window(lab)
             win[crop.m] = crop.window(base)[crop.m] if s["class"] is None else s["class"]
+        self._keep_promises(view, lab, base, crops)
         return lab
+
+    def _stroke_crop_any(self, view: str, s: dict, shape):
+        if "lift" in s:  # a stroke of another view, seen through the surface
+            return self.lifted_stroke_crop(view, s)
+        return self.stroke_crop(view, s, shape)  # clipped to alpha
+
+    def _keep_promises(self, view: str, lab: np.ndarray, under: np.ndarray, crops) -> None:
+        """Every own click keeps its promise in the composed map (edits.keep_promises)."""
+        by_key = {k: c for k, _cls, c, _i, _n in crops}
+        objs = dict(self.objects(view))
+
+        def key_of(p):
+            return self.object_key(p["class"], p.get("object", 0))
+
+        def object_mask(p):
+            c = by_key.get(key_of(p))
+            return None if c is None else c.full()
+
+        def removal(p):
+            ent = self._objects.get((view, key_of(p)))
+            chain = ent.chain if ent is not None else self.object_chain(view, objs.get(key_of(p), []))
+            keep = tuple((c[0], c[1]) for c in chain if c[0] not in ("pre", "lift", "box") and c[2])
+            return self.removal_at(view, p["x"], p["y"], keep)
+
+        def covers(s, iy, ix):
+            c = self._stroke_crop_any(view, s, lab.shape)
+            if c is None:
+                return False
+            h, w = c.m.shape
+            return c.y0 <= iy < c.y0 + h and c.x0 <= ix < c.x0 + w and bool(c.m[iy - c.y0, ix - c.x0])
+
+        vs = self.state["views"][view]
+        edits.keep_promises(lab, under, vs["points"], vs["strokes"], object_mask, removal, covers)
 
     def own_labels(self, view: str) -> np.ndarray:
         with self.lock:
@@ -356,87 +485,3 @@ class Composer:
         for v in own | dependants:
             self._labels.pop(v, None)
             self._dirty.add(v)
-
-
-CHUNK = 1 << 20  # elements per batch of the exact distance (a few 8 MB arrays)
-MARGIN = 2.0  # px: more than cv2's drawing is off by (half a pixel of bias, rounded thickness)
-
-
-def _cv2_stroke(pts: np.ndarray, r: float, shape) -> np.ndarray:
-    """cv2's fixed-point thick polyline + round caps: fast, within about a pixel of exact."""
-    m = np.zeros(shape, np.uint8)
-    sh = 4  # sub-pixel shift bits
-    P = np.round((pts - 0.5) * (1 << sh)).astype(np.int32)  # to the pixel-index frame
-    rr = max(int(round(r * (1 << sh))), 0)
-    if len(P) > 1:
-        cv2.polylines(m, [P.reshape(-1, 1, 2)], False, 1, max(1, int(round(2 * r))), cv2.LINE_8, sh)
-    for p in P:
-        cv2.circle(m, tuple(int(v) for v in p), rr, 1, -1, cv2.LINE_8, sh)
-    return m.astype(bool)
-
-
-def _within(px: np.ndarray, pts: np.ndarray, r: float) -> np.ndarray:
-    """For pixel centres px (N×2): within r of the polyline pts (exact point-segment distance)."""
-    a = pts[:-1] if len(pts) > 1 else pts
-    d = (pts[1:] - pts[:-1]) if len(pts) > 1 else np.zeros_like(pts)
-    n2 = (d * d).sum(1)
-    out = np.zeros(len(px), bool)
-    step = max(1, CHUNK // len(a))  # pixels per batch: bounded memory for long strokes
-    for i in range(0, len(px), step):
-        c = px[i:i + step, None, :] - a[None]  # N×S×2
-        t = np.clip((c * d[None]).sum(-1) / np.where(n2 > 0, n2, 1.0), 0.0, 1.0)
-        e = c - t[..., None] * d[None]
-        out[i:i + step] = ((e * e).sum(-1) <= r * r).any(1)
-    return out
-
-
-def _exact_windows(pts: np.ndarray, r: float, shape) -> np.ndarray:
-    """stroke_mask by the exact distance in a window around each piece of the polyline, all
-    pieces at once (segments cut into pieces no longer than max(2r, 8) px, so every window is
-    small)."""
-    h, w = shape
-    a, b = (pts[:-1], pts[1:]) if len(pts) > 1 else (pts, pts)
-    seg = b - a
-    k = np.maximum(np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / max(2 * r, 8.0)), 1).astype(np.int64)
-    idx = np.repeat(np.arange(len(a)), k)
-    j = np.arange(len(idx)) - np.repeat(np.cumsum(k) - k, k)  # piece number within its segment
-    A = a[idx] + (j / k[idx])[:, None] * seg[idx]
-    B = a[idx] + ((j + 1) / k[idx])[:, None] * seg[idx]
-    x0 = np.floor(np.minimum(A[:, 0], B[:, 0]) - r).astype(np.int64)
-    y0 = np.floor(np.minimum(A[:, 1], B[:, 1]) - r).astype(np.int64)
-    ww = int(np.ceil((np.maximum(A[:, 0], B[:, 0]) + r - x0).max())) + 1
-    hh = int(np.ceil((np.maximum(A[:, 1], B[:, 1]) + r - y0).max())) + 1
-    m = np.zeros(shape, bool)
-    step = max(1, CHUNK // (hh * ww))  # pieces per batch: bounded memory for 20,000-point strokes
-    for i in range(0, len(A), step):
-        a0, b0, xs, ys = A[i:i + step], B[i:i + step], x0[i:i + step], y0[i:i + step]
-        gx = xs[:, None] + np.arange(ww)[None, :]  # P×W pixel columns
-        gy = ys[:, None] + np.arange(hh)[None, :]  # P×H pixel rows
-        cx = (gx + 0.5 - a0[:, :1])[:, None, :]  # P×1×W, relative to the piece's start
-        cy = (gy + 0.5 - a0[:, 1:])[:, :, None]  # P×H×1
-        d = b0 - a0
-        n2 = (d * d).sum(1)
-        dx, dy = d[:, 0, None, None], d[:, 1, None, None]
-        t = np.clip((cx * dx + cy * dy) / np.where(n2 > 0, n2, 1.0)[:, None, None], 0.0, 1.0)
-        hit = (cx - t * dx) ** 2 + (cy - t * dy) ** 2 <= r * r
-        hit &= ((gx >= 0) & (gx < w))[:, None, :] & ((gy >= 0) & (gy < h))[:, :, None]
-        p, iy, ix = np.nonzero(hit)
-        m[gy[p, iy], gx[p, ix]] = True
-    return m
-
-
-def stroke_mask(stroke: dict, shape) -> np.ndarray:
-    """Pixels whose centres (ix + 0.5, iy + 0.5) lie within ``radius`` of the stroke's polyline,
-    exactly. cv2's thick lines and circles are off by up to a pixel (they paint down and right),
-    so they only bound the answer: what cv2 paints MARGIN px thinner is inside, what it does
-    not paint MARGIN px wider is outside, and the ring between is decided by the exact distance."""
-    pts = np.asarray(stroke["points"], np.float64).reshape(-1, 2)
-    r = float(stroke["radius"])
-    if r <= 16:  # small brushes: a window around each segment costs less than the ring
-        return _exact_windows(pts, r, shape)
-    inner = _cv2_stroke(pts, r - MARGIN, shape) if r > MARGIN + 0.5 else np.zeros(shape, bool)
-    ys, xs = np.nonzero(_cv2_stroke(pts, r + MARGIN, shape) & ~inner)
-    keep = _within(np.stack([xs + 0.5, ys + 0.5], 1), pts, r)
-    m = inner.copy()
-    m[ys[keep], xs[keep]] = True
-    return m
