@@ -107,14 +107,27 @@ def skin_faces(surface, nose: np.ndarray | None, radius: float = 0.06, max_de: f
     return np.linalg.norm(lab - ref, axis=1) < max_de
 
 
-def fit_scan(source, opts: FitOptions, renderer=None) -> dict:
-    """Fit one scan; returns its report (status fitted) or raises Refused / ScanError."""
-    from hcdata.body import body_from_vertices, scan_to_body_distance
+@dataclass
+class Observed:
+    """What `fit_scan` sees of a scan before fitting: its normalized surface, the triangulated
+    keypoints and the surface samples (bench/diag_fit_turns.py caches these)."""
+    surf: object  # hcdata.render.shading.Surface, normalized frame
+    norm: object  # hcdata.render.run.Normalization
+    tri: object  # triangulate.Triangulation
+    samples: object  # fitter.ScanSamples
+    skin: np.ndarray  # F bool
+    rep: dict
+    t_detect: float
+
+
+def observe_scan(source, opts: FitOptions, renderer=None) -> Observed:
+    """Render, detect, triangulate and sample one scan; raises Refused (no person, views disagree)."""
     from hcdata.render.run import _scan_surface, normalization_for
     from hcdata.scans import load_scan_mesh
 
-    from .fitter import ScanSamples, fit_body
+    from .fitter import ScanSamples
     from .keypoints import COCO
+    from .normals import orient_normals
     from .triangulate import triangulate
     from .views import render_scan_views
 
@@ -145,17 +158,49 @@ def fit_scan(source, opts: FitOptions, renderer=None) -> dict:
     if n_valid < opts.min_keypoints or not tri.valid[torso].all():
         raise Refused(f"views disagree: only {n_valid} of {len(COCO)} keypoints agree across >= 2 views "
                       f"(need {opts.min_keypoints} incl. shoulders and hips)", rep)
-    model = load_model(opts)
-    kp = np.where(tri.valid[:, None], tri.points, np.nan)
     nose = tri.points[0] if tri.valid[0] else None
     skin = skin_faces(surf, nose)
     samples = ScanSamples.from_surface(surf.vertices, surf.faces, surf.face_normals, skin,
                                        n=opts.fit.n_scan_points, seed=opts.fit.seed)
-    from .normals import orient_normals
-
     samples.normals, rep["scan_normals"] = orient_normals(samples.points, samples.normals, tri.points, tri.valid)
+    return Observed(surf, norm, tri, samples, skin, rep, t_detect)
+
+
+def fit_scan(source, opts: FitOptions, renderer=None) -> dict:
+    """Fit one scan; returns its report (status fitted) or raises Refused / ScanError."""
+    t0 = time.perf_counter()
+    obs = observe_scan(source, opts, renderer)
+    rep, v_norm = fit_observed(obs, opts)
+    if rep["misaligned"]:
+        raise Refused(rep.pop("refusal"), rep)
+    model = load_model(opts)
+    inv = np.linalg.inv(obs.norm.matrix)
+    v_src = v_norm @ inv[:3, :3].T + inv[:3, 3]
+    scan_dir = Path(source.mesh_path).parent
+    lines = [f"# hcdata fit {__version__}: {opts.model} {rep['model_version']}, {model.topology} topology"]
+    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in v_src]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in model.faces]
+    fmt.atomic_write_bytes(scan_dir / FIT_BODY_FILE, ("\n".join(lines) + "\n").encode())
+    rep["body"] = FIT_BODY_FILE
+    rep["seconds"]["total"] = round(time.perf_counter() - t0, 2)
+    return rep
+
+
+def fit_observed(obs: Observed, opts: FitOptions) -> tuple[dict, np.ndarray]:
+    """Fit the body to an observed scan: (report, body vertices in the normalized frame). The
+    report's ``misaligned`` says whether to refuse; ``refusal`` then holds the reason."""
+    from hcdata.body import body_from_vertices, scan_to_body_distance
+    from hcdata.body.body import MISALIGNED_MEDIAN, MISALIGNED_P95
+
+    from .fitter import fit_body
+    from .keypoints import COCO
+    from .verdict import far_scan_parts, refusal, stage_summary
+
+    rep, tri, surf = dict(obs.rep), obs.tri, obs.surf
+    model = load_model(opts)
+    kp = np.where(tri.valid[:, None], tri.points, np.nan)
     t1 = time.perf_counter()
-    res = fit_body(model, kp, tri.valid.astype(float), samples, opts.fit)
+    res = fit_body(model, kp, tri.valid.astype(float), obs.samples, opts.fit)
     t_fit = time.perf_counter() - t1
     body_n = body_from_vertices(res.vertices, model.faces, "mesh")
     dist = scan_to_body_distance(surf.vertices, body_n)
@@ -166,21 +211,18 @@ def fit_scan(source, opts: FitOptions, renderer=None) -> dict:
                scan_to_body_mm_at_1_75m={k: round(float(v) * mm, 1) for k, v in dist.items() if k != "misaligned"},
                misaligned=bool(dist["misaligned"]),
                keypoint_residual_mm_at_1_75m=round(float(np.nanmedian(res.kp_error)) * mm, 1),
-               skin_fraction=round(float(skin.mean()), 3), params=res.params, losses=res.losses,
-               seconds={"render_detect": round(t_detect, 2), "fit": round(t_fit, 2)})
+               keypoint_error_mm_at_1_75m={n: round(float(e) * mm, 1) for n, e in zip(COCO, res.kp_error)
+                                           if np.isfinite(e)},
+               skin_fraction=round(float(obs.skin.mean()), 3), params=res.params, losses=res.losses,
+               seconds={"render_detect": round(obs.t_detect, 2), "fit": round(t_fit, 2)})
+    rep["stages"] = stage_summary(res.trace, mm)
     if dist["misaligned"]:
-        raise Refused(f"fit rejected: the renderer would flag it misaligned (scan-to-body median "
-                      f"{dist['median']:.3f}, p95 {dist['p95']:.3f} normalized)", rep)
-    inv = np.linalg.inv(norm.matrix)
-    v_src = res.vertices @ inv[:3, :3].T + inv[:3, 3]
-    scan_dir = Path(source.mesh_path).parent
-    lines = [f"# hcdata fit {__version__}: {opts.model} {rep['model_version']}, {model.topology} topology"]
-    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in v_src]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in model.faces]
-    fmt.atomic_write_bytes(scan_dir / FIT_BODY_FILE, ("\n".join(lines) + "\n").encode())
-    rep["body"] = FIT_BODY_FILE
-    rep["seconds"]["total"] = round(time.perf_counter() - t0, 2)
-    return rep
+        size = body_n.size
+        limits = {"median": MISALIGNED_MEDIAN * size, "p95": MISALIGNED_P95 * size}
+        off = far_scan_parts(surf.vertices, body_n, limits["p95"])
+        rep["scan_off_body"] = [{"part": p, "share": round(sh, 4), "p95_mm": round(p95 * mm, 1)} for p, sh, p95 in off]
+        rep["refusal"] = refusal(dist, limits, rep["keypoint_error_mm_at_1_75m"], off, mm)
+    return rep, res.vertices
 
 
 def _report(source, status: str, reason: str, rep: dict, opts: FitOptions, seconds: float) -> dict:
