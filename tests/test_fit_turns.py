@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from _fit_fixtures import body_model, smpl_pose, template_smpl
+from _fit_fixtures import BODY, body_model, smpl_pose, template_smpl
 from hcdata.fit.fitter import FitConfig, ScanSamples, fit_body
 from hcdata.fit.smpl_torch import SmplModel
 
@@ -83,3 +83,29 @@ def test_refusal_names_the_limb_and_the_part_off_the_body():
     assert why.startswith("fit rejected: scan-to-body p95 200 mm (limit 140) at 1.75 m")
     assert "left forearm keypoints 180 mm" in why and "right thigh keypoints 95 mm" in why
     assert "by the left hand" in why and "median" not in why
+
+
+def test_rig_turns_with_the_person():
+    """The second look (hcdata/fit/views.py): a skeleton turned by θ faces θ, and the rig turned
+    by θ sees the turned scan exactly as the plain rig sees the scan facing +z."""
+    from hcdata.body import read_obj_vertices_faces
+    from hcdata.fit.keypoints import COCO
+    from hcdata.fit.triangulate import Triangulation, facing_yaw
+    from hcdata.fit.views import rig_cameras
+
+    v, _ = read_obj_vertices_faces(BODY / "human_man.obj")  # T-pose, facing +z, left at +x
+    v = (v - (v.min(0) + v.max(0)) / 2) / (np.ptp(v, 0).max() / 2)  # normalized like a scan
+    kp = np.zeros((17, 3))
+    for n, x in (("left_shoulder", [0.2, 0.5, 0]), ("right_shoulder", [-0.2, 0.5, 0]),
+                 ("left_hip", [0.1, 0, 0]), ("right_hip", [-0.1, 0, 0])):
+        kp[COCO.index(n)] = x
+    for theta in (0.0, 45.0, -90.0, 135.0, 180.0):
+        R = Rotation.from_rotvec([0, np.radians(theta), 0]).as_matrix()
+        tri = Triangulation(kp @ R.T, np.ones(17, bool), np.full(17, 3), np.zeros(17))
+        yaw = facing_yaw(tri)
+        assert abs((yaw - theta + 180) % 360 - 180) < 1e-6, (theta, yaw)
+        plain, turned = rig_cameras(v, 64), rig_cameras(v @ R.T, 64, yaw)
+        for a, b in zip(plain, turned):
+            pa = (a.K @ (a.w2c[:3, :3] @ v.T + a.w2c[:3, 3:])).T
+            pb = (b.K @ (b.w2c[:3, :3] @ (v @ R.T).T + b.w2c[:3, 3:])).T
+            assert np.abs(pa[:, :2] / pa[:, 2:] - pb[:, :2] / pb[:, 2:]).max() < 1e-6

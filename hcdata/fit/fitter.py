@@ -48,7 +48,7 @@ class FitConfig:
     robust: float = 0.08  # final Geman-McClure scale for keypoints (model metres)
     robust_start: float = 1.0  # its scale when the robust phase starts (about the half height)
     l2_frac: float = 0.4  # share of kp_iters on plain squared distances before the robust phase
-    skin_reach: float = 0.06  # skin points farther than this from the body do not pull (m)
+    skin_reach: float = 0.15  # skin points farther than this from the body do not pull (m)
     retry_kp: float = 0.1  # a keypoint this far (m) after a stage says the stage failed
     retry_kp_gain: float = 10.0
     starts: tuple = (180.0, 90.0, -90.0)  # further yaw starts (deg) when stage 1 fails

@@ -39,6 +39,7 @@ class FitOptions:
     min_keypoints: int = 13  # of 17 agreeing across >= 2 views
     pose_flag: float = 0.5
     pose_model: Path | None = None
+    turn_views: bool = True  # look a second time with the rig turned to the person's facing
     fit: FitConfig = field(default_factory=FitConfig)
 
 
@@ -128,7 +129,7 @@ def observe_scan(source, opts: FitOptions, renderer=None) -> Observed:
     from .fitter import ScanSamples
     from .keypoints import COCO
     from .normals import orient_normals
-    from .triangulate import triangulate
+    from .triangulate import facing_yaw, triangulate
     from .views import render_scan_views
 
     t0 = time.perf_counter()
@@ -136,19 +137,31 @@ def observe_scan(source, opts: FitOptions, renderer=None) -> Observed:
     mesh = load_scan_mesh(source.mesh_path)
     norm = normalization_for(mesh.vertices)
     surf, watertight = _scan_surface(mesh, norm)
-    views = render_scan_views(surf, opts.size, double_sided=not watertight, renderer=renderer)
     det = _detector(opts)
-    dets = []
-    for cam, rgb, alpha in views:
-        d = det.detect(rgb, alpha)
-        dets.append(d if d is not None and d.flag >= opts.pose_flag else None)
+
+    def look(yaw):
+        views = render_scan_views(surf, opts.size, double_sided=not watertight, renderer=renderer, yaw_deg=yaw)
+        dets = []
+        for cam, rgb, alpha in views:
+            d = det.detect(rgb, alpha)
+            dets.append(d if d is not None and d.flag >= opts.pose_flag else None)
+        return views, dets
+
+    views, dets = look(0.0)
     n_found = sum(d is not None for d in dets)
     rep = {"views": len(views), "views_with_pose": n_found}
-    t_detect = time.perf_counter() - t0
     if n_found < opts.min_pose_views:
         raise Refused(f"no person found: the pose model finds one in {n_found} of {len(views)} views "
                       f"(need {opts.min_pose_views})", rep)
     tri = triangulate([c for c, _, _ in views], dets)
+    yaw = facing_yaw(tri) if opts.turn_views else None
+    if yaw is not None:  # look again with the rig turned to the person's facing (views.py)
+        views2, dets2 = look(yaw)
+        tri2 = triangulate([c for c, _, _ in views2], dets2)
+        if tri2.valid.sum() >= tri.valid.sum() and facing_yaw(tri2) is not None:
+            views, dets, tri = views2, dets2, tri2
+            rep.update(views_turned_deg=round(yaw, 1), views_with_pose=sum(d is not None for d in dets))
+    t_detect = time.perf_counter() - t0
     n_valid = int(tri.valid.sum())
     rep.update(keypoints_agreeing=n_valid, views_read_mirrored=int(sum(tri.swapped)),
                reproj_px=float(np.nanmedian(tri.reproj_px)) if n_valid else None,

@@ -128,3 +128,17 @@ def fix_mirror(tri: Triangulation) -> Triangulation:
     f = list(FLIP)
     return Triangulation(X[f], tri.valid[f], tri.n_inliers[f], tri.reproj_px[f],
                          [not s for s in tri.swapped], tri.score, mirrored=True)
+
+
+def facing_yaw(tri: Triangulation) -> float | None:
+    """The way the skeleton faces, degrees about +Y (0 = +z, 90 = +x); None without a torso."""
+    idx = {n: k for k, n in enumerate(COCO)}
+    need = ("left_shoulder", "right_shoulder", "left_hip", "right_hip")
+    if not all(tri.valid[idx[n]] for n in need):
+        return None
+    X = tri.points
+    across = (X[idx["left_shoulder"]] - X[idx["right_shoulder"]]) + (X[idx["left_hip"]] - X[idx["right_hip"]])
+    f = np.cross(across, [0.0, 1.0, 0.0])  # subject's left at +x facing +z
+    if np.hypot(f[0], f[2]) < 1e-9:
+        return None
+    return float(np.degrees(np.arctan2(f[0], f[2])))
