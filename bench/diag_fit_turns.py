@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import os
 import pickle
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -116,21 +115,17 @@ def run_norm(obs, v):
     return v @ M[:3, :3].T + M[:3, 3]
 
 
-LIMB = {"nose": "head", "left_eye": "head", "right_eye": "head", "left_ear": "head", "right_ear": "head",
-        "left_shoulder": "L shoulder", "right_shoulder": "R shoulder", "left_elbow": "L upper arm",
-        "right_elbow": "R upper arm", "left_wrist": "L forearm", "right_wrist": "R forearm",
-        "left_hip": "L hip", "right_hip": "R hip", "left_knee": "L thigh", "right_knee": "R thigh",
-        "left_ankle": "L shin", "right_ankle": "R shin"}
-
-
 def limb_line(err_mm: np.ndarray) -> str:
+    """The limbs (hcdata/fit/verdict.py) whose worst keypoint is >= 40 mm off, short names."""
     from hcdata.fit.keypoints import COCO
+    from hcdata.fit.verdict import LIMB
 
     worst = {}
     for k, n in enumerate(COCO):
         if np.isfinite(err_mm[k]):
             worst[LIMB[n]] = max(worst.get(LIMB[n], 0.0), float(err_mm[k]))
-    return " ".join(f"{k}={v:.0f}" for k, v in worst.items() if v >= 40) or "all < 40"
+    short = lambda n: n.replace("left ", "L ").replace("right ", "R ")  # noqa: E731
+    return " ".join(f"{short(k)}={v:.0f}" for k, v in worst.items() if v >= 40) or "all < 40"
 
 
 def main() -> None:
@@ -186,7 +181,8 @@ def main() -> None:
         kpe = rep.get("keypoint_error_mm_at_1_75m", {})
         final = np.array([kpe.get(n, np.nan) for n in COCO], float)
         flag = " REFUSED" if rep["misaligned"] else ""
-        print(f"{cid:<28} {d['median']:>10.1f} {d['p95']:>10.1f} {sd:>10.1f} {rep['keypoint_residual_mm_at_1_75m']:>9.1f} "
+        kp_med = rep["keypoint_residual_mm_at_1_75m"]
+        print(f"{cid:<28} {d['median']:>10.1f} {d['p95']:>10.1f} {sd:>10.1f} {kp_med:>9.1f} "
               f"{sec:>5.1f}  {limb_line(final) if len(final) == 17 else ''}{flag}", flush=True)
         if args.trace:
             for st in rep.get("stages", []):

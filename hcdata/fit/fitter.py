@@ -50,7 +50,7 @@ class FitConfig:
     l2_frac: float = 0.4  # share of kp_iters on plain squared distances before the robust phase
     skin_reach: float = 0.15  # skin points farther than this from the body do not pull (m)
     retry_kp: float = 0.1  # a keypoint this far (m) after a stage says the stage failed
-    retry_kp_gain: float = 10.0
+    retry_kp_gain: float = 100.0
     starts: tuple = (180.0, 90.0, -90.0)  # further yaw starts (deg) when stage 1 fails
     n_scan_points: int = 8000
     n_body_points: int = 4000
