@@ -109,3 +109,28 @@ def test_rig_turns_with_the_person():
             pa = (a.K @ (a.w2c[:3, :3] @ v.T + a.w2c[:3, 3:])).T
             pb = (b.K @ (b.w2c[:3, :3] @ (v @ R.T).T + b.w2c[:3, 3:])).T
             assert np.abs(pa[:, :2] / pa[:, 2:] - pb[:, :2] / pb[:, 2:]).max() < 1e-6
+
+
+@pytest.mark.slow
+def test_surface_stage_that_drags_a_keypoint_is_rerun_holding_it():
+    """A skin-coloured blob 25 cm beside the left knee (a held child) pulls the leg in the surface
+    stage; the rerun with squared, stronger keypoints keeps the knee on its keypoint."""
+    from hcdata.fit.keypoints import COCO
+
+    bm = body_model(template_smpl())
+    sm = SmplModel(bm)
+    with torch.no_grad():
+        v, k = sm.forward(torch.tensor(smpl_pose("walking")[1:22]), torch.zeros(10))
+    v, k = v.numpy(), k.numpy()
+    fn = np.cross(v[bm.faces[:, 1]] - v[bm.faces[:, 0]], v[bm.faces[:, 2]] - v[bm.faces[:, 0]])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    s = ScanSamples.from_surface(v, bm.faces, fn, None, n=2000)
+    blob = k[COCO.index("left_knee")] + [0.25, 0.0, 0.1] + np.random.default_rng(0).normal(0, 0.03, (1500, 3))
+    nb = (blob - blob.mean(0)) / np.linalg.norm(blob - blob.mean(0), axis=1, keepdims=True)
+    scan = ScanSamples(np.r_[s.points, blob], np.r_[s.normals, nb], np.r_[np.zeros(2000, bool), np.ones(1500, bool)])
+    cfg = FitConfig(kp_iters=100, surf_iters=40, n_body_points=500, skin_reach=1.0)
+    res = fit_body(sm, k, np.ones(17), scan, cfg)
+    worst = {st["stage"]: float(np.nanmax(st["kp_error"])) for st in res.trace}
+    # measured: keypoint stage 0.085 m, surface 0.26 m (the knee), rerun 0.088 m
+    assert worst["surface"] > 0.15, worst
+    assert worst["surface, keypoints stronger"] < 0.12 and np.nanmax(res.kp_error) < 0.12, worst

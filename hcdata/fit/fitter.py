@@ -24,8 +24,8 @@ cost ``w_out``·d², inside only ``w_in``·d² (clothes may stand off); scan poi
 skin pull the nearest body point onto them (``w_skin``) unless it is farther than
 ``skin_reach`` (a held child, a skin-coloured garment); the keypoint term stays on. When stage 2
 drags a keypoint more than ``retry_kp`` away that stage 1 had fitted, it is rerun from stage 1
-with the keypoint term ``retry_kp_gain`` times stronger and the run whose worst keypoint is
-closer is kept.
+with the keypoint term ``retry_kp_gain`` times stronger and squared (a robust term would let go
+of the very keypoint dragged away) and the run whose worst keypoint is closer is kept.
 """
 from __future__ import annotations
 
@@ -244,12 +244,13 @@ def fit_body(model, keypoints: np.ndarray, weights: np.ndarray, scan: ScanSample
 
     if scan is not None and cfg.surf_iters > 0:
         start = b.state()
-        surf, k = _surface_stage(b, cfg, to_c, R0, scan, kp_loss, prior, cfg.w_kp_surf)
+        surf, k = _surface_stage(b, cfg, to_c, R0, scan, kp_loss, prior, cfg.w_kp_surf, cfg.robust)
         note("surface", surf, k)
         if worst(k) > cfg.retry_kp and worst(k) > 1.5 * kp1_worst:
             first, first_surf = b.state(), surf
             b.load(start)
-            surf2, k2 = _surface_stage(b, cfg, to_c, R0, scan, kp_loss, prior, cfg.w_kp_surf * cfg.retry_kp_gain)
+            surf2, k2 = _surface_stage(b, cfg, to_c, R0, scan, kp_loss, prior, cfg.w_kp_surf * cfg.retry_kp_gain,
+                                        None)
             note("surface, keypoints stronger", surf2, k2)
             if worst(k2) < worst(k):
                 surf = surf2
@@ -273,8 +274,10 @@ def fit_body(model, keypoints: np.ndarray, weights: np.ndarray, scan: ScanSample
                       "shape": b.shape.detach().numpy().tolist()}, losses, trace)
 
 
-def _surface_stage(b: _Body, cfg: FitConfig, to_c, R0: np.ndarray, scan: ScanSamples, kp_loss, prior, w_kp: float):
-    """Stage 2 (module doc) on ``b`` in place: (last surface loss, keypoints)."""
+def _surface_stage(b: _Body, cfg: FitConfig, to_c, R0: np.ndarray, scan: ScanSamples, kp_loss, prior, w_kp: float,
+                   kp_scale):
+    """Stage 2 (module doc) on ``b`` in place: (last surface loss, keypoints). ``kp_scale``: the
+    keypoint term's Geman-McClure scale (None: squared distances, a far keypoint still pulls)."""
     import torch
     from scipy.spatial import cKDTree
 
@@ -307,7 +310,7 @@ def _surface_stage(b: _Body, cfg: FitConfig, to_c, R0: np.ndarray, scan: ScanSam
         surf = cfg.w_out * (torch.relu(d) ** 2).mean() + cfg.w_in * (torch.relu(-d) ** 2).mean()
         if len(skin_idx) and bool(near.any()):
             surf = surf + cfg.w_skin * (((v[snn] - skin_pts) ** 2).sum(-1) * near).sum() / len(skin_idx)
-        loss = surf + w_kp * kp_loss(k, cfg.robust) + prior(b)
+        loss = surf + w_kp * kp_loss(k, kp_scale) + prior(b)
         loss.backward()
         opt.step()
     with torch.no_grad():
