@@ -134,3 +134,24 @@ def test_surface_stage_that_drags_a_keypoint_is_rerun_holding_it():
     # measured: keypoint stage 0.085 m, surface 0.26 m (the knee), rerun 0.088 m
     assert worst["surface"] > 0.15, worst
     assert worst["surface, keypoints stronger"] < 0.12 and np.nanmax(res.kp_error) < 0.12, worst
+
+
+def test_keypoint_stage_restarts_and_keeps_the_best_start():
+    """A keypoint no start can reach (the right wrist 1 m off) makes the keypoint stage fail:
+    it is rerun from the start turned 180°, 90°, −90° and the start with the lowest loss is kept."""
+    from hcdata.fit.keypoints import COCO
+
+    sm = SmplModel(body_model(template_smpl()))
+    with torch.no_grad():
+        _, k = sm.forward(torch.tensor(smpl_pose("arms_down")[1:22]), torch.zeros(10))
+    k = k.numpy().copy()
+    k[COCO.index("right_wrist")] += [0.0, 1.0, 0.0]
+    res = fit_body(sm, k, np.ones(17), None, FitConfig(kp_iters=60, surf_iters=0))
+    stages = [st["stage"] for st in res.trace]
+    assert stages == [f"keypoints, start {a:+.0f} deg" for a in (0, 180, 90, -90)], stages
+    losses = [st["loss"] for st in res.trace]
+    assert res.losses["keypoints"] == min(losses)
+    # the kept body is the one the kept start fitted: its keypoints are that stage's
+    best = res.trace[int(np.argmin(losses))]["kp_error"]
+    assert np.allclose(res.kp_error, best)
+    assert np.nanmax(res.kp_error) > 0.5  # the wrist stays off: nothing can reach it
