@@ -74,6 +74,15 @@ def setup_distributed(device_pref: str = "auto") -> DistInfo:
     return DistInfo(rank, world, local, device)
 
 
+def teardown_distributed(di: DistInfo) -> None:
+    """End the process group this run started, every rank together. Left to interpreter exit,
+    gloo's threads can outlive it and a rank dies with 'terminate called without an active
+    exception' (exit -6) after a finished run."""
+    if di.ddp and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2 ** 32)
@@ -464,4 +473,5 @@ def train(cfg: Config, shards_dir: str | os.PathLike, out_dir: str | os.PathLike
                "wall_s": time.perf_counter() - t_start}
     if di.main:
         (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
+    teardown_distributed(di)
     return summary
