@@ -168,7 +168,8 @@ def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, l
     cost[np.arange(len(f)), k_of] = 0.0
     dE = np.linalg.norm(lab[pairs[:, 0]] - lab[pairs[:, 1]], axis=1)
     w = length * p.strength * (np.exp(-dE ** 2 / (2 * p.sigma ** 2)) + p.floor)
-    ua = cost * area[:, None]  # unary per triangle (inf: not allowed)
+    with np.errstate(invalid="ignore"):  # inf x 0 on a degenerate triangle: NaN, forbidden below as inf is
+        ua = cost * area[:, None]  # unary per triangle (inf: not allowed)
     wa = w
     node = np.arange(len(f))
     if len(f) > p.max_nodes:  # dense scan: cut on ~max_nodes cells (same class, ~h x h of surface)
