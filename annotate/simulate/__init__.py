@@ -4,19 +4,11 @@ scan.py: the driver through the real session and the scan's score; plain.py, ora
 the annotators (strategies); regions.py: where a click lands on an error region. ritm.py also
 keeps the per-object protocol on a standalone composition (:func:`simulate_view`).
 """
-from annotate.simulate.regions import (  # noqa: F401
-    Click,
-    depth_inside,
-    interior_point,
-    interior_points,
-    iou,
-    next_click,
-)
-from annotate.simulate.ritm import CAP, ClassPrompt, ViewResult, compose, simulate_view  # noqa: F401
+from annotate.simulate.regions import Click, interior_points, iou, next_click  # noqa: F401
+from annotate.simulate.ritm import ClassPrompt, simulate_view  # noqa: F401
 from annotate.simulate.scan import (  # noqa: F401
     ScanClick,
     ScanStroke,
-    SessionRun,
     Truth,
     confusion,
     make_annotator,
