@@ -12,11 +12,13 @@ import threading
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from hcdata.classes import CLASS_NAMES
 from hcdata.renders import load_scan
 
+from annotate.state import edits
 from annotate.views import consistency
 from annotate.state.compose import Composer, stroke_mask
 from annotate.engines import Embedding, EmbeddingCache, Engine, image_sha256
@@ -66,10 +68,7 @@ def changed_share(before: np.ndarray, after: np.ndarray, x: float, y: float) -> 
     """How much a click changed of the region it aimed at: the 4-connected region of the
     clicked pixel's label in the map as it was shown; ``share`` = changed pixels in that region
     / its size, ``pixels`` = changed pixels in the whole view; ``little`` below LITTLE."""
-    import cv2
-
-    h, w = before.shape
-    iy, ix = min(max(int(y), 0), h - 1), min(max(int(x), 0), w - 1)
+    iy, ix = edits.pixel_of(before.shape, x, y)
     same = (before == before[iy, ix]).astype(np.uint8)
     _n, comp = cv2.connectedComponents(same, connectivity=4)
     region = comp == comp[iy, ix]
@@ -453,12 +452,10 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
         """Take back the latest change carried into ``view`` from another view (a lifted mask,
         a lifted stroke or a propagated point; the newest by id), in this view only: an edit
         of this view, so Ctrl+Z here brings it back. None when nothing was carried here."""
-        from annotate.state.edits import id_number
-
         with self.lock:
             self.check_view(view)
             vs = self.state["views"][view]
-            items = [(id_number(it.get("id")), lst, i) for lst in ("points", "strokes")
+            items = [(edits.id_number(it.get("id")), lst, i) for lst in ("points", "strokes")
                      for i, it in enumerate(vs[lst]) if "lift" in it or "from" in it]
             if not items:
                 return None
