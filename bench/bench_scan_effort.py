@@ -92,19 +92,20 @@ def run_scan(job) -> dict:
         shutil.copytree(scan_dir, work, ignore=shutil.ignore_patterns("annotation", "labels"))
         scan = load_scan(work)
         cache = Path(tmp) / "cache"
+        vs = None if views == "default" else views
+        missing = [v for v in vs or () if v not in scan.view_names]
+        if missing:
+            raise SystemExit(f"bench: {scan_dir}: no views {missing} (--views default?)")
+        if "gt_labels" not in scan.passes:
+            raise SystemExit(f"bench: {scan_dir}: no gt_labels pass (render scans with mesh.labels.npy)")
+        truth = None  # the same views and silhouettes for every annotator and tool: read once
         for annotator, tool in [(a, t) for a in annotators for t in tools]:
             prior, kw = TOOLS[tool]
-            vs = views if views not in ("default",) else None
-            if isinstance(vs, list):
-                missing = [v for v in vs if v not in scan.view_names]
-                if missing:
-                    raise SystemExit(f"bench: {scan_dir}: no views {missing} (--views default?)")
             ann = Annotation(work, engine, views=vs, cache_dir=cache, prior=prior, autosave=False,
                              resume=False)
-            if "gt_labels" not in scan.passes:
-                raise SystemExit(f"bench: {scan_dir}: no gt_labels pass (render scans with mesh.labels.npy)")
-            truth = Truth.from_maps({v: scan.read_stored(v, "gt_labels") for v in ann.views},
-                                    {v: ann.pixels(v)["alpha"] for v in ann.views})
+            if truth is None:
+                truth = Truth.from_maps({v: scan.read_stored(v, "gt_labels") for v in ann.views},
+                                        {v: ann.pixels(v)["alpha"] for v in ann.views})
             t0 = time.perf_counter()
             for v in ann.views:
                 ann.embedding(v)
