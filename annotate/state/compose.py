@@ -20,7 +20,7 @@ from hcdata.classes import IGNORE, body_prior_labels
 from annotate.engines import Prediction
 from annotate.engines.choice import choose
 from annotate.state import agreement, edits
-from annotate.state.strokes import stroke_mask  # noqa: F401 (annotate.session imports it from here)
+from annotate.state.strokes import stroke_mask  # also imported from here (annotate.session, tests)
 
 
 class _LRU(OrderedDict):
@@ -399,7 +399,7 @@ class Composer:
             lab[m] = warped[m]
         base = lab.copy()
         crops = self.mask_crops(view)
-        pre = self.base_labels(view)
+        pre = px["base"]  # read only: the cached layers 1-2 (base_labels above), not a copy
         for key, cls, crop, _i, _n in crops:  # an object that started from the pre-labels owns them
             ent = self._objects.get((view, key))
             if ent is not None and ent.chain and ent.chain[0][0] == "pre":
