@@ -80,7 +80,7 @@ def install_from_checkpoint(name: str, arch: str, checkpoint: Path, root: Path |
         tmp.mkdir()  # TemporaryDirectory cleans up what it created
     model = store.installed(name, root)
     assert model is not None
-    store.damaged(model)  # records the fresh files as verified: the first load hashes nothing
+    store.record_verified(model)  # hashed just above for the manifest: the first load hashes nothing
     return model
 
 

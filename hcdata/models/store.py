@@ -152,11 +152,27 @@ def damaged(model: Installed, cached: bool = True) -> list[str]:
         else:
             bad.append(f)
     if good != seen:
+        _write_verified(model.folder, good)
+    return bad
+
+
+def _write_verified(folder: Path, good: dict) -> None:
+    try:
+        fmt.atomic_write_bytes(folder / VERIFIED, (json.dumps(good, indent=1) + "\n").encode())
+    except OSError:  # a read-only folder: the next load just rehashes
+        pass
+
+
+def record_verified(model: Installed) -> None:
+    """Record the manifest's files as found good as they are now, without hashing them: for the
+    installer, whose manifest sha256 were just computed from these very files."""
+    good = {}
+    for f, info in model.manifest.get("files", {}).items():
         try:
-            fmt.atomic_write_bytes(model.folder / VERIFIED, (json.dumps(good, indent=1) + "\n").encode())
+            good[f] = {"sha256": info.get("sha256"), "stamp": _stamp((model.folder / f).stat())}
         except OSError:
             pass
-    return bad
+    _write_verified(model.folder, good)
 
 
 def verify(model: Installed) -> list[str]:
