@@ -112,16 +112,15 @@ def ingest_all(frames: list[CaptureFrame], out_root: Path, opts: IngestOptions, 
                          (opts.size,), _died, lambda: _RENDERER.close(), report, [], total)
 
     first, fatal = run(todo, 0.0)  # an entry another run holds is not waited for now ...
-    by_id = {f.scan_id: f for f in todo}
-    held = [by_id[r.scan_id] for r in first if r.status == "busy"]
+    held = [r for r in first if r.status == "busy"]
     results += [r for r in first if r.status != "busy"]
     second_pass[0] = True
-    if fatal is None:  # ... but once everything else is done
-        if held:
-            later, fatal = run(held, BUSY_WAIT_S)
-            results += later
-    else:
-        for r in (r for r in first if r.status == "busy"):
+    if fatal is None and held:  # ... but once everything else is done
+        by_id = {f.scan_id: f for f in todo}
+        later, fatal = run([by_id[r.scan_id] for r in held], BUSY_WAIT_S)
+        results += later
+    elif held:  # stopped: still busy, reported now
+        for r in held:
             results.append(r)
             report(r)
     _write_failures(out_root, frames, results)
