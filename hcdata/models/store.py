@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -143,12 +144,10 @@ def damaged(model: Installed, cached: bool = True) -> list[str]:
         except OSError:
             bad.append(f)
             continue
+        # the stamp from before hashing: a file changed while it was hashed is hashed again next time
         entry = {"sha256": want, "stamp": _stamp(st)}
-        if seen.get(f) == entry:
+        if seen.get(f) == entry or (want is not None and stat.S_ISREG(st.st_mode) and sha256_file(p) == want):
             good[f] = entry
-            continue
-        if want is not None and p.is_file() and sha256_file(p) == want:
-            good[f] = {"sha256": want, "stamp": _stamp(p.stat())}
         else:
             bad.append(f)
     if good != seen:
