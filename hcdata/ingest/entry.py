@@ -243,8 +243,7 @@ def ingest_entry(frame: CaptureFrame, out_root: Path, opts: IngestOptions, rende
 
     fmt.check_name("entry id", frame.scan_id, next(iter(frame.photos.values()), frame.root))
     out_root = Path(out_root)
-    out_root.mkdir(parents=True, exist_ok=True)
-    with scan_claim(out_root, frame.scan_id):
+    with scan_claim(out_root, frame.scan_id):  # makes out_root
         if skip_done and is_done(out_root, frame.scan_id):
             return None, []
         return _ingest_claimed(frame, out_root, opts, renderer)
