@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -143,20 +144,34 @@ def damaged(model: Installed, cached: bool = True) -> list[str]:
         except OSError:
             bad.append(f)
             continue
+        # the stamp from before hashing: a file changed while it was hashed is hashed again next time
         entry = {"sha256": want, "stamp": _stamp(st)}
-        if seen.get(f) == entry:
+        if seen.get(f) == entry or (want is not None and stat.S_ISREG(st.st_mode) and sha256_file(p) == want):
             good[f] = entry
-            continue
-        if want is not None and p.is_file() and sha256_file(p) == want:
-            good[f] = {"sha256": want, "stamp": _stamp(p.stat())}
         else:
             bad.append(f)
     if good != seen:
+        _write_verified(model.folder, good)
+    return bad
+
+
+def _write_verified(folder: Path, good: dict) -> None:
+    try:
+        fmt.atomic_write_bytes(folder / VERIFIED, (json.dumps(good, indent=1) + "\n").encode())
+    except OSError:  # a read-only folder: the next load just rehashes
+        pass
+
+
+def record_verified(model: Installed) -> None:
+    """Record the manifest's files as found good as they are now, without hashing them: for the
+    installer, whose manifest sha256 were just computed from these very files."""
+    good = {}
+    for f, info in model.manifest.get("files", {}).items():
         try:
-            fmt.atomic_write_bytes(model.folder / VERIFIED, (json.dumps(good, indent=1) + "\n").encode())
+            good[f] = {"sha256": info.get("sha256"), "stamp": _stamp((model.folder / f).stat())}
         except OSError:
             pass
-    return bad
+    _write_verified(model.folder, good)
 
 
 def verify(model: Installed) -> list[str]:
