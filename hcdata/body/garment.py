@@ -186,14 +186,6 @@ def left_axis(body) -> np.ndarray:
     return d / max(np.linalg.norm(d), 1e-12)
 
 
-def _pairs_area(wv: np.ndarray, wf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    from .regions import triangle_edges
-
-    tri = wv[wf]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    return triangle_edges(wf, wv)[0], area
-
-
 def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, body,
                   welded_faces: np.ndarray | None = None, params: GarmentParams | None = None,
                   details: dict | None = None) -> np.ndarray:
@@ -222,12 +214,16 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     wv[wf.ravel()] = v[f].reshape(-1, 3)
     pairs = None
     if p.follow_colour:
-        from .regions import decide_pieces, follow_colour, shoe_sides
+        from .regions import decide_pieces, follow_colour, shoe_sides, triangle_edges
 
+        edges = triangle_edges(wf, wv)  # the triangle graph, shared by the steps below
+        pairs = edges[0]
         classes = np.unique(out)
         skin = np.isin(classes, SKIN_CLASSES)
-        out = follow_colour(out, wv, wf, lab, np.abs(score - p.threshold), skin[:, None] != skin[None, :])
-        pairs, area = _pairs_area(wv, wf)
+        out = follow_colour(out, wv, wf, lab, np.abs(score - p.threshold), skin[:, None] != skin[None, :],
+                            edges=edges)
+        tri = wv[wf]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         out = decide_pieces(out, pairs, area, WORN_CLASSES)
         out = shoe_sides(out, centre, pairs, np.asarray(body.joints["pelvis"], np.float64), left_axis(body))
     if p.head_rules:

@@ -134,11 +134,13 @@ def _class_distances(centre: np.ndarray, labels: np.ndarray, classes: np.ndarray
 
 def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, lab: np.ndarray,
                   sure: np.ndarray, swap_sure: np.ndarray, params: RegionParams | None = None,
-                  details: dict | None = None) -> np.ndarray:
+                  details: dict | None = None,
+                  edges: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Labels (F uint8, 255 allowed) moved onto the scan's colour edges by one graph cut.
     ``faces`` are welded (their adjacency is the graph); ``lab`` F×3 albedo in Lab; ``sure`` F
     >= 0: how sure the prior was (|score - threshold|), charged on changes where
-    ``swap_sure(init_class, new_class)`` (K×K bool over the classes present) is set."""
+    ``swap_sure(init_class, new_class)`` (K×K bool over the classes present) is set. ``edges``:
+    ``triangle_edges(faces, vertices)`` where the caller already has it."""
     p = params or RegionParams()
     labels = np.asarray(labels, np.uint8)
     v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
@@ -150,7 +152,7 @@ def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, l
         return labels.copy()
     k_of = np.searchsorted(classes, labels)
     dist = _class_distances(centre, labels, classes, p.reach, p.cell)
-    pairs, length = triangle_edges(f, v)
+    pairs, length = triangle_edges(f, v) if edges is None else edges
     region = colour_regions(len(f), pairs, lab, p.link)
     share = region_shares(region, k_of, area, len(classes))
     # a separate piece of surface (a garment modelled as its own mesh) is one object too
