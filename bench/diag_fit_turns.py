@@ -115,17 +115,12 @@ def run_norm(obs, v):
     return v @ M[:3, :3].T + M[:3, 3]
 
 
-def limb_line(err_mm: np.ndarray) -> str:
-    """The limbs (hcdata/fit/verdict.py) whose worst keypoint is >= 40 mm off, short names."""
-    from hcdata.fit.keypoints import COCO
-    from hcdata.fit.verdict import LIMB
+def limb_line(kp_error_mm: dict) -> str:
+    """The limbs (hcdata/fit/verdict.py) whose worst keypoint is >= 40 mm off, worst first, short names."""
+    from hcdata.fit.verdict import limb_errors
 
-    worst = {}
-    for k, n in enumerate(COCO):
-        if np.isfinite(err_mm[k]):
-            worst[LIMB[n]] = max(worst.get(LIMB[n], 0.0), float(err_mm[k]))
     short = lambda n: n.replace("left ", "L ").replace("right ", "R ")  # noqa: E731
-    return " ".join(f"{short(k)}={v:.0f}" for k, v in worst.items() if v >= 40) or "all < 40"
+    return " ".join(f"{short(k)}={v:.0f}" for k, v in limb_errors(kp_error_mm) if v >= 40) or "all < 40"
 
 
 def main() -> None:
@@ -176,14 +171,10 @@ def main() -> None:
             model = run.load_model(opts)
             sd = surface_distance(true[0], true[1], v, model.faces) * mm
         d = rep["scan_to_body_mm_at_1_75m"]
-        from hcdata.fit.keypoints import COCO
-
-        kpe = rep.get("keypoint_error_mm_at_1_75m", {})
-        final = np.array([kpe.get(n, np.nan) for n in COCO], float)
         flag = " REFUSED" if rep["misaligned"] else ""
         kp_med = rep["keypoint_residual_mm_at_1_75m"]
         print(f"{cid:<28} {d['median']:>10.1f} {d['p95']:>10.1f} {sd:>10.1f} {kp_med:>9.1f} "
-              f"{sec:>5.1f}  {limb_line(final) if len(final) == 17 else ''}{flag}", flush=True)
+              f"{sec:>5.1f}  {limb_line(rep['keypoint_error_mm_at_1_75m'])}{flag}", flush=True)
         if args.trace:
             for st in rep.get("stages", []):
                 print(f"    {st['stage']:<30} loss {st['loss']:.5f}  kp median {st['keypoint_median_mm']} mm, "
