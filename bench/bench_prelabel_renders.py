@@ -53,17 +53,16 @@ def _scan_and_body(scan):
     return surf, body
 
 
-def recompute_prior(scan) -> tuple[np.ndarray, float]:
-    """(per-face prior of this tree, seconds) for a rendered scan, from its source mesh + body.npz."""
+def recompute_prior(surf, body) -> tuple[np.ndarray, float]:
+    """(per-face prior of this tree, seconds) for a rendered scan's surface and body (_scan_and_body)."""
     from hcdata.body.garment import face_albedo, garment_prior
 
-    surf, body = _scan_and_body(scan)
     t0 = time.perf_counter()
     prior = garment_prior(surf.vertices, surf.faces, face_albedo(surf), body, welded_faces=surf.welded_faces)
     return prior, time.perf_counter() - t0
 
 
-def time_subdivided(scan, levels: int) -> None:
+def time_subdivided(scan_id: str, surf, body, levels: int) -> None:
     """Seconds of garment_prior (with and without the colour regions and head rules) on the scan
     and on it subdivided 1..levels times (trimesh: each triangle -> 4, albedo repeated)."""
     import trimesh
@@ -71,7 +70,6 @@ def time_subdivided(scan, levels: int) -> None:
     from hcdata.body.garment import GarmentParams, face_albedo, garment_prior
     from hcdata.render.shading import weld
 
-    surf, body = _scan_and_body(scan)
     v, f, alb = surf.vertices, surf.faces, face_albedo(surf)
     plain = GarmentParams(follow_colour=False, head_rules=False)
     for level in range(levels + 1):
@@ -81,7 +79,7 @@ def time_subdivided(scan, levels: int) -> None:
         t1 = time.perf_counter()
         garment_prior(v, f, alb, body, welded_faces=wf, params=plain)
         t2 = time.perf_counter()
-        print(f"  {scan.scan_id} x{4 ** level}: {len(f)} triangles, prior + regions {t1 - t0:.1f} s, "
+        print(f"  {scan_id} x{4 ** level}: {len(f)} triangles, prior + regions {t1 - t0:.1f} s, "
               f"per-triangle prior alone {t2 - t1:.1f} s", flush=True)
         if level < levels:
             v, f = trimesh.remesh.subdivide(v, f)
@@ -106,7 +104,8 @@ def run_renders(args) -> None:
             continue
         surf = open_surface(scan)
         views = [v for v in scan.view_names if args.views == "all" or v.startswith(args.views + "_")]
-        prior_now, secs = recompute_prior(scan)
+        scan_surf, body = _scan_and_body(scan)  # loaded once: the prior and its timings
+        prior_now, secs = recompute_prior(scan_surf, body)
         table = np.concatenate([[0], prior_now]).astype(np.uint8)
         maps = {"stored": {}, "now": {}}
         for v in views:
@@ -128,7 +127,7 @@ def run_renders(args) -> None:
             res[k] = (cm, kept / max(lab_n, 1))
         rows.append((scan.scan_id, res, secs, surf.n_faces))
         if args.subdivide:
-            time_subdivided(scan, args.subdivide)
+            time_subdivided(scan.scan_id, scan_surf, body, args.subdivide)
         print(f"{scan.scan_id:<30} stored {miou(iou_table(res['stored'][0])):.3f}  now "
               f"{miou(iou_table(res['now'][0])):.3f}  (fg {miou(iou_table(res['stored'][0]), True):.3f} -> "
               f"{miou(iou_table(res['now'][0]), True):.3f})  agreement {res['now'][1]:.4f}  "
