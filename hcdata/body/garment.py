@@ -214,17 +214,18 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     wv[wf.ravel()] = v[f].reshape(-1, 3)
     pairs = None
     if p.follow_colour:
-        from .regions import decide_pieces, follow_colour, shoe_sides, triangle_edges
+        from .regions import decide_pieces, follow_colour, mesh_pieces, shoe_sides, triangle_edges
 
-        edges = triangle_edges(wf, wv)  # the triangle graph, shared by the steps below
+        edges = triangle_edges(wf, wv)  # the triangle graph and its pieces, shared by the steps below
         pairs = edges[0]
+        piece = mesh_pieces(len(wf), pairs)
         classes = np.unique(out)
         skin = np.isin(classes, SKIN_CLASSES)
         out = follow_colour(out, wv, wf, lab, np.abs(score - p.threshold), skin[:, None] != skin[None, :],
-                            edges=edges)
+                            edges=edges, piece=piece)
         tri = wv[wf]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        out = decide_pieces(out, pairs, area, WORN_CLASSES)
+        out = decide_pieces(out, pairs, area, WORN_CLASSES, piece=piece)
         out = shoe_sides(out, centre, pairs, np.asarray(body.joints["pelvis"], np.float64), left_axis(body))
     if p.head_rules:
         from .head import head_and_hands

@@ -83,14 +83,20 @@ def region_shares(region: np.ndarray, k_of: np.ndarray, area: np.ndarray, K: int
     return acc[region]
 
 
+def mesh_pieces(n: int, pairs: np.ndarray) -> np.ndarray:
+    """Piece id per triangle: the connected components of the triangle graph."""
+    return colour_regions(n, pairs, np.zeros((n, 1)), np.inf)
+
+
 def decide_pieces(labels: np.ndarray, pairs: np.ndarray, area: np.ndarray, worn: np.ndarray,
-                  piece_share: float = 0.5, dominant: float = 0.6, worn_share: float = 0.9) -> np.ndarray:
+                  piece_share: float = 0.5, dominant: float = 0.6, worn_share: float = 0.9,
+                  piece: np.ndarray | None = None) -> np.ndarray:
     """A separate piece of surface (no edge to the rest: a garment modelled as its own mesh)
     smaller than ``piece_share`` of the scan, at least ``worn_share`` of whose area has ``worn``
     classes, takes the class holding at least ``dominant`` of its area: a garment is one region. One-piece
-    scans (photogrammetry) are never touched."""
+    scans (photogrammetry) are never touched. ``piece``: ``mesh_pieces`` where the caller has it."""
     out = np.asarray(labels, np.uint8).copy()
-    piece = colour_regions(len(out), pairs, np.zeros((len(out), 1)), np.inf)
+    piece = mesh_pieces(len(out), pairs) if piece is None else piece
     total = float(area.sum())
     order = np.argsort(piece, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(piece[order]) != 0])
@@ -135,12 +141,13 @@ def _class_distances(centre: np.ndarray, labels: np.ndarray, classes: np.ndarray
 def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, lab: np.ndarray,
                   sure: np.ndarray, swap_sure: np.ndarray, params: RegionParams | None = None,
                   details: dict | None = None,
-                  edges: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                  edges: tuple[np.ndarray, np.ndarray] | None = None,
+                  piece: np.ndarray | None = None) -> np.ndarray:
     """Labels (F uint8, 255 allowed) moved onto the scan's colour edges by one graph cut.
     ``faces`` are welded (their adjacency is the graph); ``lab`` F×3 albedo in Lab; ``sure`` F
     >= 0: how sure the prior was (|score - threshold|), charged on changes where
     ``swap_sure(init_class, new_class)`` (K×K bool over the classes present) is set. ``edges``:
-    ``triangle_edges(faces, vertices)`` where the caller already has it."""
+    ``triangle_edges(faces, vertices)`` and ``piece`` ``mesh_pieces`` where the caller has them."""
     p = params or RegionParams()
     labels = np.asarray(labels, np.uint8)
     v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
@@ -156,7 +163,7 @@ def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, l
     region = colour_regions(len(f), pairs, lab, p.link)
     share = region_shares(region, k_of, area, len(classes))
     # a separate piece of surface (a garment modelled as its own mesh) is one object too
-    piece = colour_regions(len(f), pairs, lab, np.inf)
+    piece = mesh_pieces(len(f), pairs) if piece is None else piece
     piece_area = np.bincount(piece, weights=area)
     small = piece_area[piece] < p.piece_share * area.sum()
     if small.any():
