@@ -59,11 +59,12 @@ def parse_part(part: str | None) -> tuple[int, int] | None:
 
 def share(items, part: tuple[int, int] | None, key=lambda x: x.name) -> list:
     """The ``--part i/n`` share of ``items``: sorted by ``key`` (a folder's name), every n-th from
-    i, as `hcdata render` splits scans; all of them without a part."""
+    i, as `hcdata render` splits scans (:func:`hcdata.render.select_part`); all of them without a part."""
     if part is None:
         return list(items)
-    i, n = part
-    return [x for k, x in enumerate(sorted(items, key=key)) if k % n == i]
+    from ..render.run import select_part
+
+    return select_part(items, part, key=key)
 
 
 def progress(label: str, console: Console | None = None) -> Progress:

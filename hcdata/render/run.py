@@ -247,14 +247,15 @@ def _render_claimed(source, out_root: Path, opts: RenderOptions, renderer) -> Sc
 
 
 # ---------------------------------------------------------------- many scans
-def select_part(sources: list, part: tuple[int, int] | None) -> list:
-    """Deterministic ``i/n`` share of the scans (sorted by id, every n-th from i) for job arrays."""
+def select_part(sources, part: tuple[int, int] | None, key=lambda s: s.scan_id) -> list:
+    """Deterministic ``i/n`` share of the scans (sorted by ``key``, the scan id, every n-th from
+    i) for job arrays; all of them without a part."""
     if part is None:
         return list(sources)
     i, n = part
     if not (n >= 1 and 0 <= i < n):
         raise ValueError(f"--part {i}/{n}: need 0 <= i < n")
-    return [s for k, s in enumerate(sorted(sources, key=lambda s: s.scan_id)) if k % n == i]
+    return [s for k, s in enumerate(sorted(sources, key=key)) if k % n == i]
 
 
 def _one_line(e: BaseException) -> str:
