@@ -93,7 +93,7 @@ def score_scan(scan_dir, sets: list[str], against: list[str], max_pixels: int | 
     for name in sets:
         if not available(scan, name):
             continue
-        maps = read_set(scan, name)
+        maps = refs[name] if name in refs else read_set(scan, name)  # a set that is also a reference: read once
         entry = {"consistency": cross_view_consistency(scan, maps, max_pixels=max_pixels),
                  "views": len(maps), "against": {}}
         for r, ref in refs.items():
