@@ -13,16 +13,24 @@ REFUSED_FIX = ("fix the scan and `hcdata fit --force` it (then render again), or
                "(<renders>/exclude.txt)")
 
 
-def fit_refusal(scan_folder: str | Path) -> str | None:
-    """The reason `hcdata fit` refused the scan in ``scan_folder`` (its body_fit.json), or None
-    (no report, a fitted scan, an unreadable report)."""
+def _refused_report(scan_folder: str | Path) -> dict | None:
+    """The body_fit.json in ``scan_folder`` when it records a refusal; None otherwise."""
     try:
         rep = json.loads((Path(scan_folder) / FIT_REPORT_FILE).read_text())
     except (OSError, ValueError, RecursionError):
         return None
-    if not isinstance(rep, dict) or rep.get("status") != "refused":
-        return None
-    return " ".join(str(rep.get("reason") or "no reason given").split())[:300]
+    return rep if isinstance(rep, dict) and rep.get("status") == "refused" else None
+
+
+def _reason(rec: dict) -> str:
+    return " ".join(str(rec.get("reason") or "no reason given").split())[:300]
+
+
+def fit_refusal(scan_folder: str | Path) -> str | None:
+    """The reason `hcdata fit` refused the scan in ``scan_folder`` (its body_fit.json), or None
+    (no report, a fitted scan, an unreadable report)."""
+    rep = _refused_report(scan_folder)
+    return None if rep is None else _reason(rep)
 
 
 def meta_fit_refusal(meta: dict) -> str | None:
@@ -34,18 +42,14 @@ def meta_fit_refusal(meta: dict) -> str | None:
     src = meta.get("source") if isinstance(meta.get("source"), dict) else {}
     fit = src.get("fit")
     if isinstance(fit, dict) and fit.get("status") == "refused":
-        return " ".join(str(fit.get("reason") or "no reason given").split())[:300]
+        return _reason(fit)
     mesh = src.get("mesh")
     if not isinstance(mesh, str) or not mesh:
         return None
-    folder = Path(mesh).parent
-    why = fit_refusal(folder)
-    if why is None:
+    rep = _refused_report(Path(mesh).parent)  # read once: the reason and the mesh it is of
+    if rep is None:
         return None
-    try:
-        rep_sha = json.loads((folder / FIT_REPORT_FILE).read_text()).get("mesh_sha256")
-    except (OSError, ValueError, AttributeError):
-        return None
+    rep_sha = rep.get("mesh_sha256")
     if src.get("mesh_sha256") and rep_sha and rep_sha != src.get("mesh_sha256"):
         return None  # the report is of another version of the mesh
-    return why
+    return _reason(rep)
