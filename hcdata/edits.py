@@ -31,7 +31,7 @@ RECORD_FILE = "record.json"
 FUSION_FILE = "fusion.json"
 
 
-def _seq(path: Path, key: str) -> int | None:
+def read_seq(path: Path, key: str) -> int | None:
     """An integer field of a JSON object file; None when the file or the field is absent or broken."""
     try:
         obj = json.loads(path.read_bytes())
@@ -57,8 +57,8 @@ def stale_labels(scan_dir: str | Path) -> str | None:
     if size:
         why = f"{ann / JOURNAL_FILE} holds {size} bytes of acknowledged edits"
     elif why is None:
-        held = _seq(ann / PROMPTS_FILE, "journal_seq")
-        drawn = _seq(ann / RECORD_FILE, "labels_seq")
+        held = read_seq(ann / PROMPTS_FILE, "journal_seq")
+        drawn = read_seq(ann / RECORD_FILE, "labels_seq")
         if held is not None and drawn is not None and held > drawn:
             why = f"{ann / PROMPTS_FILE} holds edit {held}, the label maps edit {drawn}"
     if why is None:

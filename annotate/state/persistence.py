@@ -24,7 +24,7 @@ from pathlib import Path
 
 from hcdata import format as fmt
 from hcdata import publish
-from hcdata.edits import JOURNAL_FILE
+from hcdata.edits import JOURNAL_FILE, read_seq
 
 from annotate.state.prompts import AnnotationError, dumps_strict, loads_strict
 
@@ -108,16 +108,8 @@ class Persistence:
         except (ValueError, RecursionError):
             seq = 0  # reported by the session when it parses the file
         self._edit_seq = self._durable_seq = seq if isinstance(seq, int) and seq > 0 else 0
-        self._labels_seq = self._recorded_labels_seq()  # what the maps on disk hold
-
-    def _recorded_labels_seq(self) -> int:
-        """record.json's ``labels_seq`` (0 when absent): the last edit the label maps hold."""
-        try:
-            rec = json.loads(self.record_path.read_bytes())
-        except (OSError, ValueError, RecursionError):
-            return 0
-        v = rec.get("labels_seq") if isinstance(rec, dict) else None
-        return v if isinstance(v, int) and not isinstance(v, bool) and v > 0 else 0
+        # record.json's labels_seq (0 when absent): the last edit the label maps on disk hold
+        self._labels_seq = max(read_seq(self.record_path, "labels_seq") or 0, 0)
 
     def _prompts_changed(self, views) -> None:
         for v in views:
