@@ -24,6 +24,7 @@ import numpy as np
 from hcdata import format as fmt
 from hcdata.classes import IGNORE, NUM_CLASSES
 from hcdata.edits import stale_fused, stale_labels
+from hcdata.scans.discover import FIT_REPORT_FILE
 from hcdata.scans.fitstate import meta_fit_refusal
 
 from .thumbs import write_thumb
@@ -137,7 +138,7 @@ def _fit_report_of(meta_path: Path) -> list[Path]:
     names a mesh; [] otherwise (the row reports a broken meta.json)."""
     try:
         mesh = json.loads(meta_path.read_text())["source"]["mesh"]
-        return [Path(mesh).parent / "body_fit.json"] if isinstance(mesh, str) and mesh else []
+        return [Path(mesh).parent / FIT_REPORT_FILE] if isinstance(mesh, str) and mesh else []
     except (OSError, ValueError, KeyError, TypeError, RecursionError):
         return []
 
