@@ -6,7 +6,8 @@ The body prior alone calls a shirt "Torso". Here every scan triangle is decided 
 - offset: the signed distance from the triangle's centre to the nearest body surface point,
   along that point's body normal (clothes and hair stand off the body; skin lies on it);
 - colour: the CIE Lab distance of the triangle's albedo to the subject's own skin colour,
-  sampled where skin is near certain (hands and face lying on the body).
+  the dominant skin-coloured colour of the face front or of the hands and face lying on the
+  body (skin.py).
 
 Offsets count in units of at least three times the fit's own noise (the spread of offsets on
 the hands, which are bare in nearly every scan), so an imperfect SMPL-X fit does not dress
@@ -36,6 +37,8 @@ import numpy as np
 
 from hcdata.classes import CLASS_ID as C, IGNORE
 
+from .skin import skin_colour
+
 
 @dataclass(frozen=True)
 class GarmentParams:
@@ -55,6 +58,7 @@ class GarmentParams:
     seed: int = 0
     follow_colour: bool = True  # move class boundaries onto the scan's colour edges (regions.py)
     head_rules: bool = True  # hair / face / headwear / glasses and gloves by region (head.py)
+    long_hair: bool = True  # hair-coloured surface grown from the scalp down the back (hair.py)
 
 
 _UPPER = ("Torso", "Left_Upper_Arm", "Right_Upper_Arm", "Left_Lower_Arm", "Right_Lower_Arm")
@@ -167,14 +171,6 @@ def fit_noise(offset: np.ndarray, part: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(o - np.median(o))))
 
 
-def skin_colour(lab: np.ndarray, offset: np.ndarray, part: np.ndarray, p: GarmentParams) -> np.ndarray:
-    """Median Lab of triangles where skin is near certain: hands and face lying on the body."""
-    sure = np.isin(part, [C["Left_Hand"], C["Right_Hand"], C["Face_Neck"]]) & (np.abs(offset) < p.skin_offset)
-    if sure.sum() < 20:  # no bare hands or face: the triangles lying closest to the body
-        sure = np.abs(offset) <= np.percentile(np.abs(offset), 10)
-    return np.median(lab[sure], axis=0)
-
-
 def left_axis(body) -> np.ndarray:
     """The body's right-to-left unit axis: the mean of its Left_* part vertices minus the Right_*."""
     bv, parts = np.asarray(body.vertices, np.float64), np.asarray(body.parts)
@@ -199,7 +195,7 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     noise = fit_noise(offset, part)
     p_eff = replace(p, offset_scale=max(p.offset_scale, p.noise_factor * noise),
                     skin_offset=max(p.skin_offset, 2.0 * noise))
-    skin_lab = skin_colour(lab, offset, part, p_eff)
+    skin_lab = skin_colour(lab, offset, part, centre, body, p_eff.skin_offset)
     colour = np.linalg.norm(lab - skin_lab, axis=1)
     score = np.clip(offset / p_eff.offset_scale, -2.0, 4.0) + np.clip(colour / p.colour_scale, 0.0, 4.0)
     score = _smooth_faces(score, f if welded_faces is None else welded_faces, p.smooth_iters)
@@ -231,6 +227,11 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
         from .head import head_and_hands
 
         out = head_and_hands(out, wv, wf, lab, offset, part, skin_lab, body, p_eff, pairs=pairs)
+    if p.long_hair:
+        from .hair import long_hair
+        from .regions import triangle_edges
+
+        out = long_hair(out, centre, lab, triangle_edges(wf, wv)[0] if pairs is None else pairs, body)
     if details is not None:
         details.update(offset=offset, part=part, colour=colour, score=score, skin_lab=skin_lab)
     return out

@@ -69,13 +69,10 @@ def _components(n: int, pairs: np.ndarray, keep_edge: np.ndarray) -> np.ndarray:
 
 
 def hair_gamut(lab: np.ndarray) -> bool:
-    """Could this Lab colour be natural hair? Near-grey (chroma < 12: black, grey, white) or a
-    brown/blonde/red hue (20..100 degrees) of chroma < 45. A blue, green, violet or vivid colour
-    is not."""
-    L, a, b = (float(x) for x in lab)
-    chroma = np.hypot(a, b)
-    hue = np.degrees(np.arctan2(b, a)) % 360
-    return bool(chroma < 12 or (chroma < 45 and 20 <= hue <= 100))
+    """Could this Lab colour be natural hair? (hair.natural_hair for one colour)"""
+    from .hair import natural_hair
+
+    return bool(natural_hair(np.asarray(lab, np.float64).reshape(1, 3))[0])
 
 
 def _touches_like(m: np.ndarray, cls: int, labels: np.ndarray, lab: np.ndarray, pairs: np.ndarray,

@@ -1,0 +1,80 @@
+"""Long hair: the hair-coloured surface connected to the scalp is Hair, down to the waist.
+
+Hair falling over the shoulders and the back lies over the body's torso and arms, so the
+per-triangle prior names it after the part under it: Upper_Clothing (something worn over the
+torso). The colour cut (regions.py) cannot move it: the hair sheet is larger than the scalp it
+grows from, so Hair is the minority of its own colour region. Here the scalp decides:
+
+- the scalp hair is the Hair above the head joint outside the face front (what the head rules
+  left; two heads, as with a child held, give two scalps of two colours);
+- the garment colour is the dominant colour of the Upper_Clothing in front of the torso below
+  the chest (where hair seldom falls);
+- from the scalp, the hair grows over triangle edges of Lab distance < ``link`` onto
+  Upper_Clothing triangles that are of a natural hair colour (``natural_hair``), farther than
+  ``garment_dE`` from the garment colour, and above the pelvis.
+
+Hair of the garment's colour (black hair on a black top) does not grow: colour cannot tell them
+apart there, and calling a shirt hair costs more than the reverse. Deterministic.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hcdata.classes import CLASS_ID as C
+
+
+@dataclass(frozen=True)
+class HairParams:
+    link: float = 10.0  # Lab distance across an edge that the hair still grows over
+    garment_dE: float = 15.0  # a triangle this close to the garment's colour stays garment
+    front: float = 0.3  # the face front (head radii in front of the head centre) is no scalp
+    min_scalp: int = 30  # fewest scalp triangles to take a hair colour from
+    min_garment: int = 30
+    mode_dE: float = 15.0
+
+
+def natural_hair(lab: np.ndarray) -> np.ndarray:
+    """N bool: could these Lab colours be natural hair? Near-grey (chroma < 12: black, grey,
+    white) or a brown/blonde/red hue (20..100 degrees) of chroma < 45. A blue, green, violet or
+    vivid colour is not."""
+    chroma = np.hypot(lab[:, 1], lab[:, 2])
+    hue = np.degrees(np.arctan2(lab[:, 2], lab[:, 1])) % 360
+    return (chroma < 12) | ((chroma < 45) & (hue >= 20) & (hue <= 100))
+
+
+def long_hair(labels: np.ndarray, centre: np.ndarray, lab: np.ndarray, pairs: np.ndarray, body,
+              params: HairParams | None = None) -> np.ndarray:
+    """``labels`` (F uint8) with the long hair moved from Upper_Clothing to Hair (a copy).
+    ``centre`` F×3 triangle centres, ``lab`` F×3 albedo in Lab, ``pairs`` the triangle graph
+    (regions.triangle_edges), ``body`` the fitted body (joints, parts)."""
+    from scipy import sparse
+    from scipy.sparse.csgraph import connected_components
+
+    from .head import body_axes
+    from .skin import dominant_colour
+
+    p = params or HairParams()
+    out = np.asarray(labels, np.uint8).copy()
+    head, fwd, r = body_axes(body)
+    rel = centre - head
+    hair, upper = out == C["Hair"], out == C["Upper_Clothing"]
+    scalp = hair & (rel[:, 1] > 0) & (rel @ fwd < p.front * r)
+    joints = body.joints
+    chest_y, pelvis = float(joints["chest"][1]), np.asarray(joints["pelvis"], np.float64)
+    front_torso = upper & (centre[:, 1] < chest_y) & (centre[:, 1] > pelvis[1]) & ((centre - pelvis) @ fwd > 0)
+    if scalp.sum() < p.min_scalp or front_torso.sum() < p.min_garment:
+        return out
+    garment_lab = dominant_colour(lab[front_torso], p.mode_dE, 5)
+    d_garment = np.linalg.norm(lab - garment_lab, axis=1)
+    can = upper & (d_garment > p.garment_dE) & natural_hair(lab) & (centre[:, 1] > pelvis[1])
+    node = hair | can  # the hair between scalp and shoulders (the nape) links them
+    dE = np.linalg.norm(lab[pairs[:, 0]] - lab[pairs[:, 1]], axis=1)
+    e = pairs[node[pairs[:, 0]] & node[pairs[:, 1]] & (dE < p.link)]
+    n = len(out)
+    comp = connected_components(sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)),
+                                directed=False)[1]
+    grown = can & np.isin(comp, np.unique(comp[scalp]))
+    out[grown] = C["Hair"]
+    return out

@@ -1,0 +1,128 @@
+"""The subject's skin colour (hcdata.body.skin) and long hair grown from the scalp (hair.py),
+on hand-made colours and the SMPL template dressed by hand."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hcdata.body.garment import GarmentParams, _lab, body_under, garment_prior
+from hcdata.body.head import body_axes
+from hcdata.body.skin import dominant_colour, skin_colour, skin_coloured
+from hcdata.classes import CLASS_ID as C
+
+from test_prelabel import _face_mode, _template_body, _vertex_normals
+
+
+def _lab1(rgb) -> np.ndarray:
+    return _lab(np.array([rgb], np.uint8))[0]
+
+
+def test_dominant_colour_by_hand():
+    # 30 % skin, 25 % dark hair, 25 % a green and 20 % a blue far from both: the plain median
+    # is (65, 5, 15) (L between the green and the skin, a of the hair), the mean is farther
+    # still; the mode is the skin colour exactly
+    a, b, c, d = (70.0, 15.0, 15.0), (20.0, 5.0, 5.0), (60.0, -30.0, 40.0), (90.0, 0.0, -40.0)
+    lab = np.array([a] * 30 + [b] * 25 + [c] * 25 + [d] * 20)
+    assert np.allclose(np.median(lab, axis=0), (65, 5, 15))
+    assert np.allclose(dominant_colour(lab, 15.0, 5), a)
+    # a start point picks the cluster it lies in
+    assert np.allclose(dominant_colour(lab, 15.0, 5, start=(22, 4, 6)), b)
+
+
+@pytest.mark.parametrize("rgb, want", [
+    ((240, 210, 190), True), ((200, 150, 120), True), ((90, 60, 45), True), ((60, 40, 30), True),
+    ((25, 25, 28), False),  # black cloth
+    ((235, 235, 235), False), ((128, 128, 128), False),  # white shirt, grey
+    ((70, 90, 140), False), ((30, 160, 60), False),  # denim, green
+    ((12, 8, 6), False),  # near black: darker than any skin under a scan's light
+])
+def test_skin_coloured(rgb, want):
+    assert skin_coloured(_lab1(rgb)) == want
+
+
+SKIN = (205, 160, 130)
+BLACK = (24, 22, 26)
+
+
+def _covered():
+    """The template body as a scan: black tight trousers and top (on the body), black hair
+    lying on the whole head but the face front, black gloves; only the face front is bare."""
+    body, parts = _template_body()
+    v, f = body.vertices, body.faces
+    n = _vertex_normals(v, f)
+    head, fwd, r = body_axes(body)
+    rel = v - head
+    face = (parts == C["Face_Neck"]) & (rel @ fwd > 0.3 * r) & (np.abs(rel[:, 1]) < 0.5 * r)
+    col = np.tile(np.array(BLACK, np.uint8), (len(v), 1))
+    col[face] = SKIN
+    off = np.full(len(v), 0.001)
+    off[(parts == C["Face_Neck"]) & ~face & (v[:, 1] > head[1] - 0.5 * r)] = 0.004  # hair
+    scan_v = v + n * off[:, None]
+    fcol = np.round(col[f].astype(float).mean(1)).astype(np.uint8)
+    return scan_v, f, fcol, body, parts
+
+
+def test_skin_colour_comes_from_the_face_front_when_hair_and_gloves_cover_the_rest():
+    scan_v, f, fcol, body, parts = _covered()
+    lab = _lab(fcol)
+    centre = scan_v[f].mean(1)
+    offset, part = body_under(centre, body, GarmentParams())
+    # the older estimate, the median of the hands and face lying on the body, is black here
+    tol = GarmentParams().skin_offset
+    sure = np.isin(part, [C["Left_Hand"], C["Right_Hand"], C["Face_Neck"]]) & (np.abs(offset) < tol)
+    assert np.linalg.norm(np.median(lab[sure], axis=0) - _lab1(BLACK)) < 5
+    got = skin_colour(lab, offset, part, centre, body, tol)
+    assert np.linalg.norm(got - _lab1(SKIN)) < 3
+
+
+def test_black_tight_trousers_are_trousers_when_only_the_face_is_bare():
+    scan_v, f, fcol, body, parts = _covered()
+    got = garment_prior(scan_v, f, fcol, body)
+    fp = _face_mode(parts, f)
+    legs = np.isin(fp, [C["Left_Upper_Leg"], C["Right_Upper_Leg"], C["Left_Lower_Leg"], C["Right_Lower_Leg"]])
+    torso = fp == C["Torso"]
+    assert (got[legs] == C["Lower_Clothing"]).mean() > 0.9
+    assert (got[torso] == C["Upper_Clothing"]).mean() > 0.9
+
+
+def _long_hair(hair_rgb, shirt_rgb):
+    """The template body in a shirt (offset 1 cm) and hair over the scalp that falls down the
+    back to the shoulder blades (2 cm off the body). Returns the scan, the body, per-face: the
+    back hair and the shirt's front."""
+    body, parts = _template_body()
+    v, f = body.vertices, body.faces
+    n = _vertex_normals(v, f)
+    head, fwd, r = body_axes(body)
+    neck_y, chest_y = body.joints["neck"][1], body.joints["chest"][1]
+    shirt = np.isin(parts, [C["Torso"], C["Left_Upper_Arm"], C["Right_Upper_Arm"]])
+    scalp = (parts == C["Face_Neck"]) & (v[:, 1] > head[1]) & ((v - head) @ fwd < 0.3 * r)
+    back = (v - head) @ fwd < -0.2 * r
+    hang = shirt & back & (v[:, 1] > chest_y - 0.05) & (np.abs(v[:, 0] - head[0]) < 2.0 * r)
+    nape = (parts == C["Face_Neck"]) & back & (v[:, 1] <= head[1])
+    col = np.tile(np.array(SKIN, np.uint8), (len(v), 1))
+    off = np.zeros(len(v))
+    col[shirt], off[shirt] = shirt_rgb, 0.01
+    hair = scalp | hang | nape
+    col[hair], off[hair] = hair_rgb, 0.02
+    scan_v = v + n * off[:, None]
+    fcol = np.round(col[f].astype(float).mean(1)).astype(np.uint8)
+    inner = lambda m: m[f].all(1)  # noqa: E731  all three corners inside
+    front = inner(shirt) & ((v[f].mean(1) - head) @ fwd > 0) & (v[f].mean(1)[:, 1] < neck_y - 0.05)
+    return scan_v, f, fcol, body, inner(hang) & (v[f].mean(1)[:, 1] < neck_y - 0.03), front
+
+
+def test_long_hair_down_the_back_is_hair():
+    scan_v, f, fcol, body, hang, front = _long_hair((150, 110, 70), (30, 60, 200))  # light brown, blue
+    assert hang.sum() > 50
+    got = garment_prior(scan_v, f, fcol, body)
+    assert (got[hang] == C["Hair"]).mean() > 0.9
+    assert (got[front] == C["Upper_Clothing"]).mean() > 0.95  # the shirt stays a shirt
+    off = garment_prior(scan_v, f, fcol, body, params=GarmentParams(long_hair=False))
+    assert (off[hang] == C["Hair"]).mean() < 0.5  # without the rule the torso part names it
+
+
+def test_hair_of_the_shirts_colour_does_not_grow():
+    scan_v, f, fcol, body, hang, front = _long_hair(BLACK, BLACK)
+    got = garment_prior(scan_v, f, fcol, body)
+    assert (got[front] == C["Upper_Clothing"]).mean() > 0.95
+    assert (got[hang] == C["Hair"]).mean() < 0.5
