@@ -211,6 +211,46 @@ def test_head_rules_on_a_constructed_head():
     assert (out[nape] == C["Hair"]).all()
 
 
+def test_black_glasses_near_the_face_and_a_painted_jaw_beard():
+    """A unit-sphere head (as above) with dark hair on the back and top; black glasses at eye
+    level lying 3 mm off the face (within the on-skin tolerance: a loose fit cannot tell), red
+    lips and a hair-coloured beard painted on the skin along the jaw, outside the face zone."""
+    from hcdata.body.garment import _lab
+
+    v, f = _uv_sphere(40, 56)
+    r = 0.1
+    v = v * r
+    body = Body(kind="mesh", vertices=v * 0.98, faces=f, parts=np.full(len(v), C["Face_Neck"], np.uint8),
+                joints={"head": np.zeros(3), "neck": np.array([0, -1.5 * r, 0]), "pelvis": np.array([0, -8 * r, 0]),
+                        "chest": np.array([0, -4 * r, 0])})
+    c = v[f].mean(1) / r
+    skin, hair_rgb = np.array([205, 160, 130]), np.array([45, 38, 36])
+    rgb = np.tile(skin, (len(f), 1))
+    labels = np.full(len(f), C["Face_Neck"], np.uint8)
+    offset = np.zeros(len(f))
+    back = (c[:, 2] < 0.0) | (c[:, 1] > 0.75)
+    labels[back], rgb[back], offset[back] = C["Hair"], hair_rgb, 0.01
+    # the frame: a band across both eyes at eye level (y 0.1..0.3 of the way to the top)
+    glasses = (c[:, 2] > 0.45) & (np.abs(c[:, 1] - 0.2) < 0.08) & ~back
+    labels[glasses], rgb[glasses], offset[glasses] = C["Hair"], (6, 6, 6), 0.003
+    lips = (c[:, 2] > 0.85) & (np.abs(c[:, 1] + 0.45) < 0.05) & (np.abs(c[:, 0]) < 0.25)
+    labels[lips], rgb[lips], offset[lips] = C["Hair"], (170, 40, 50), 0.0
+    jaw = (c[:, 1] < -0.55) & (c[:, 2] > -0.3) & (c[:, 2] < 0.6) & (np.abs(c[:, 0]) > 0.5)
+    labels[jaw], rgb[jaw], offset[jaw] = C["Hair"], hair_rgb, 0.0
+    lab = _lab(rgb.astype(np.uint8))
+    out = head_and_hands(labels, v, f, lab, offset, np.full(len(f), C["Face_Neck"], np.uint8),
+                         _lab(skin[None].astype(np.uint8))[0], body, GarmentParams())
+    assert glasses.sum() > 50 and (out[glasses] == C["Apparel"]).mean() > 0.95
+    assert lips.sum() > 5 and (out[lips] == C["Face_Neck"]).all()  # lips on the skin: face
+    assert jaw.sum() > 20 and (out[jaw] == C["Face_Neck"]).mean() > 0.95
+    assert (out[back & ~jaw & (c[:, 1] < 0.5)] == C["Hair"]).all()
+    # the same beard standing 2 cm off the skin is a beard: Hair
+    offset[jaw] = 0.02
+    out = head_and_hands(labels, v, f, lab, offset, np.full(len(f), C["Face_Neck"], np.uint8),
+                         _lab(skin[None].astype(np.uint8))[0], body, GarmentParams())
+    assert (out[jaw] == C["Hair"]).mean() > 0.95
+
+
 def test_hair_gamut():
     from hcdata.body.garment import _lab
 

@@ -126,3 +126,23 @@ def test_hair_of_the_shirts_colour_does_not_grow():
     got = garment_prior(scan_v, f, fcol, body)
     assert (got[front] == C["Upper_Clothing"]).mean() > 0.95
     assert (got[hang] == C["Hair"]).mean() < 0.5
+
+
+def test_a_white_shirt_inside_a_fat_fit_is_a_shirt():
+    # the fit is 12 mm fatter than the shirt (negative offsets: -2 units of skin evidence, the
+    # floor); the colour alone (3.2 units of Lab distance from the skin) would not beat
+    # it, but skin always has some red and yellow
+    shirt_rgb = (236, 236, 236)
+    body, parts = _template_body()
+    v, f = body.vertices, body.faces
+    n = _vertex_normals(v, f)
+    shirt = np.isin(parts, [C["Torso"], C["Left_Upper_Arm"], C["Right_Upper_Arm"]])
+    col = np.tile(np.array(SKIN, np.uint8), (len(v), 1))
+    col[shirt] = shirt_rgb
+    scan_v = v + n * np.where(shirt, -0.012, 0.0)[:, None]
+    fcol = np.round(col[f].astype(float).mean(1)).astype(np.uint8)
+    inner = shirt[f].all(1)
+    got = garment_prior(scan_v, f, fcol, body)
+    assert (got[inner] == C["Upper_Clothing"]).mean() > 0.9
+    plain = garment_prior(scan_v, f, fcol, body, params=GarmentParams(grey_weight=0.0))
+    assert (plain[inner] == C["Upper_Clothing"]).mean() < 0.5

@@ -51,6 +51,9 @@ class GarmentParams:
     threshold: float = 1.5  # summed evidence above this: worn
     far: float = 0.15  # farther off the body than this: undecided (not the body's)
     skin_offset: float = 0.004  # |offset| below this on hands/face: a skin colour sample
+    grey_chroma: float = 6.0  # Lab chroma below this is less and less skin-like ...
+    vivid_chroma: float = 40.0  # ... and above this (skin: ~8-35; a red dress: 60)
+    grey_weight: float = 1.0  # ... up to this many units of worn evidence (chroma 0 or twice vivid)
     smooth_iters: int = 1
     noise_factor: float = 3.0  # offset unit >= this many times the fit's noise (fit_noise)
     majority_iters: int = 2  # then each face takes its neighbourhood's most common class
@@ -198,6 +201,11 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     skin_lab = skin_colour(lab, offset, part, centre, body, p_eff.skin_offset)
     colour = np.linalg.norm(lab - skin_lab, axis=1)
     score = np.clip(offset / p_eff.offset_scale, -2.0, 4.0) + np.clip(colour / p.colour_scale, 0.0, 4.0)
+    # skin always has some red and yellow, never vivid colour: a grey, black or white triangle,
+    # and a saturated one, is worn evidence (up to ``grey_weight`` units)
+    chroma = np.hypot(lab[:, 1], lab[:, 2])
+    score += p.grey_weight * np.clip(np.maximum(1.0 - chroma / p.grey_chroma,
+                                                (chroma - p.vivid_chroma) / p.vivid_chroma), 0.0, 1.0)
     score = _smooth_faces(score, f if welded_faces is None else welded_faces, p.smooth_iters)
     worn = score > p.threshold
     out = np.where(worn, WORN_CLASS[part], part).astype(np.uint8)

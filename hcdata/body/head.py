@@ -57,6 +57,9 @@ class HeadParams:
     blend_dE: float = 10.0  # a piece within this of the hair-skin blends is a hairline, not glasses
     beard_min: float = 0.02  # a beard standing off the skin covers at least this share of the head
     glasses_drop: float = 0.3  # headwear/glasses regions lie mostly above head joint - this * radius
+    eye_height: float = 0.25  # the eyes lie this share of the way from the head joint to the top
+    glasses_eye: float = 0.1  # a piece centred this close to it (same units) is at eye level
+    jaw_front: float = -0.5  # the jaw: below the head joint, this many radii in front of its centre
 
 
 def _components(n: int, pairs: np.ndarray, keep_edge: np.ndarray) -> np.ndarray:
@@ -158,20 +161,54 @@ def head_and_hands(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, 
         hair_like = np.linalg.norm(lab - hair_lab, axis=1) < hp.hair_dE
         feat = hair & face_zone & (comp != ref_comp)
         skin_like = np.linalg.norm(lab - skin_lab, axis=1) < hp.skin_dE
-        out[feat & (on_skin | skin_like)] = C["Face_Neck"]  # eyebrows, lips, a painted beard
-        # what stands off the skin, by connected piece: thin and wide across the eyes = glasses;
-        # hair-coloured and big enough = a beard; else a facial feature (an eye)
+        # glasses first, by connected piece of the Hair-called surface on the head outside the
+        # hair's region, measured whole (frame and temples beyond the face zone): off the skin,
+        # or of a colour skin cannot have (a black frame within a loose fit's tolerance of the
+        # face; not lips or brown brows lying on it); wide across the eyes, and at eye level in
+        # a colour skin cannot have, or not a blend of hair and skin colour (a soft hairline)
+        from .skin import skin_coloured
+
         lr = np.cross(up_axis(), fwd)
+        cand = on_head & hair & (comp != ref_comp) & ~skin_like & (~on_skin | ~skin_coloured(lab))
+        cc = _components(len(f), pairs, cand[pairs[:, 0]] & cand[pairs[:, 1]])
+        idx = np.flatnonzero(cand)
+        for c in np.unique(cc[idx[feat[idx]]]):
+            m_all = idx[cc[idx] == c]
+            width = np.ptp(rel[m_all] @ lr) / r
+            height = rel[m_all, 1].mean()
+            blend = _segment_distance(np.median(lab[m_all], axis=0), hair_lab, skin_lab) < hp.blend_dE
+            eye_level = abs(height / max(top, 1e-9) - hp.eye_height) < hp.glasses_eye
+            eye_level &= not skin_coloured(np.median(lab[m_all], axis=0))  # not a shaded cheek or ear
+            if width >= hp.glasses_width and height > -hp.glasses_drop * r and (eye_level or not blend):
+                out[m_all] = C["Apparel"]
+        # ... and the frame where it lies within the fit's tolerance of the face: the Hair-called
+        # surface of the glasses' colour joined to them (a loose fit cannot tell a frame 1 cm
+        # off the face from the face)
+        specs = on_head & (out == C["Apparel"])
+        if specs.any():
+            join = specs | (on_head & (out == C["Hair"]) & (comp != ref_comp) & ~skin_like)
+            cc = _components(len(f), pairs, join[pairs[:, 0]] & join[pairs[:, 1]] & (dE < hp.link))
+            out[join & np.isin(cc, np.unique(cc[specs]))] = C["Apparel"]
+        feat &= out == C["Hair"]
+        out[feat & (on_skin | skin_like)] = C["Face_Neck"]  # eyebrows, lips, a painted beard
+        # a beard painted on the skin along the jaw (outside the face zone): face, while a
+        # beard standing off the skin, or modelled as a mesh of its own, stays Hair; the nape
+        # (behind the head centre) is not jaw
+        jaw = on_head & (rel @ fwd > hp.jaw_front * r) & (rel[:, 1] < 0) & hair & on_skin
+        face_skin = face_zone & (out == C["Face_Neck"])
+        if jaw.any() and face_skin.any():
+            from .regions import mesh_pieces
+
+            piece = mesh_pieces(len(f), pairs)
+            out[jaw & (piece == np.bincount(piece[face_skin]).argmax())] = C["Face_Neck"]
+        # the rest of the face zone standing off the skin, by connected piece: hair-coloured and
+        # big enough = a beard; else a facial feature (an eye)
         rest = feat & ~(on_skin | skin_like)
         cc = _components(len(f), pairs, rest[pairs[:, 0]] & rest[pairs[:, 1]])
         idx = np.flatnonzero(rest)
         for c in np.unique(cc[idx]):
             m = idx[cc[idx] == c]
-            width = np.ptp(rel[m] @ lr) / r
-            blend = _segment_distance(np.median(lab[m], axis=0), hair_lab, skin_lab) < hp.blend_dE
-            if width >= hp.glasses_width and rel[m, 1].mean() > -hp.glasses_drop * r and not blend:
-                out[m] = C["Apparel"]
-            elif not (hair_like[m].mean() > 0.5 and len(m) >= hp.beard_min * max(int(on_head.sum()), 1)):
+            if not (hair_like[m].mean() > 0.5 and len(m) >= hp.beard_min * max(int(on_head.sum()), 1)):
                 out[m] = C["Face_Neck"]
         # other regions on the head that are not hair-coloured (triangle by triangle, then joined
         # by adjacency: a patterned visor is many colours): headwear and glasses above the head

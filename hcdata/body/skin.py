@@ -56,12 +56,16 @@ def dominant_colour(lab: np.ndarray, dE: float, iters: int, start: np.ndarray | 
     return m
 
 
-def skin_coloured(lab: np.ndarray, p: SkinParams | None = None) -> bool:
-    """Could this Lab colour be skin? Light enough, chromatic, of a red-to-yellow hue."""
+def skin_coloured(lab: np.ndarray, p: SkinParams | None = None):
+    """Could this Lab colour (3,) -> bool, or these (N×3) -> N bool, be skin? Light enough,
+    chromatic, of a red-to-yellow hue."""
     p = p or SkinParams()
-    L, a, b = (float(x) for x in lab)
-    hue = np.degrees(np.arctan2(b, a)) % 360
-    return bool(L >= p.min_L and np.hypot(a, b) >= p.min_chroma and (hue <= 100 or hue >= 345))
+    x = np.asarray(lab, np.float64)
+    one = x.ndim == 1
+    x = x.reshape(-1, 3)
+    hue = np.degrees(np.arctan2(x[:, 2], x[:, 1])) % 360
+    ok = (x[:, 0] >= p.min_L) & (np.hypot(x[:, 1], x[:, 2]) >= p.min_chroma) & ((hue <= 100) | (hue >= 345))
+    return bool(ok[0]) if one else ok
 
 
 def face_front(centre: np.ndarray, part: np.ndarray, body, p: SkinParams | None = None) -> np.ndarray:
