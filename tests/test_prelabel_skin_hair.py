@@ -85,10 +85,10 @@ def test_black_tight_trousers_are_trousers_when_only_the_face_is_bare():
     assert (got[torso] == C["Upper_Clothing"]).mean() > 0.9
 
 
-def _long_hair(hair_rgb, shirt_rgb):
+def _long_hair(hair_rgb, shirt_rgb, with_hair=False):
     """The template body in a shirt (offset 1 cm) and hair over the scalp that falls down the
     back to the shoulder blades (2 cm off the body). Returns the scan, the body, per-face: the
-    back hair and the shirt's front."""
+    back hair and the shirt's front (and, ``with_hair``, all the hair's faces)."""
     body, parts = _template_body()
     v, f = body.vertices, body.faces
     n = _vertex_normals(v, f)
@@ -108,7 +108,8 @@ def _long_hair(hair_rgb, shirt_rgb):
     fcol = np.round(col[f].astype(float).mean(1)).astype(np.uint8)
     inner = lambda m: m[f].all(1)  # noqa: E731  all three corners inside
     front = inner(shirt) & ((v[f].mean(1) - head) @ fwd > 0) & (v[f].mean(1)[:, 1] < neck_y - 0.05)
-    return scan_v, f, fcol, body, inner(hang) & (v[f].mean(1)[:, 1] < neck_y - 0.03), front
+    out = scan_v, f, fcol, body, inner(hang) & (v[f].mean(1)[:, 1] < neck_y - 0.03), front
+    return out + (inner(hair),) if with_hair else out
 
 
 def test_long_hair_down_the_back_is_hair():
@@ -146,3 +147,22 @@ def test_a_white_shirt_inside_a_fat_fit_is_a_shirt():
     assert (got[inner] == C["Upper_Clothing"]).mean() > 0.9
     plain = garment_prior(scan_v, f, fcol, body, params=GarmentParams(grey_weight=0.0))
     assert (plain[inner] == C["Upper_Clothing"]).mean() < 0.5
+
+
+def test_a_hair_mesh_of_its_own_is_hair_even_in_the_shirts_colour():
+    # as above, black hair on a black shirt, but the hair a separate shell 1 cm farther out (an
+    # avatar's hair mesh: new vertices, no edge to the body): where it has its scalp's colour
+    # it is hair
+    scan_v, f, fcol, body, hang, front, hair_faces = _long_hair(BLACK, BLACK, with_hair=True)
+    n = _vertex_normals(scan_v, f)
+    sf = f[hair_faces]
+    used = np.unique(sf)
+    remap = np.full(len(scan_v), -1)
+    remap[used] = len(scan_v) + np.arange(len(used))
+    all_v = np.concatenate([scan_v, scan_v[used] + n[used] * 0.01])
+    all_f = np.concatenate([f, remap[sf]])
+    all_col = np.concatenate([fcol, np.tile(np.array(BLACK, np.uint8), (len(sf), 1))])
+    got = garment_prior(all_v, all_f, all_col, body)
+    shell_hang = np.r_[np.zeros(len(f), bool), hang[hair_faces]]
+    assert shell_hang.sum() > 50 and (got[shell_hang] == C["Hair"]).mean() > 0.9
+    assert (got[:len(f)][front] == C["Upper_Clothing"]).mean() > 0.95  # the shirt stays a shirt

@@ -62,6 +62,7 @@ class GarmentParams:
     follow_colour: bool = True  # move class boundaries onto the scan's colour edges (regions.py)
     head_rules: bool = True  # hair / face / headwear / glasses and gloves by region (head.py)
     long_hair: bool = True  # hair-coloured surface grown from the scalp down the back (hair.py)
+    boots: bool = True  # footwear grown from the foot up the shin (feet.py; with follow_colour)
 
 
 _UPPER = ("Torso", "Left_Upper_Arm", "Right_Upper_Arm", "Left_Lower_Arm", "Right_Lower_Arm")
@@ -216,7 +217,7 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     out = majority_filter(out, wf, p.majority_iters)
     wv = np.zeros((int(wf.max()) + 1, 3))  # welded vertex positions: wv[wf] == v[f]
     wv[wf.ravel()] = v[f].reshape(-1, 3)
-    pairs = None
+    pairs = piece = None
     if p.follow_colour:
         from .regions import decide_pieces, follow_colour, mesh_pieces, shoe_sides, triangle_edges
 
@@ -230,6 +231,10 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
         tri = wv[wf]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         out = decide_pieces(out, pairs, area, WORN_CLASSES, piece=piece)
+        if p.boots:
+            from .feet import tall_boots
+
+            out = tall_boots(out, lab, part, pairs, area, piece)
         out = shoe_sides(out, centre, pairs, np.asarray(body.joints["pelvis"], np.float64), left_axis(body))
     if p.head_rules:
         from .head import head_and_hands
@@ -239,7 +244,8 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
         from .hair import long_hair
         from .regions import triangle_edges
 
-        out = long_hair(out, centre, lab, triangle_edges(wf, wv)[0] if pairs is None else pairs, body)
+        out = long_hair(out, centre, lab, triangle_edges(wf, wv)[0] if pairs is None else pairs, body,
+                        piece=piece)
     if details is not None:
         details.update(offset=offset, part=part, colour=colour, score=score, skin_lab=skin_lab)
     return out

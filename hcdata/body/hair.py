@@ -14,7 +14,9 @@ grows from, so Hair is the minority of its own colour region. Here the scalp dec
   ``garment_dE`` from the garment colour, and above the pelvis.
 
 Hair of the garment's colour (black hair on a black top) does not grow: colour cannot tell them
-apart there, and calling a shirt hair costs more than the reverse. Deterministic.
+apart there, and calling a shirt hair costs more than the reverse. Except where the hair is a
+mesh of its own (avatars model it so; a scan is one piece): a separate piece holding scalp hair
+is hair wherever it has its scalp's colour. Deterministic.
 """
 from __future__ import annotations
 
@@ -29,6 +31,7 @@ from hcdata.classes import CLASS_ID as C
 class HairParams:
     link: float = 10.0  # Lab distance across an edge that the hair still grows over
     garment_dE: float = 15.0  # a triangle this close to the garment's colour stays garment
+    piece_dE: float = 20.0  # a hair mesh of its own: this close to its scalp's colour is hair
     front: float = 0.3  # the face front (head radii in front of the head centre) is no scalp
     min_scalp: int = 30  # fewest scalp triangles to take a hair colour from
     min_garment: int = 30
@@ -45,14 +48,13 @@ def natural_hair(lab: np.ndarray) -> np.ndarray:
 
 
 def long_hair(labels: np.ndarray, centre: np.ndarray, lab: np.ndarray, pairs: np.ndarray, body,
-              params: HairParams | None = None) -> np.ndarray:
+              params: HairParams | None = None, piece: np.ndarray | None = None) -> np.ndarray:
     """``labels`` (F uint8) with the long hair moved from Upper_Clothing to Hair (a copy).
     ``centre`` F×3 triangle centres, ``lab`` F×3 albedo in Lab, ``pairs`` the triangle graph
-    (regions.triangle_edges), ``body`` the fitted body (joints, parts)."""
-    from scipy import sparse
-    from scipy.sparse.csgraph import connected_components
-
+    (regions.triangle_edges), ``body`` the fitted body (joints, parts), ``piece`` the mesh
+    pieces (regions.mesh_pieces) where the caller has them."""
     from .head import body_axes
+    from .regions import grow_along_colour, mesh_pieces
     from .skin import dominant_colour
 
     p = params or HairParams()
@@ -64,17 +66,24 @@ def long_hair(labels: np.ndarray, centre: np.ndarray, lab: np.ndarray, pairs: np
     joints = body.joints
     chest_y, pelvis = float(joints["chest"][1]), np.asarray(joints["pelvis"], np.float64)
     front_torso = upper & (centre[:, 1] < chest_y) & (centre[:, 1] > pelvis[1]) & ((centre - pelvis) @ fwd > 0)
-    if scalp.sum() < p.min_scalp or front_torso.sum() < p.min_garment:
+    if scalp.sum() < p.min_scalp:
+        return out
+    # a hair mesh of its own (an avatar's): what of it has its scalp's colour is hair, whatever
+    # the shirt's colour (the shirt is another mesh)
+    piece = mesh_pieces(len(out), pairs) if piece is None else piece
+    main = np.bincount(piece).argmax()  # the body's own surface (the largest piece)
+    for k in np.unique(piece[scalp]):
+        if k == main:
+            continue
+        own = piece == k
+        colour = dominant_colour(lab[scalp & own], p.mode_dE, 5)
+        out[own & upper & (np.linalg.norm(lab - colour, axis=1) < p.piece_dE)] = C["Hair"]
+    upper = out == C["Upper_Clothing"]
+    if front_torso.sum() < p.min_garment:
         return out
     garment_lab = dominant_colour(lab[front_torso], p.mode_dE, 5)
     d_garment = np.linalg.norm(lab - garment_lab, axis=1)
     can = upper & (d_garment > p.garment_dE) & natural_hair(lab) & (centre[:, 1] > pelvis[1])
-    node = hair | can  # the hair between scalp and shoulders (the nape) links them
-    dE = np.linalg.norm(lab[pairs[:, 0]] - lab[pairs[:, 1]], axis=1)
-    e = pairs[node[pairs[:, 0]] & node[pairs[:, 1]] & (dE < p.link)]
-    n = len(out)
-    comp = connected_components(sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)),
-                                directed=False)[1]
-    grown = can & np.isin(comp, np.unique(comp[scalp]))
+    grown = grow_along_colour(scalp, can, lab, pairs, p.link, through=hair)  # the nape links them
     out[grown] = C["Hair"]
     return out

@@ -83,6 +83,17 @@ def region_shares(region: np.ndarray, k_of: np.ndarray, area: np.ndarray, K: int
     return acc[region]
 
 
+def grow_along_colour(seed: np.ndarray, can: np.ndarray, lab: np.ndarray, pairs: np.ndarray,
+                      link: float, through: np.ndarray | None = None) -> np.ndarray:
+    """F bool: the ``can`` triangles reached from ``seed`` over triangle edges of Lab distance
+    < ``link`` whose both ends are ``seed``, ``can`` or ``through`` (links that are not taken)."""
+    node = seed | can if through is None else seed | can | through
+    dE = np.linalg.norm(lab[pairs[:, 0]] - lab[pairs[:, 1]], axis=1)
+    comp = colour_regions(len(seed), pairs[node[pairs[:, 0]] & node[pairs[:, 1]] & (dE < link)],
+                          np.zeros((len(seed), 1)), np.inf)
+    return can & np.isin(comp, np.unique(comp[seed]))
+
+
 def mesh_pieces(n: int, pairs: np.ndarray) -> np.ndarray:
     """Piece id per triangle: the connected components of the triangle graph."""
     return colour_regions(n, pairs, np.zeros((n, 1)), np.inf)
