@@ -85,7 +85,7 @@ def test_black_tight_trousers_are_trousers_when_only_the_face_is_bare():
     assert (got[torso] == C["Upper_Clothing"]).mean() > 0.9
 
 
-def _long_hair(hair_rgb, shirt_rgb, with_hair=False):
+def _long_hair(hair_rgb, shirt_rgb, with_hair=False, length=0.05):
     """The template body in a shirt (offset 1 cm) and hair over the scalp that falls down the
     back to the shoulder blades (2 cm off the body). Returns the scan, the body, per-face: the
     back hair and the shirt's front (and, ``with_hair``, all the hair's faces)."""
@@ -97,7 +97,7 @@ def _long_hair(hair_rgb, shirt_rgb, with_hair=False):
     shirt = np.isin(parts, [C["Torso"], C["Left_Upper_Arm"], C["Right_Upper_Arm"]])
     scalp = (parts == C["Face_Neck"]) & (v[:, 1] > head[1]) & ((v - head) @ fwd < 0.3 * r)
     back = (v - head) @ fwd < -0.2 * r
-    hang = shirt & back & (v[:, 1] > chest_y - 0.05) & (np.abs(v[:, 0] - head[0]) < 2.0 * r)
+    hang = shirt & back & (v[:, 1] > chest_y - length) & (np.abs(v[:, 0] - head[0]) < 2.0 * r)
     nape = (parts == C["Face_Neck"]) & back & (v[:, 1] <= head[1])
     col = np.tile(np.array(SKIN, np.uint8), (len(v), 1))
     off = np.zeros(len(v))
@@ -153,7 +153,9 @@ def test_a_hair_mesh_of_its_own_is_hair_even_in_the_shirts_colour():
     # as above, black hair on a black shirt, but the hair a separate shell 1 cm farther out (an
     # avatar's hair mesh: new vertices, no edge to the body): where it has its scalp's colour
     # it is hair
-    scan_v, f, fcol, body, hang, front, hair_faces = _long_hair(BLACK, BLACK, with_hair=True)
+    # (hair to the waist: most of the shell lies over the torso, so the piece is not mostly
+    # Hair, which regions.decide_pieces would settle alone)
+    scan_v, f, fcol, body, hang, front, hair_faces = _long_hair(BLACK, BLACK, with_hair=True, length=0.3)
     n = _vertex_normals(scan_v, f)
     sf = f[hair_faces]
     used = np.unique(sf)
