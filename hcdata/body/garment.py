@@ -23,8 +23,10 @@ hairline and the top of the shoe where the colour changes, a separate mesh piece
 one garment becomes that garment, undecided triangles join the class dominating their colour
 region, and each shoe takes one side from the body. The head and hands are then decided by
 region and position (``head_rules``, head.py): facial features are not Hair, glasses and
-headwear are Apparel, a hand is Apparel only when it looks like a glove. It never reads ground
-truth. What it cannot know: docs/prelabel.md.
+headwear are Apparel, a hand is Apparel only when it looks like a glove. Boots grow from the
+foot up the shin (``boots``, feet.py) and long hair from the scalp down the back
+(``long_hair``, hair.py), both along the scan's colour. It never reads ground truth. What it
+cannot know: docs/prelabel.md.
 
     face_classes = garment_prior(vertices, faces, face_albedo(surface), body)   # F uint8
 """
