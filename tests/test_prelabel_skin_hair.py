@@ -168,3 +168,56 @@ def test_a_hair_mesh_of_its_own_is_hair_even_in_the_shirts_colour():
     shell_hang = np.r_[np.zeros(len(f), bool), hang[hair_faces]]
     assert shell_hang.sum() > 50 and (got[shell_hang] == C["Hair"]).mean() > 0.9
     assert (got[:len(f)][front] == C["Upper_Clothing"]).mean() > 0.95  # the shirt stays a shirt
+
+
+def test_a_ponytail_left_undecided_grows_from_the_scalp():
+    """long_hair on a hand-made chain of triangles: 40 of scalp Hair behind the head, then 40
+    the prior left undecided (255: far off the body) hanging down the back in the hair's colour,
+    then 40 undecided of a blue bag: the ponytail becomes Hair, the bag stays undecided."""
+    from hcdata.body.hair import long_hair
+
+    body, _ = _template_body()
+    head, fwd, r = body_axes(body)
+    chest_y = body.joints["chest"][1]
+    n = 40
+    scalp = head + np.stack([np.zeros(n), np.linspace(0.2, 0.9, n) * r, -0.8 * r * np.ones(n)], 1)
+    tail = head + np.stack([np.zeros(n), np.linspace(0.0, chest_y - head[1], n), -2.0 * r * np.ones(n)], 1)
+    bag = tail[-1] + np.stack([np.zeros(n), np.linspace(-0.01, -0.2, n), np.zeros(n)], 1)
+    centre = np.concatenate([scalp, tail, bag])
+    labels = np.r_[np.full(n, C["Hair"]), np.full(2 * n, 255)].astype(np.uint8)
+    lab = np.concatenate([np.tile(_lab1((90, 60, 40)), (2 * n, 1)), np.tile(_lab1((40, 60, 200)), (n, 1))])
+    pairs = np.stack([np.arange(3 * n - 1), np.arange(1, 3 * n)], 1)
+    got = long_hair(labels, centre, lab, pairs, body)
+    assert (got[n:2 * n] == C["Hair"]).all()
+    assert (got[2 * n:] == 255).all()
+    assert (got[:n] == C["Hair"]).all()
+
+
+def test_a_black_cap_on_brown_hair_is_apparel_a_two_tone_colour_step_is_not():
+    from test_prelabel_regions import _uv_sphere
+
+    from hcdata.body import Body
+    from hcdata.body.head import head_and_hands
+
+    v, f = _uv_sphere(40, 56)
+    r = 0.1
+    v = v * r
+    body = Body(kind="mesh", vertices=v * 0.98, faces=f, parts=np.full(len(v), C["Face_Neck"], np.uint8),
+                joints={"head": np.zeros(3), "neck": np.array([0, -1.5 * r, 0]), "pelvis": np.array([0, -8 * r, 0]),
+                        "chest": np.array([0, -4 * r, 0])})
+    c = v[f].mean(1) / r
+    skin = np.array(SKIN)
+    hair_rgb = np.array([120, 80, 50])
+    back = (c[:, 2] < 0.1) | (c[:, 1] > 0.6)
+    crown = c[:, 1] > 0.55
+    for cap_rgb, want in (((25, 25, 25), C["Apparel"]), ((100, 66, 42), C["Hair"])):
+        rgb = np.tile(skin, (len(f), 1))
+        labels = np.full(len(f), C["Face_Neck"], np.uint8)
+        offset = np.zeros(len(f))
+        labels[back], rgb[back], offset[back] = C["Hair"], hair_rgb, 0.01
+        rgb[crown] = cap_rgb
+        lab = _lab(rgb.astype(np.uint8))
+        out = head_and_hands(labels, v, f, lab, offset, np.full(len(f), C["Face_Neck"], np.uint8),
+                             _lab1(SKIN), body, GarmentParams())
+        assert (out[crown] == want).mean() > 0.95, cap_rgb
+        assert (out[back & ~crown & (c[:, 1] < 0.3)] == C["Hair"]).all()

@@ -10,8 +10,10 @@ grows from, so Hair is the minority of its own colour region. Here the scalp dec
 - the garment colour is the dominant colour of the Upper_Clothing in front of the torso below
   the chest (where hair seldom falls);
 - from the scalp, the hair grows over triangle edges of Lab distance < ``link`` onto
-  Upper_Clothing triangles that are of a natural hair colour (``natural_hair``), farther than
-  ``garment_dE`` from the garment colour, and above the pelvis.
+  Upper_Clothing triangles, and triangles the prior left undecided (a ponytail or a bun far off
+  the body), that are of a natural hair colour (``natural_hair``), farther than ``garment_dE``
+  from the garment colour, and above the pelvis (with no top to take a colour from: onto the
+  undecided ones only).
 
 Hair of the garment's colour (black hair on a black top) does not grow: colour cannot tell them
 apart there, and calling a shirt hair costs more than the reverse. Except where the hair is a
@@ -24,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hcdata.classes import CLASS_ID as C
+from hcdata.classes import CLASS_ID as C, IGNORE
 
 
 @dataclass(frozen=True)
@@ -79,11 +81,13 @@ def long_hair(labels: np.ndarray, centre: np.ndarray, lab: np.ndarray, pairs: np
         colour = dominant_colour(lab[scalp & own], p.mode_dE, 5)
         out[own & upper & (np.linalg.norm(lab - colour, axis=1) < p.piece_dE)] = C["Hair"]
     upper = out == C["Upper_Clothing"]
-    if front_torso.sum() < p.min_garment:
-        return out
-    garment_lab = dominant_colour(lab[front_torso], p.mode_dE, 5)
-    d_garment = np.linalg.norm(lab - garment_lab, axis=1)
-    can = upper & (d_garment > p.garment_dE) & natural_hair(lab) & (centre[:, 1] > pelvis[1])
+    # a ponytail or a bun far off the body was left undecided (255): it grows like the rest
+    can = (upper | (out == IGNORE)) & natural_hair(lab) & (centre[:, 1] > pelvis[1])
+    if front_torso.sum() >= p.min_garment:
+        garment_lab = dominant_colour(lab[front_torso], p.mode_dE, 5)
+        can &= np.linalg.norm(lab - garment_lab, axis=1) > p.garment_dE
+    else:
+        can &= ~upper
     grown = grow_along_colour(scalp, can, lab, pairs, p.link, through=hair)  # the nape links them
     out[grown] = C["Hair"]
     return out

@@ -22,7 +22,9 @@ body fit has (the body's parts, its head joint and left-right axis, the scan's a
   from the hair colour, joined by adjacency into regions of at least ``min_region`` of the head
   (a patterned visor is many colours). Above the head joint less ``glasses_drop`` radii, with
   a median colour outside the natural hair gamut (``hair_gamut``: a blue visor, a red cap;
-  ombre or streaked hair stays Hair) or joined to glasses found in the face zone -> Apparel.
+  ombre or streaked hair stays Hair), or covering most of the crown in a colour sharply unlike
+  the nape's hair (a black cap on brown hair), or joined to glasses found in the face zone ->
+  Apparel.
   Below it, smaller than the hair and continuing the colour of the Upper_Clothing it touches
   -> Upper_Clothing (a collar, a hood). Else it stays Hair.
 - **Hands**: a hand's Apparel (a glove) is kept only where it covers at least ``glove_share``
@@ -59,6 +61,9 @@ class HeadParams:
     glasses_drop: float = 0.3  # headwear/glasses regions lie mostly above head joint - this * radius
     eye_height: float = 0.25  # the eyes lie this share of the way from the head joint to the top
     glasses_eye: float = 0.1  # a piece centred this close to it (same units) is at eye level
+    crown: float = 0.75  # the crown: above this share of the way from the head joint to the top
+    crown_share: float = 0.5  # headwear in a hair colour covers this share of the crown's Hair ...
+    crown_dE: float = 27.0  # ... and lies this far from the hair's colour
     jaw_front: float = -0.5  # the jaw: below the head joint, this many radii in front of its centre
 
 
@@ -216,6 +221,7 @@ def head_and_hands(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, 
         head_n = max(int(on_head.sum()), 1)
         far = (out == C["Hair"]) & (comp != ref_comp) & ~hair_like
         high = rel[:, 1] > -hp.glasses_drop * r
+        crown = on_head & (out == C["Hair"]) & (rel[:, 1] > hp.crown * top)
         glasses = on_head & (out == C["Apparel"])  # the glasses found above join their frame
         for sel in ((far | glasses) & high, far & ~high):
             keep = sel[pairs[:, 0]] & sel[pairs[:, 1]]
@@ -226,7 +232,12 @@ def head_and_hands(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, 
                 if len(m) < hp.min_region * head_n and not glasses[m].any():
                     continue
                 if high[m[0]]:
-                    if glasses[m].any() or not hair_gamut(np.median(lab[m], axis=0)):
+                    colour = np.median(lab[m], axis=0)
+                    # a cap or a helmet in a hair colour: most of the crown, sharply unlike the
+                    # hair at the nape (hair does not change colour at an edge)
+                    cap = (crown[m].sum() >= hp.crown_share * max(int(crown.sum()), 1)
+                           and np.linalg.norm(colour - hair_lab) > hp.crown_dE)
+                    if glasses[m].any() or not hair_gamut(colour) or cap:
                         out[m] = C["Apparel"]
                 elif len(m) < ref_n and _touches_like(m, C["Upper_Clothing"], out, lab, pairs, hp.hair_dE):
                     out[m] = C["Upper_Clothing"]
