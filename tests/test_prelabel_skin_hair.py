@@ -221,3 +221,39 @@ def test_a_black_cap_on_brown_hair_is_apparel_a_two_tone_colour_step_is_not():
                              _lab1(SKIN), body, GarmentParams())
         assert (out[crown] == want).mean() > 0.95, cap_rgb
         assert (out[back & ~crown & (c[:, 1] < 0.3)] == C["Hair"]).all()
+
+
+def test_dark_strands_in_long_hair_are_filled_in():
+    # light brown hair over a dark brown top, a fifth of the hanging hair's triangles a dark
+    # strand the colour of the top: growth skips them (too close to the top's colour); the
+    # filling then takes every one with two or more grown edge neighbours
+    from dataclasses import replace as _replace
+
+    from hcdata.body import hair as hair_mod
+    from hcdata.body.regions import triangle_edges
+
+    scan_v, f, fcol, body, hang, front = _long_hair((150, 110, 70), (40, 28, 20))
+    rng = np.random.default_rng(0)
+    strand = hang & (rng.random(len(f)) < 0.2)
+    fcol = fcol.copy()
+    fcol[strand] = (44, 31, 22)
+    assert strand.sum() > 20
+    base = hair_mod.HairParams()
+    orig = hair_mod.HairParams
+    try:
+        hair_mod.HairParams = lambda: _replace(base, fill_iters=0)  # noqa: E731
+        unfilled = garment_prior(scan_v, f, fcol, body)
+    finally:
+        hair_mod.HairParams = orig
+    assert (unfilled[strand] == C["Hair"]).mean() < 0.2
+    got = garment_prior(scan_v, f, fcol, body)
+    # the first round, counted on the mesh from what grew
+    pairs, _ = triangle_edges(f, scan_v)
+    grown = (unfilled == C["Hair"]).astype(int)
+    n = np.bincount(pairs[:, 0], weights=grown[pairs[:, 1]], minlength=len(f)) + \
+        np.bincount(pairs[:, 1], weights=grown[pairs[:, 0]], minlength=len(f))
+    first = strand & (n >= 2)
+    assert first.sum() > 0.5 * strand.sum()
+    assert (got[first] == C["Hair"]).all()
+    assert (got[strand] == C["Hair"]).mean() > 0.75
+    assert (got[front] == C["Upper_Clothing"]).mean() > 0.95

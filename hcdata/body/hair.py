@@ -33,6 +33,7 @@ from hcdata.classes import CLASS_ID as C, IGNORE
 class HairParams:
     link: float = 10.0  # Lab distance across an edge that the hair still grows over
     garment_dE: float = 15.0  # a triangle this close to the garment's colour stays garment
+    fill_iters: int = 2  # rounds of filling holes in the grown hair (see long_hair)
     piece_dE: float = 20.0  # a hair mesh of its own: this close to its scalp's colour is hair
     front: float = 0.3  # the face front (head radii in front of the head centre) is no scalp
     min_scalp: int = 30  # fewest scalp triangles to take a hair colour from
@@ -90,4 +91,15 @@ def long_hair(labels: np.ndarray, centre: np.ndarray, lab: np.ndarray, pairs: np
         can &= ~upper
     grown = grow_along_colour(scalp, can, lab, pairs, p.link, through=hair)  # the nape links them
     out[grown] = C["Hair"]
+    # strands darker or lighter than the rest leave holes in what grew: a hair-coloured
+    # Upper_Clothing triangle with at least two of its three edge neighbours grown is hair too
+    near = upper & natural_hair(lab) & (centre[:, 1] > pelvis[1])
+    for _ in range(p.fill_iters):
+        h = (out == C["Hair"]).astype(np.int32)
+        n_hair = np.bincount(pairs[:, 0], weights=h[pairs[:, 1]], minlength=len(out)) + \
+            np.bincount(pairs[:, 1], weights=h[pairs[:, 0]], minlength=len(out))
+        fill = near & (out == C["Upper_Clothing"]) & (n_hair >= 2)
+        if not fill.any():
+            break
+        out[fill] = C["Hair"]
     return out
