@@ -23,9 +23,9 @@ hairline and the top of the shoe where the colour changes, a separate mesh piece
 one garment becomes that garment, undecided triangles join the class dominating their colour
 region, and each shoe takes one side from the body. The head and hands are then decided by
 region and position (``head_rules``, head.py): facial features are not Hair, glasses and
-headwear are Apparel, a hand is Apparel only when it looks like a glove. Boots grow from the
-foot up the shin (``boots``, feet.py) and long hair from the scalp down the back
-(``long_hair``, hair.py), both along the scan's colour. It never reads ground truth. What it
+headwear are Apparel, a hand is Apparel only when it looks like a glove. A belt goes with the
+trousers (``belts``, waist.py), boots grow from the foot up the shin (``boots``, feet.py) and
+long hair from the scalp down the back (``long_hair``, hair.py), along the scan's colour. It never reads ground truth. What it
 cannot know: docs/prelabel.md.
 
     face_classes = garment_prior(vertices, faces, face_albedo(surface), body)   # F uint8
@@ -65,6 +65,7 @@ class GarmentParams:
     head_rules: bool = True  # hair / face / headwear / glasses and gloves by region (head.py)
     long_hair: bool = True  # hair-coloured surface grown from the scalp down the back (hair.py)
     boots: bool = True  # footwear grown from the foot up the shin (feet.py; with follow_colour)
+    belts: bool = True  # a band around the waist goes with the trousers (waist.py; with follow_colour)
 
 
 _UPPER = ("Torso", "Left_Upper_Arm", "Right_Upper_Arm", "Left_Lower_Arm", "Right_Lower_Arm")
@@ -233,6 +234,10 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
         tri = wv[wf]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         out = decide_pieces(out, pairs, area, WORN_CLASSES, piece=piece)
+        if p.belts:
+            from .waist import belts
+
+            out = belts(out, centre, lab, pairs, area, piece, body)
         if p.boots:
             from .feet import tall_boots
 
