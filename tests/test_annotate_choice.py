@@ -149,3 +149,31 @@ def test_done_view_fills_the_others_and_undo_takes_it_back(tmp_path):
     assert ann.prompts()["views"]["full_045"]["prior_from"] == []
     ann.set_done("full_000", True, fill=False)
     assert ann.prompts()["views"]["full_045"]["prior_from"] == []
+
+
+def test_a_click_outside_its_class_grows_it_into_the_class_it_clicked_on():
+    """Pre-labels: Lower_Clothing columns 0-3, Upper_Clothing 4-6, Left_Hand 7-9 of a 10×10
+    person; a Lower_Clothing click at (row 5, col 5), on the Upper_Clothing the pre-labels show
+    there. Candidate A: columns 4-6 (all its new pixels taken from Upper_Clothing, the class
+    clicked on); B: the whole person (iou_pred 0.9, new pixels columns 4-9, half of them the
+    hand's). By hand, growing: A = 0.8; B = 0.9 - 2·(1.0 - 0.6) - 30/60 = -0.4. The rule for
+    a click inside its region would pick B: A = 0.8 - (30/30 - 0) = -0.2, B = 0.9 - 0.8 + 40/100
+    - (60/100 - 40/100) = 0.3."""
+    a = np.ones((10, 10), bool)
+    lower, upper, hand = CLASS_ID["Lower_Clothing"], CLASS_ID["Upper_Clothing"], CLASS_ID["Left_Hand"]
+    pre = np.zeros((10, 10), np.uint8)
+    pre[:, :4], pre[:, 4:7], pre[:, 7:] = lower, upper, hand
+    A = np.zeros_like(a)
+    A[:, 4:7] = True
+    s = candidate_scores([A, a], np.array([0.8, 0.9]), lower, a, pre, at=(5, 5))
+    assert np.allclose(s, [0.8, -0.4])
+    s_inside = candidate_scores([A, a], np.array([0.8, 0.9]), lower, a, pre)
+    assert np.allclose(s_inside, [-0.2, 0.3])
+    p = pred_of([a, A, a, a], [0.9, 0.8, 0.9, 0.9], best=2)
+    assert choose(p, lower, a, pre, at=(5, 5)) == 1
+    assert choose(p, lower, a, pre) == 2
+    # a candidate that misses the clicked pixel is never the answer to it
+    B = np.zeros_like(a)
+    B[:, 8:] = True
+    s = candidate_scores([B, A], np.array([0.99, 0.5]), lower, a, pre, at=(5, 5))
+    assert s[1] > s[0]
