@@ -19,7 +19,7 @@ from hcdata.classes import IGNORE, body_prior_labels
 
 from annotate.engines import Prediction
 from annotate.engines.choice import choose
-from annotate.state import agreement, edits
+from annotate.state import agreement, edits, reach
 from annotate.state.strokes import stroke_mask  # also imported from here (annotate.session, tests)
 
 
@@ -240,6 +240,7 @@ class Composer:
             coords, labels, box = chain_inputs(chain, lifted)
             pred = self.engine.predict(emb, coords, labels, None, region, box=box)
             return edits.edited(pred, chain, removal, region)
+        reach_from = self.pre_region(view, pts) if reach.applies(chain) else None
         start, low = 0, None
         for i in range(len(chain) - 1, 0, -1):
             if known is not None and known.low is not None and known.chain == chain[:i]:
@@ -258,7 +259,12 @@ class Composer:
             pred = self.engine.predict(emb, coords, labels, low, region, box=box)
             # the candidate the class means (engines/choice.py); the chain continues from it
             pred.best = choose(pred, int(pts[0]["class"]), region,
-                               self.base_labels(view) if self.use_prior else None)
+                               self.base_labels(view) if self.use_prior else None,
+                               at=reach.first_click_pixel(chain, i, region.shape))
+            pred = reach.limit_step(pred, chain, i, reach_from, region, self.engine.family)
+            if low is not None and chain[i][0] not in reach.HEADS and not chain[i][2]:
+                pred = edits.negative_step(pred, self.engine.mask_from_low(low, emb), region,
+                                           self.engine.family)
             if i == 0 and chain[0][0] == "lift":
                 pred = with_projection(pred, lifted(chain[0]), region, self.pre_region(view, pts),
                                        lambda: self.image_terms(view), self.engine.family)

@@ -46,6 +46,7 @@ PROMISES = True  # False: the tool before issue 26 (benchmarks): a click edits o
 # a carried box bounds every decode, a lifted mask is not weighed against the pre-labels
 R_MIN = 0.005  # of the image's long side (2.6 px at 512²): the least a click changes around it
 MAX_REMOVE_SHARE = 0.5  # a removal candidate covering more of the person is the person
+NEGATIVE_NEVER_ADDS = True  # negative_step (False: SAM's re-decode as it is, for benchmarks)
 MIN_REGION = surface.MIN_PIXELS  # a pre-label region smaller than this starts no object
 
 
@@ -138,6 +139,16 @@ def edit_mask(mask: np.ndarray, chain: tuple, removal, alpha: np.ndarray) -> np.
     return m
 
 
+def negative_step(pred: Prediction, prev: np.ndarray | None, alpha: np.ndarray, family: str) -> Prediction:
+    """A negative click's re-decode cut to what the object showed before it (``prev``, the mask
+    of the step's mask prompt): a negative click removes, it never adds (SAM's answer to a
+    point more may grow the object elsewhere: traced on devdata, a negative Right_Hand click
+    beside the face gave the hand the face, lifted into 7 views). None: ``pred`` as it is."""
+    if not NEGATIVE_NEVER_ADDS or not PROMISES or prev is None:
+        return pred
+    return cut_to(pred, prev & alpha, alpha, family)
+
+
 def edited(pred: Prediction, chain: tuple, removal, alpha: np.ndarray) -> Prediction:
     """``pred`` with every candidate passed through edit_mask (the chain's logits unchanged: the
     next click continues from SAM's own answer; the promises are re-applied on top)."""
@@ -178,3 +189,21 @@ def keep_promises(lab: np.ndarray, under: np.ndarray, points: list[dict], stroke
             gone = removal(p) & shows
             gone[iy, ix] = True
             lab[gone] = np.where(under[gone] != cls, under[gone], IGNORE)
+
+
+def cut_to(pred: Prediction, allowed: np.ndarray, seen: np.ndarray, family: str) -> Prediction:
+    """``pred`` with its chosen mask cut to ``allowed`` as one more candidate, chosen, with its
+    own low-res logits (the chain continues from what is shown); ``pred`` itself when the
+    chosen mask lies inside ``allowed``."""
+    from annotate.views.surface import mask_input_logits
+
+    m = pred.mask(pred.best)
+    cut = m & allowed
+    if int(cut.sum()) == int(m.sum()):
+        return pred
+    n = pred.n
+    low = mask_input_logits(cut, seen, family)
+    lows = pred.low_res if low is None else np.concatenate(
+        [pred.low_res, low[None].astype(pred.low_res.dtype)], 0)
+    return Prediction(None, np.append(pred.scores, 0.0), lows, n,
+                      make=lambda i: cut if i == n else pred.mask(i), n=n + 1)
