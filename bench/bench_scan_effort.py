@@ -182,7 +182,7 @@ def main() -> None:
     ap.add_argument("--clicks", default="now", choices=("now", "seeded", "before"),
                     help="what a click does: now (annotate's default), seeded (a class's first "
                     "click prompts SAM with its pre-label region, edits.SEED_WITH_PRELABEL), "
-                    "before (issue 26's tool: a click edits only SAM's mask)")
+                    "before (issue 26's tool: a click edits only SAM's mask, no reach, no growing choice)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     tools = [t for t in args.tools.split(",") if t]

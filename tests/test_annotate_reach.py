@@ -1,5 +1,4 @@
-"""A positive click's reach from its class's pre-label region (annotate/state/reach.py, issue 26)
-and a negative click that never adds (edits.negative_step):
+"""A positive click's reach from its class's pre-label region (annotate/state/reach.py, issue 26):
 hand-made masks with the zone counted by hand, and the toy scan with the tests' tiny SAM-shaped
 decoder (discs around the points), checked against scipy's exact distance transform."""
 from __future__ import annotations
@@ -103,52 +102,3 @@ def test_positive_click_next_to_its_class_grows_it_only_so_far(tmp_path, models,
     assert (on[(off == F.HEAD) & ~zone] == F.TORSO).all()
     assert on[int(y), int(x)] == F.HEAD  # the click's promise
 
-
-def test_negative_step_keeps_only_what_was_there():
-    """SAM's re-decode after a negative click: columns 3-8; the object showed columns 0-4
-    before it: the step shows columns 3-4 (5 columns × 10 rows gone, nothing added)."""
-    a = np.ones((10, 10), bool)
-    prev = np.zeros_like(a)
-    prev[:, :5] = True
-    new = np.zeros_like(a)
-    new[:, 3:9] = True
-    low = np.zeros((1, 256, 256), np.float32)
-    out = edits.negative_step(Prediction([new], [0.9], low, 0), prev, a, "sam")
-    expect = np.zeros_like(a)
-    expect[:, 3:5] = True
-    assert np.array_equal(out.mask(out.best), expect)
-    assert out.mask(out.best).sum() == 20
-
-
-def test_negative_click_never_grows_the_object_in_the_session(tmp_path, models, monkeypatch):
-    """An engine whose answer to a chain with a negative point also paints a block far from the
-    object (what MobileSAM did on devdata: a negative hand click beside the face gave the hand
-    the face): after the negative click the class holds no pixel it did not hold before."""
-    from annotate.engines.sam_onnx import OnnxSamEngine
-    from annotate.session import Annotation
-
-    class Grows(OnnxSamEngine):
-        def predict(self, emb, coords, labels, mask_input=None, region=None, box=None):
-            pred = super().predict(emb, coords, labels, mask_input, region, box=box)
-            if not (np.asarray(labels) == 0).any():
-                return pred
-            block = np.zeros(emb.size, bool)
-            block[70:80, 40:56] = True  # the torso's lower part, far from the head
-            return Prediction(None, pred.scores, pred.low_res, pred.best,
-                              make=lambda i: pred.mask(i) | (block & region), n=pred.n)
-
-    scan = F.make_toy_scan(tmp_path / "renders")
-    ann = Annotation(scan, Grows(*models), autosave=False, resume=False, prior=False)
-    v = "full_000"
-    ann.click(v, 47.5, 25.5, True, F.HEAD, propagate=False)
-    before = ann.labels(v) == F.HEAD
-    assert before.sum() > 20 and not before[70:80, 40:56].any()
-    ann.click(v, 47.5, 20.5, False, F.HEAD, propagate=False)
-    after = ann.labels(v) == F.HEAD
-    assert not (after & ~before).any()
-    assert not after[20, 47]  # the negative click's promise
-    monkeypatch.setattr(edits, "NEGATIVE_NEVER_ADDS", False)
-    ann2 = Annotation(scan, Grows(*models), autosave=False, resume=False, prior=False)
-    ann2.click(v, 47.5, 25.5, True, F.HEAD, propagate=False)
-    ann2.click(v, 47.5, 20.5, False, F.HEAD, propagate=False)
-    assert (ann2.labels(v)[70:80, 40:56] == F.HEAD).any()  # the engine's growth shows without it

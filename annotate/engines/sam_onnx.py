@@ -173,10 +173,6 @@ class OnnxSamEngine(Engine):
                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_REPLICATE)
 
-    def mask_from_low(self, low: np.ndarray, emb: Embedding) -> np.ndarray:
-        """The H×W mask a 256² logits map (a decode's low_res output, or a mask prompt) shows."""
-        return self._low_res_to_image(low, emb) > MASK_THRESHOLD
-
     def predict(self, emb, coords, labels, mask_input=None, region=None, box=None) -> Prediction:
         coords = self.to_model_coords(emb, coords).astype(np.float32)
         labels = np.asarray(labels, np.float32).reshape(-1)

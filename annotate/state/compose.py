@@ -262,9 +262,6 @@ class Composer:
                                self.base_labels(view) if self.use_prior else None,
                                at=reach.first_click_pixel(chain, i, region.shape))
             pred = reach.limit_step(pred, chain, i, reach_from, region, self.engine.family)
-            if low is not None and chain[i][0] not in reach.HEADS and not chain[i][2]:
-                pred = edits.negative_step(pred, self.engine.mask_from_low(low, emb), region,
-                                           self.engine.family)
             if i == 0 and chain[0][0] == "lift":
                 pred = with_projection(pred, lifted(chain[0]), region, self.pre_region(view, pts),
                                        lambda: self.image_terms(view), self.engine.family)

@@ -46,7 +46,6 @@ PROMISES = True  # False: the tool before issue 26 (benchmarks): a click edits o
 # a carried box bounds every decode, a lifted mask is not weighed against the pre-labels
 R_MIN = 0.005  # of the image's long side (2.6 px at 512²): the least a click changes around it
 MAX_REMOVE_SHARE = 0.5  # a removal candidate covering more of the person is the person
-NEGATIVE_NEVER_ADDS = True  # negative_step (False: SAM's re-decode as it is, for benchmarks)
 MIN_REGION = surface.MIN_PIXELS  # a pre-label region smaller than this starts no object
 
 
@@ -137,16 +136,6 @@ def edit_mask(mask: np.ndarray, chain: tuple, removal, alpha: np.ndarray) -> np.
         elif m[iy, ix] or seeded:  # SAM kept the negative pixel (or holds the pre-label region):
             m = m & ~removal(x, y)  # take its segment out; where SAM honoured it, its answer stands
     return m
-
-
-def negative_step(pred: Prediction, prev: np.ndarray | None, alpha: np.ndarray, family: str) -> Prediction:
-    """A negative click's re-decode cut to what the object showed before it (``prev``, the mask
-    of the step's mask prompt): a negative click removes, it never adds (SAM's answer to a
-    point more may grow the object elsewhere: traced on devdata, a negative Right_Hand click
-    beside the face gave the hand the face, lifted into 7 views). None: ``pred`` as it is."""
-    if not NEGATIVE_NEVER_ADDS or not PROMISES or prev is None:
-        return pred
-    return cut_to(pred, prev & alpha, alpha, family)
 
 
 def edited(pred: Prediction, chain: tuple, removal, alpha: np.ndarray) -> Prediction:
