@@ -1,0 +1,142 @@
+"""Where a simulated annotator's clicks go: one line per click through the real session.
+
+    PYTHONPATH=. .venv/bin/python bench/diag_clicks.py SCAN_DIR [--annotator plain|oracle]
+        [--tool defaults|per-image|...] [--cap 60] [--json OUT]
+
+SCAN_DIR: one rendered scan with a ``gt_labels`` pass (as bench/bench_scan_effort.py takes);
+the goal's 8 views (bench_scan_effort.PAPER_VIEWS), the installed MobileSAM, one thread. Per
+click: view, class, positive, the size of the wrong region it aimed at, the class shown and
+true at the point, pixels changed in the view and in the other views, correct pixels gained
+there, the scan mIoU after it and its change, the three classes whose IoU moved most, and the
+UI's ``changed`` share (the hint under 1 %). The oracle's undo is applied as the bench does it
+(an undone click's row shows what it would have done). Then a summary: clicks that changed
+nothing (|Δ| < 0.0002), made the scan worse (Δ < -0.001; "lifted" when most of the loss is in the
+other views), repaired the class's previous harmful click, gained under 0.002, or more.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+os.environ.setdefault("PYGLET_HEADLESS", "1")
+
+
+def name(c: int) -> str:
+    from hcdata.classes import CLASS_NAMES, IGNORE
+    return "unlabelled" if c == IGNORE else CLASS_NAMES[c]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scan", type=Path)
+    ap.add_argument("--annotator", default="plain", choices=("plain", "oracle"))
+    ap.add_argument("--tool", default="defaults")
+    ap.add_argument("--cap", type=int, default=60)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    from bench_scan_effort import PAPER_VIEWS, TOOLS
+
+    from annotate.engines.factory import installed_engine
+    from annotate.session import Annotation
+    from annotate.simulate import Truth, confusion, make_annotator, miou
+    from hcdata.renders import load_scan
+
+    if args.tool not in TOOLS:
+        raise SystemExit(f"diag_clicks: tools are {list(TOOLS)}")
+    if not (args.scan / "meta.json").is_file():
+        raise SystemExit(f"diag_clicks: {args.scan}: not a rendered scan (no meta.json)")
+    prior, kw = TOOLS[args.tool]
+    engine = installed_engine("mobile-sam", threads=1)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp) / args.scan.name
+        shutil.copytree(args.scan, work, ignore=shutil.ignore_patterns("annotation", "labels"))
+        scan = load_scan(work)
+        if "gt_labels" not in scan.passes:
+            raise SystemExit(f"diag_clicks: {args.scan}: no gt_labels pass")
+        ann = Annotation(work, engine, views=PAPER_VIEWS, cache_dir=Path(tmp) / "cache", prior=prior,
+                         autosave=False, resume=False)
+        truth = Truth.from_maps({v: scan.read_stored(v, "gt_labels") for v in ann.views},
+                                {v: ann.pixels(v)["alpha"] for v in ann.views})
+        strat = make_annotator(args.annotator)
+        maps = {v: ann.labels(v) for v in ann.views}
+        conf = confusion(truth, maps)
+        present = np.flatnonzero(conf.sum(1))
+        cur = miou(conf)
+
+        def ious(cf):
+            inter = cf[present, present].astype(float)
+            return inter / (cf[present].sum(1) + cf[:, present].sum(0) - inter)
+
+        print(f"{args.scan.name}: classes {[name(c) for c in present]}, mIoU at the start {cur:.3f}")
+        for k in range(args.cap):
+            c = strat.next(ann, truth, maps)
+            if c is None:
+                break
+            t0 = time.perf_counter()
+            r = ann.click(c.view, c.x, c.y, c.positive, c.cls, **kw)
+            new = {v: ann.labels(v) for v in ann.views}
+            ms = (time.perf_counter() - t0) * 1e3
+            conf2 = confusion(truth, new)
+            s = miou(conf2)
+            iy, ix = int(c.y), int(c.x)
+            changed = {v: int((maps[v] != new[v]).sum()) for v in ann.views}
+            gained = {v: int(((new[v] == truth.gt[v]) & truth.valid[v]).sum()
+                             - ((maps[v] == truth.gt[v]) & truth.valid[v]).sum()) for v in ann.views}
+            d_iou = ious(conf2) - ious(conf)
+            undone = bool(strat.undo and s < cur)
+            row = {"k": k, "view": c.view, "cls": name(c.cls), "positive": c.positive,
+                   "region": int(c.gain) if args.annotator == "plain" else None,
+                   "shown": name(int(maps[c.view][iy, ix])), "truth": name(int(truth.gt[c.view][iy, ix])),
+                   "changed_view": changed[c.view], "changed_other": sum(changed.values()) - changed[c.view],
+                   "gained_view": gained[c.view], "gained_other": sum(gained.values()) - gained[c.view],
+                   "miou": round(s, 4), "delta": round(s - cur, 4), "undone": undone, "ms": round(ms),
+                   "share": r.get("changed", {}).get("share"),
+                   "moved": {name(int(present[i])): round(float(d_iou[i]), 3)
+                             for i in np.argsort(-np.abs(d_iou))[:3]}}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            if undone:
+                ann.undo(c.view)
+                c.undone = True
+            else:
+                maps, conf, cur = new, conf2, s
+            strat.told(c, c.undone)
+            if cur >= 0.9:
+                break
+    cats = {"nothing": 0, "worse": 0, "worse_lifted": 0, "repair": 0, "small": 0, "useful": 0}
+    lost = 0.0
+    for i, x in enumerate(rows):
+        d = x["delta"]
+        if abs(d) < 0.0002:
+            cats["nothing"] += 1
+        elif d < -0.001:
+            cats["worse"] += 1
+            lost += d
+            cats["worse_lifted"] += int(x["gained_other"] < -abs(x["gained_view"]))
+        elif i and rows[i - 1]["delta"] < -0.001 and rows[i - 1]["cls"] == x["cls"]:
+            cats["repair"] += 1
+        elif d < 0.002:
+            cats["small"] += 1
+        else:
+            cats["useful"] += 1
+    print(f"{len(rows)} clicks: {cats}; the worse ones lost {-lost:.3f} of scan mIoU; end {cur:.3f}")
+    if args.json:
+        from hcdata.format import atomic_write_json
+        atomic_write_json(args.json, {"scan": args.scan.name, "clicks": rows, "summary": cats})
+
+
+if __name__ == "__main__":
+    main()
