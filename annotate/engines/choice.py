@@ -16,9 +16,8 @@ body parts, a Sapiens model) put the class is where its mask should be. Evidence
 click asks for C beyond its pre-label region, which already shows C, issue 26): a candidate's
 agreement with C's region says nothing then (the whole person agrees best with it); what counts
 is its *new* part (outside C's region): penalized by the share of it the pre-labels give to
-classes other than C and D (a Lower_Clothing click on the waistband the prior called
-Upper_Clothing may take Upper_Clothing, not the legs), and a candidate without the clicked
-pixel is out. Measured on devdata (docs/label_effort.md).
+classes other than C and D (a Lower_Clothing click where the prior says Upper_Clothing may
+take Upper_Clothing, not the legs), and a candidate without the clicked pixel is out. Measured on devdata (docs/label_effort.md).
 
 Only static evidence (the pre-label map of the view, the scan mask), so a label map stays a pure
 function of the prompts (an object's mask never depends on the order other objects were made).

@@ -183,15 +183,13 @@ def keep_promises(lab: np.ndarray, under: np.ndarray, points: list[dict], stroke
 def cut_to(pred: Prediction, allowed: np.ndarray, seen: np.ndarray, family: str) -> Prediction:
     """``pred`` with its chosen mask cut to ``allowed`` as one more candidate, chosen, with its
     own low-res logits (the chain continues from what is shown); ``pred`` itself when the
-    chosen mask lies inside ``allowed``."""
-    from annotate.views.surface import mask_input_logits
-
+    chosen mask lies inside ``allowed`` (reach.py's limit of a positive click)."""
     m = pred.mask(pred.best)
     cut = m & allowed
     if int(cut.sum()) == int(m.sum()):
         return pred
     n = pred.n
-    low = mask_input_logits(cut, seen, family)
+    low = surface.mask_input_logits(cut, seen, family)
     lows = pred.low_res if low is None else np.concatenate(
         [pred.low_res, low[None].astype(pred.low_res.dtype)], 0)
     return Prediction(None, np.append(pred.scores, 0.0), lows, n,
