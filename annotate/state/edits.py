@@ -178,3 +178,19 @@ def keep_promises(lab: np.ndarray, under: np.ndarray, points: list[dict], stroke
             gone = removal(p) & shows
             gone[iy, ix] = True
             lab[gone] = np.where(under[gone] != cls, under[gone], IGNORE)
+
+
+def cut_to(pred: Prediction, allowed: np.ndarray, seen: np.ndarray, family: str) -> Prediction:
+    """``pred`` with its chosen mask cut to ``allowed`` as one more candidate, chosen, with its
+    own low-res logits (the chain continues from what is shown); ``pred`` itself when the
+    chosen mask lies inside ``allowed`` (reach.py's limit of a positive click)."""
+    m = pred.mask(pred.best)
+    cut = m & allowed
+    if int(cut.sum()) == int(m.sum()):
+        return pred
+    n = pred.n
+    low = surface.mask_input_logits(cut, seen, family)
+    lows = pred.low_res if low is None else np.concatenate(
+        [pred.low_res, low[None].astype(pred.low_res.dtype)], 0)
+    return Prediction(None, np.append(pred.scores, 0.0), lows, n,
+                      make=lambda i: cut if i == n else pred.mask(i), n=n + 1)
