@@ -15,10 +15,15 @@ Parameters: global rotation (axis-angle), translation, log scale, the model's bo
 its shape. Stage 1 (keypoints), coarse to fine: the global similarity alone, then everything on
 plain squared distances (every keypoint pulls, however far), then Geman-McClure with its scale
 annealed from ``robust_start`` down to ``robust`` (a wrong keypoint stops pulling; a right one
-that is a few cm off still pulls fully); L2 pose and shape priors. Several starts: when a
-keypoint is still more than ``retry_kp`` from its target after stage 1, the stage is rerun from
-the start turned by each of ``starts`` (degrees about the torso's up axis) and the start with
-the lowest keypoint loss is kept. Stage 2 (surface), correspondences refreshed every
+that is a few cm off still pulls fully); L2 pose and shape priors. The keypoints barely see some
+pose axes (the feet and hands: COCO has no toe, heel or finger; the twist of a straight leg):
+in this stage each bone axis's prior is raised by (``weak_move`` / m)², m the farthest a
+0.5 rad turn of it moves a keypoint (``pose_hold``), so those axes stay near rest rather than
+drift, and the surface stage sets them. (They drifted: a T-pose's legs came out twisted ±20°,
+toes in, and the surface stage then spread one foot across both of the scan's feet.)
+Several starts: when a keypoint is still more than ``retry_kp`` from its target after stage 1,
+the stage is rerun from the start turned by each of ``starts`` (degrees about the torso's up
+axis) and the start with the lowest keypoint loss is kept. Stage 2 (surface), correspondences refreshed every
 ``corr_every`` steps: body points outside the scan (signed distance along the scan normal > 0)
 cost ``w_out``·d², inside only ``w_in``·d² (clothes may stand off); scan points whose colour says
 skin pull the nearest body point onto them (``w_skin``) unless it is farther than
@@ -29,6 +34,7 @@ of the very keypoint dragged away) and the run whose worst keypoint is closer is
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +46,7 @@ class FitConfig:
     surf_iters: int = 150
     lr: float = 0.02
     w_pose: float = 2e-5
+    weak_move: float = 0.1  # keypoint stage: a pose axis moving keypoints less (m per 0.5 rad) is held harder
     w_shape: float = 2e-4
     w_out: float = 20.0
     w_in: float = 0.5
@@ -178,6 +185,7 @@ def fit_body(model, keypoints: np.ndarray, weights: np.ndarray, scan: ScanSample
     target = torch.as_tensor(np.nan_to_num(to_c(np.nan_to_num(kp_in))), dtype=dt)
     w = torch.as_tensor(wts, dtype=dt)
     centre = kp0[ok].mean(0)
+    w_pose_kp = torch.as_tensor(cfg.w_pose * pose_hold(model, kp0, cfg.weak_move), dtype=dt)
 
     def kp_terms(k, scale):
         r2 = ((k - target) ** 2).sum(-1)
@@ -192,8 +200,11 @@ def fit_body(model, keypoints: np.ndarray, weights: np.ndarray, scan: ScanSample
     def kp_dist(k):
         return torch.sqrt(((k - target) ** 2).sum(-1)).detach().numpy()
 
-    def prior(b):
-        return cfg.w_pose * (b.pose ** 2).sum() + cfg.w_shape * (b.shape ** 2).sum()
+    def prior(b, w_pose=cfg.w_pose):
+        return (w_pose * b.pose ** 2).sum() + cfg.w_shape * (b.shape ** 2).sum()
+
+    def prior_kp(b):
+        return prior(b, w_pose_kp)
 
     trace = []
 
@@ -223,12 +234,12 @@ def fit_body(model, keypoints: np.ndarray, weights: np.ndarray, scan: ScanSample
             else:  # annealed geometrically over the first half of the robust phase, then held
                 f = min(1.0, 2.0 * (it - n_l2) / max(n_rob, 1))
                 scale = cfg.robust_start * (cfg.robust / cfg.robust_start) ** f
-            loss = kp_loss(k, scale) + prior(b)
+            loss = kp_loss(k, scale) + prior_kp(b)
             loss.backward()
             opt.step()
         with torch.no_grad():
             k = b.posed(False)[1]
-            final = float(kp_loss(k, cfg.robust) + prior(b))
+            final = float(kp_loss(k, cfg.robust) + prior_kp(b))
         note(f"keypoints, start {yaw:+.0f} deg", final, k)
         return b, final, worst(k)
 
@@ -316,6 +327,30 @@ def _surface_stage(b: _Body, cfg: FitConfig, to_c, R0: np.ndarray, scan: ScanSam
     with torch.no_grad():
         k = b.posed(False)[1]
     return float(surf.detach()), k
+
+
+def pose_hold(model, kp0, move_ref: float, turn: float = 0.5) -> np.ndarray:
+    """n_pose×3 factors on the keypoint stage's pose prior: max(1, (move_ref / m)²), where m is
+    the farthest any keypoint moves when that one bone axis turns by ``turn`` rad from the rest
+    pose (``kp0``: the rest keypoints), at most 10⁶ (an axis no keypoint sees). Cached per model."""
+    import torch
+
+    dt = torch.float64
+    cache = _HOLD.setdefault(model, {})
+    if (move_ref, turn) not in cache:
+        move = np.zeros((model.n_pose, 3))
+        with torch.no_grad():
+            for j in range(model.n_pose):
+                for ax in range(3):
+                    pose = torch.zeros(model.n_pose, 3, dtype=dt)
+                    pose[j, ax] = turn
+                    _, k = model.forward(pose, torch.zeros(model.n_shape, dtype=dt), vertices=False)
+                    move[j, ax] = float(torch.sqrt(((k - kp0) ** 2).sum(-1).max()))
+        cache[move_ref, turn] = np.maximum(1.0, np.minimum(move_ref / np.maximum(move, 1e-12), 1e3) ** 2)
+    return cache[move_ref, turn]
+
+
+_HOLD = weakref.WeakKeyDictionary()  # model -> {(move_ref, turn): factors}
 
 
 def model_vertex_count(model) -> int:
