@@ -42,8 +42,8 @@ import numpy as np
 
 @dataclass
 class FitConfig:
-    kp_iters: int = 400
-    surf_iters: int = 150
+    kp_iters: int = 300
+    surf_iters: int = 300
     lr: float = 0.02
     w_pose: float = 2e-5
     weak_move: float = 0.1  # keypoint stage: a pose axis moving keypoints less (m per 0.5 rad) is held harder
