@@ -167,19 +167,25 @@ def _uv_sphere(n_lat=28, n_lon=40):
     return v, np.array(f)
 
 
+def _sphere_head(n_lat=28, n_lon=40, r=0.1):
+    """A head for the head rules: a sphere of radius ``r`` facing +z, its body 2 % smaller
+    (all Face_Neck), the head joint at its centre. Returns (vertices, faces, body, unit
+    directions of the face centres)."""
+    v, f = _uv_sphere(n_lat, n_lon)
+    v = v * r
+    body = Body(kind="mesh", vertices=v * 0.98, faces=f, parts=np.full(len(v), C["Face_Neck"], np.uint8),
+                joints={"head": np.zeros(3), "neck": np.array([0, -1.5 * r, 0]), "pelvis": np.array([0, -8 * r, 0]),
+                        "chest": np.array([0, -4 * r, 0])})
+    return v, f, body, v[f].mean(1) / r
+
+
 def test_head_rules_on_a_constructed_head():
     """A head (unit sphere, facing +z, head joint at its centre): hair on the back and top, a
     red cap patch on the crown, eyebrows (dark, on the skin) and glasses (blue, off the skin) in
     the face, a painted dark goatee on the skin."""
     from hcdata.body.garment import _lab
 
-    v, f = _uv_sphere()
-    r = 0.1
-    v = v * r
-    body = Body(kind="mesh", vertices=v * 0.98, faces=f, parts=np.full(len(v), C["Face_Neck"], np.uint8),
-                joints={"head": np.zeros(3), "neck": np.array([0, -1.5 * r, 0]), "pelvis": np.array([0, -8 * r, 0]),
-                        "chest": np.array([0, -4 * r, 0])})
-    c = v[f].mean(1) / r  # unit directions
+    v, f, body, c = _sphere_head()
     skin = np.array([205, 160, 130])
     hair_rgb = np.array([50, 35, 25])
     rgb = np.tile(skin, (len(f), 1))
@@ -217,13 +223,7 @@ def test_black_glasses_near_the_face_and_a_painted_jaw_beard():
     lips and a hair-coloured beard painted on the skin along the jaw, outside the face zone."""
     from hcdata.body.garment import _lab
 
-    v, f = _uv_sphere(40, 56)
-    r = 0.1
-    v = v * r
-    body = Body(kind="mesh", vertices=v * 0.98, faces=f, parts=np.full(len(v), C["Face_Neck"], np.uint8),
-                joints={"head": np.zeros(3), "neck": np.array([0, -1.5 * r, 0]), "pelvis": np.array([0, -8 * r, 0]),
-                        "chest": np.array([0, -4 * r, 0])})
-    c = v[f].mean(1) / r
+    v, f, body, c = _sphere_head(40, 56)
     skin, hair_rgb = np.array([205, 160, 130]), np.array([45, 38, 36])
     rgb = np.tile(skin, (len(f), 1))
     labels = np.full(len(f), C["Face_Neck"], np.uint8)

@@ -194,18 +194,11 @@ def test_a_ponytail_left_undecided_grows_from_the_scalp():
 
 
 def test_a_black_cap_on_brown_hair_is_apparel_a_two_tone_colour_step_is_not():
-    from test_prelabel_regions import _uv_sphere
+    from test_prelabel_regions import _sphere_head
 
-    from hcdata.body import Body
     from hcdata.body.head import head_and_hands
 
-    v, f = _uv_sphere(40, 56)
-    r = 0.1
-    v = v * r
-    body = Body(kind="mesh", vertices=v * 0.98, faces=f, parts=np.full(len(v), C["Face_Neck"], np.uint8),
-                joints={"head": np.zeros(3), "neck": np.array([0, -1.5 * r, 0]), "pelvis": np.array([0, -8 * r, 0]),
-                        "chest": np.array([0, -4 * r, 0])})
-    c = v[f].mean(1) / r
+    v, f, body, c = _sphere_head(40, 56)
     skin = np.array(SKIN)
     hair_rgb = np.array([120, 80, 50])
     back = (c[:, 2] < 0.1) | (c[:, 1] > 0.6)
