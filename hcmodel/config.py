@@ -138,6 +138,9 @@ class TrainConfig:
     min_lr: float = 0.0                 # cosine floor
     batch_size: int = 8                 # per process
     seed: int = 0
+    deterministic: bool = True          # torch.use_deterministic_algorithms (warn_only): the same
+                                        # run twice gives the same weights (CPU threads otherwise
+                                        # reorder the rasterizer backward's accumulations)
     max_steps: Optional[int] = None     # stop early (schedule still spans all stages)
     log_every: int = 10
     image_every: int = 500              # TensorBoard images (render vs GT vs segmentation)

@@ -252,6 +252,9 @@ def train(cfg: Config, shards_dir: str | os.PathLike, out_dir: str | os.PathLike
     t_start = time.perf_counter()
 
     seed_everything(cfg.train.seed)  # identical init on every rank (DDP also broadcasts)
+    if cfg.train.deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS needs it to be exact
+        torch.use_deterministic_algorithms(True, warn_only=True)
     from .network import HumanCrafter, count_parameters
     model = HumanCrafter(cfg).to(device)
     model.train()

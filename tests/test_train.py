@@ -199,3 +199,23 @@ def test_preset_camera_matches_rig(shards):
         assert 1.0 - 1e-3 <= ratio <= 1.04 ** 8, (name, centre, rig_centre)
         np.testing.assert_allclose(centre / np.linalg.norm(centre),
                                    rig_centre / np.linalg.norm(rig_centre), atol=0.02)
+
+
+def test_the_same_run_twice_gives_the_same_weights(shards, tmp_path):
+    # two intra-op threads reorder the float accumulations of the rasterizer's backward unless
+    # train.deterministic holds (measured: the demo's 600 steps ended at val PSNR 15.9 and 17.3
+    # on the same shards before it did); the demo's own settings, 24 steps
+    from pathlib import Path
+
+    over = ["train.stages=[{iters: 24, resolution: 32}]", "train.log_every=1", "train.val_every=0",
+            "train.image_every=0", "train.ckpt_every=0", "train.progress=false", "data.num_workers=0"]
+    demo = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        runs = [train(load_config(demo, over), shards, tmp_path / f"run{k}", log=lambda *a: None) for k in range(2)]
+    finally:
+        torch.set_num_threads(threads)
+    a, b = train_losses(tmp_path / "run0"), train_losses(tmp_path / "run1")
+    assert len(a) == 24 and [a[s] for s in sorted(a)] == [b[s] for s in sorted(a)]
+    assert runs[0]["param_checksums"] == runs[1]["param_checksums"]
