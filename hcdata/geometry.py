@@ -107,3 +107,21 @@ def intrinsics_to_gl_projection(K: np.ndarray, width: int, height: int, znear: f
 
 def is_rotation(R: np.ndarray, tol: float = 1e-4) -> bool:
     return bool(np.allclose(R @ R.T, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1) < tol)
+
+
+def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """F areas of the triangles ``vertices[faces]``."""
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+def sample_triangles(vertices: np.ndarray, faces: np.ndarray, n: int,
+                     rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` points uniform over the surface by area: (triangle index n, barycentric weights
+    n×3); the points are ``einsum("nk,nkd->nd", w, vertices[faces][idx])``. Draws the triangles,
+    then the two uniforms, from ``rng`` in that order."""
+    area = triangle_areas(vertices, faces)
+    idx = rng.choice(len(faces), size=n, p=area / area.sum())
+    r1, r2 = rng.random((2, n))
+    s = np.sqrt(r1)
+    return idx, np.stack([1 - s, s * (1 - r2), s * r2], 1)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from hcdata.classes import CLASS_ID
+from hcdata.geometry import sample_triangles
 from hcdata.scans import ScanError
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
@@ -109,13 +110,8 @@ def body_from_vertices(vertices: np.ndarray, faces: np.ndarray, kind: str, path=
 # ----------------------------------------------------------------------------- alignment
 
 def _sample_surface(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    tri = v[f]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    idx = rng.choice(len(f), size=n, p=area / area.sum())
-    r1, r2 = rng.random((2, n))
-    s = np.sqrt(r1)
-    w = np.stack([1 - s, s * (1 - r2), s * r2], 1)
-    return np.einsum("nk,nkd->nd", w, tri[idx])
+    idx, w = sample_triangles(v, f, n, rng)
+    return np.einsum("nk,nkd->nd", w, np.asarray(v, np.float64)[f][idx])
 
 
 def scan_to_body_distance(scan_vertices: np.ndarray, body: Body, n_samples: int = 200_000,

@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 
 from hcdata.classes import CLASS_ID as C, IGNORE
+from hcdata.geometry import sample_triangles, triangle_areas
 
 from .skin import skin_colour
 
@@ -116,13 +117,8 @@ def body_under(points: np.ndarray, body, p: GarmentParams) -> tuple[np.ndarray, 
     from scipy.spatial import cKDTree
 
     bv, bf = np.asarray(body.vertices, np.float64), np.asarray(body.faces, np.int64)
-    rng = np.random.default_rng(p.seed)
     tri = bv[bf]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    idx = rng.choice(len(bf), size=p.n_body_samples, p=area / area.sum())
-    r1, r2 = rng.random((2, p.n_body_samples))
-    s = np.sqrt(r1)
-    w = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    idx, w = sample_triangles(bv, bf, p.n_body_samples, np.random.default_rng(p.seed))
     pos = np.einsum("nk,nkd->nd", w, tri[idx])
     vn = np.zeros_like(bv)  # area-weighted vertex normals (body meshes are not split)
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -231,8 +227,7 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
         skin = np.isin(classes, SKIN_CLASSES)
         out = follow_colour(out, wv, wf, lab, np.abs(score - p.threshold), skin[:, None] != skin[None, :],
                             edges=edges, piece=piece)
-        tri = wv[wf]
-        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        area = triangle_areas(wv, wf)
         out = decide_pieces(out, pairs, area, WORN_CLASSES, piece=piece)
         if p.belts:
             from .waist import belts

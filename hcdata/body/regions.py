@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hcdata.classes import CLASS_ID as C, IGNORE
+from hcdata.geometry import triangle_areas
 
 from .graphcut import FORBID, alpha_expansion
 
@@ -162,9 +163,8 @@ def follow_colour(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, l
     p = params or RegionParams()
     labels = np.asarray(labels, np.uint8)
     v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
-    tri = v[f]
-    centre = tri.mean(1)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    centre = v[f].mean(1)
+    area = triangle_areas(v, f)
     classes = np.unique(labels)
     if len(classes) < 2:
         return labels.copy()

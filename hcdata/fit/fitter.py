@@ -39,6 +39,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hcdata.geometry import sample_triangles
+
 
 @dataclass
 class FitConfig:
@@ -75,11 +77,7 @@ class ScanSamples:
     def from_surface(cls, vertices, faces, face_normals, skin_faces=None, n: int = 8000, seed: int = 0):
         rng = np.random.default_rng(seed)
         tri = np.asarray(vertices, np.float64)[faces]
-        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        idx = rng.choice(len(faces), size=n, p=area / area.sum())
-        r1, r2 = rng.random((2, n))
-        s = np.sqrt(r1)
-        w = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+        idx, w = sample_triangles(vertices, faces, n, rng)
         pts = np.einsum("nk,nkd->nd", w, tri[idx])
         skin = np.zeros(n, bool) if skin_faces is None else np.asarray(skin_faces, bool)[idx]
         return cls(pts, np.asarray(face_normals, np.float64)[idx], skin)
