@@ -216,13 +216,12 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     out = majority_filter(out, wf, p.majority_iters)
     wv = np.zeros((int(wf.max()) + 1, 3))  # welded vertex positions: wv[wf] == v[f]
     wv[wf.ravel()] = v[f].reshape(-1, 3)
-    pairs = piece = None
-    if p.follow_colour:
-        from .regions import decide_pieces, follow_colour, mesh_pieces, shoe_sides, triangle_edges
+    from .regions import decide_pieces, follow_colour, mesh_pieces, shoe_sides, triangle_edges
 
-        edges = triangle_edges(wf, wv)  # the triangle graph and its pieces, shared by the steps below
-        pairs = edges[0]
-        piece = mesh_pieces(len(wf), pairs)
+    edges = triangle_edges(wf, wv)  # the triangle graph and its pieces, shared by the steps below
+    pairs = edges[0]
+    piece = mesh_pieces(len(wf), pairs)
+    if p.follow_colour:
         classes = np.unique(out)
         skin = np.isin(classes, SKIN_CLASSES)
         out = follow_colour(out, wv, wf, lab, np.abs(score - p.threshold), skin[:, None] != skin[None, :],
@@ -241,13 +240,11 @@ def garment_prior(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, b
     if p.head_rules:
         from .head import head_and_hands
 
-        out = head_and_hands(out, wv, wf, lab, offset, part, skin_lab, body, p_eff, pairs=pairs)
+        out = head_and_hands(out, wv, wf, lab, offset, part, skin_lab, body, p_eff, pairs=pairs, piece=piece)
     if p.long_hair:
         from .hair import long_hair
-        from .regions import triangle_edges
 
-        out = long_hair(out, centre, lab, triangle_edges(wf, wv)[0] if pairs is None else pairs, body,
-                        piece=piece)
+        out = long_hair(out, centre, lab, pairs, body, piece=piece)
     if details is not None:
         details.update(offset=offset, part=part, colour=colour, score=score, skin_lab=skin_lab)
     return out

@@ -132,10 +132,13 @@ def body_axes(body) -> tuple[np.ndarray, np.ndarray, float]:
 
 def head_and_hands(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, lab: np.ndarray,
                    offset: np.ndarray, part: np.ndarray, skin_lab: np.ndarray, body, gp,
-                   params: HeadParams | None = None, pairs: np.ndarray | None = None) -> np.ndarray:
+                   params: HeadParams | None = None, pairs: np.ndarray | None = None,
+                   piece: np.ndarray | None = None) -> np.ndarray:
     """The rules above applied to F uint8 ``labels`` (a copy is returned). ``gp`` carries the
-    prior's effective ``offset_scale`` and ``skin_offset`` (GarmentParams after the fit noise)."""
-    from .regions import triangle_edges
+    prior's effective ``offset_scale`` and ``skin_offset`` (GarmentParams after the fit noise).
+    ``pairs`` (regions.triangle_edges) and ``piece`` (regions.mesh_pieces) where the caller has
+    them."""
+    from .regions import mesh_pieces, triangle_edges
 
     hp = params or HeadParams()
     out = np.asarray(labels, np.uint8).copy()
@@ -202,9 +205,7 @@ def head_and_hands(labels: np.ndarray, vertices: np.ndarray, faces: np.ndarray, 
         jaw = on_head & (rel @ fwd > hp.jaw_front * r) & (rel[:, 1] < 0) & hair & on_skin
         face_skin = face_zone & (out == C["Face_Neck"])
         if jaw.any() and face_skin.any():
-            from .regions import mesh_pieces
-
-            piece = mesh_pieces(len(f), pairs)
+            piece = mesh_pieces(len(f), pairs) if piece is None else piece
             out[jaw & (piece == np.bincount(piece[face_skin]).argmax())] = C["Face_Neck"]
         # the rest of the face zone standing off the skin, by connected piece: hair-coloured and
         # big enough = a beard; else a facial feature (an eye)
