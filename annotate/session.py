@@ -295,8 +295,9 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
         (except views marked done: locked until reopened). Without flags it does what the UI
         does by default (prompts.DEFAULT_CARRY). ``lift``: the object's mask is lifted through
         the surface: every other (not done) view without prompts for the object gets a lifted
-        entry (lifting.py); else, with ``propagate``, the point goes to every view that sees its
-        3D point. ``propagate=False`` alone carries nothing."""
+        entry (lifting.py), except the views that see the point LIFT_FINER times finer
+        (propagation.py), which get the point; else, with ``propagate``, the point goes to
+        every view that sees its 3D point. ``propagate=False`` alone carries nothing."""
         from annotate.state.undo import MISSING
 
         if lift is None:
@@ -321,8 +322,15 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
             added = []
             if lift:
                 key = self.object_key(cls, obj)
+                finer = self.finer_views(view, x, y) if box is None else {}
                 for other in self.targets(view):
-                    if key not in dict(self.objects(other)):
+                    if other in finer:  # a view that sees the point much finer gets the point
+                        ox, oy = finer[other]
+                        q = dict(pt, id=self._new_id("p"), x=ox, y=oy, **{"from": {"view": view, "id": pid}})
+                        self._add(other, "points", q)
+                        self._set(other, "choices", key, MISSING)
+                        added.append({"view": other, "id": q["id"], "x": ox, "y": oy})
+                    elif key not in dict(self.objects(other)):
                         q = {"id": self._new_id("p"), "lift": {"view": view}, "class": cls,
                              "object": obj, "positive": True, "from": {"view": view, "id": pid}}
                         self._add(other, "points", q)

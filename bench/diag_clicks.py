@@ -81,6 +81,7 @@ def main() -> None:
             return inter / (cf[present].sum(1) + cf[:, present].sum(0) - inter)
 
         print(f"{args.scan.name}: classes {[name(c) for c in present]}, mIoU at the start {cur:.3f}")
+        start_iou = ious(conf)
         for k in range(args.cap):
             c = strat.next(ann, truth, maps)
             if c is None:
@@ -133,6 +134,11 @@ def main() -> None:
         else:
             cats["useful"] += 1
     print(f"{len(rows)} clicks: {cats}; the worse ones lost {-lost:.3f} of scan mIoU; end {cur:.3f}")
+    end_iou = ious(conf)
+    print("per class, IoU at the start -> at the end (pixels of ground truth):")
+    for i in np.argsort(end_iou):
+        c = int(present[i])
+        print(f"  {name(c):<22} {start_iou[i]:.3f} -> {end_iou[i]:.3f}   ({int(conf[c].sum())} px)")
     if args.json:
         from hcdata.format import atomic_write_json
         atomic_write_json(args.json, {"scan": args.scan.name, "clicks": rows, "summary": cats})

@@ -33,10 +33,10 @@ SPHERES = [  # centre, radius, part id, albedo
 RADIUS, FOV = 2.8, 45.0
 
 
-def toy_camera(az_deg: float, size: int):
+def toy_camera(az_deg: float, size: int, fov: float = FOV):
     a = np.radians(az_deg)
     eye = RADIUS * np.array([np.sin(a), 0.0, np.cos(a)])
-    return intrinsics(FOV, size, size), look_at(eye, np.zeros(3))
+    return intrinsics(fov, size, size), look_at(eye, np.zeros(3))
 
 
 def raycast(K, w2c, size: int):
@@ -83,13 +83,14 @@ def texture(rgb: np.ndarray, seed: int = 3) -> np.ndarray:
 
 
 def make_toy_scan(renders: Path, scan_id: str = "toy", size: int = 96,
-                  azimuths=(0, 90, 180, 270), textured: bool = False) -> Path:
-    """Write a complete renders/<scan_id>/ (meta.json + rgb, alpha, depth, parts)."""
+                  azimuths=(0, 90, 180, 270), textured: bool = False, narrow=()) -> Path:
+    """Write a complete renders/<scan_id>/ (meta.json + rgb, alpha, depth, parts). ``narrow``:
+    azimuths of extra views "near_<az>" with a 15° field of view (3.1× finer than the others)."""
     d = Path(renders) / scan_id
     cams = []
-    for az in azimuths:
-        name = f"full_{int(az):03d}"
-        K, w2c = toy_camera(az, size)
+    for az, fov in [(a, FOV) for a in azimuths] + [(a, 15.0) for a in narrow]:
+        name = f"{'full' if fov == FOV else 'near'}_{int(az):03d}"
+        K, w2c = toy_camera(az, size, fov)
         depth, parts, rgb = raycast(K, w2c, size)
         if textured:
             rgb = texture(rgb, seed=int(az) + 3)

@@ -292,7 +292,11 @@ def test_label_propagation_prior(toy):
     assert ann.labels("full_090")[49, 29] == CLASS_ID["Torso"]
 
 
-def test_compose_prior_masks_strokes_and_eraser(models, toy):
+def test_compose_prior_masks_strokes_and_eraser(models, toy, monkeypatch):
+    from annotate.state import reach
+
+    # SAM's own candidates are cycled here; what a click may take is tests/test_annotate_spill.py
+    monkeypatch.setattr(reach, "SPILL", False)
     ann = Annotation(toy, OnnxSamEngine(*models["sam"]), autosave=False)
     parts = load_scan(toy).read("full_000", "parts")
     alpha = load_scan(toy).read("full_000", "alpha") > 0

@@ -159,7 +159,7 @@ class ObjectMasks:
     """One object's result for its current chain: candidate count, SAM's pick, and the candidate
     masks made so far, bit-packed (an object costs H·W/8 bytes, not a K×H×W prediction)."""
 
-    __slots__ = ("best", "chain", "low", "n", "packed")
+    __slots__ = ("best", "chain", "held", "low", "n", "packed")
 
     def __init__(self, chain: tuple, pred: Prediction, idx: int):
         self.chain, self.n, self.best = chain, pred.n, pred.best
@@ -168,6 +168,7 @@ class ObjectMasks:
         # whatever the prefix cache evicted (so a long session never re-runs whole chains).
         # (a copy: a view would keep all K candidates' logits alive)
         self.low = pred.low_res[pred.best].copy() if pred.low_res is not None else None
+        self.held = getattr(pred, "held", None)  # compose's mask of the chain (SAM engines)
 
 
 class Composer:
@@ -177,7 +178,7 @@ class Composer:
     from prompts.json (the engines are deterministic), so evicting one only costs time.
     """
 
-    OBJECT_PREFIXES = 256  # low-res logits of click-chain prefixes kept for undo / extension
+    OBJECT_PREFIXES = 256  # low-res logits and masks of click-chain prefixes (undo, extension)
     STROKE_MASKS = 4096
 
     def _init_caches(self) -> None:
@@ -241,14 +242,18 @@ class Composer:
             pred = self.engine.predict(emb, coords, labels, None, region, box=box)
             return edits.edited(pred, chain, removal, region)
         reach_from = self.pre_region(view, pts) if reach.applies(chain) else None
-        start, low = 0, None
+        # a step continues from the previous one's low-res logits and the mask it showed (what a
+        # positive click may not take away again: reach.spill_step)
+        start, low, held = 0, None, None
         for i in range(len(chain) - 1, 0, -1):
-            if known is not None and known.low is not None and known.chain == chain[:i]:
-                start, low = i, known.low
+            if known is not None and known.low is not None and known.held is not None \
+                    and known.chain == chain[:i]:
+                start, low, held = i, known.low, known.held.full()
                 break
-            low = self._low.get((view, chain[:i]))
-            if low is not None:
-                start = i
+            hit = self._low.get((view, chain[:i]))
+            if hit is not None:
+                start, (low, crop) = i, hit
+                held = crop.full()
                 break
         if start == 0 and chain[0][0] == "pre":  # the pre-label region is the first mask prompt
             start, low = 1, lifted(chain[0]).mask_input
@@ -265,9 +270,15 @@ class Composer:
             if i == 0 and chain[0][0] == "lift":
                 pred = with_projection(pred, lifted(chain[0]), region, self.pre_region(view, pts),
                                        lambda: self.image_terms(view), self.engine.family)
+            pred = reach.spill_step(pred, chain, i, int(pts[0]["class"]),
+                                    self.base_labels(view) if self.use_prior else None, held,
+                                    region, self.engine.family)
             low = pred.low_res[pred.best].copy()  # not a view: it would pin all K candidates
-            self._low.put((view, chain[: i + 1]), low)
-        return edits.edited(pred, chain, removal, region)
+            held = pred.mask(pred.best)
+            self._low.put((view, chain[: i + 1]), (low, Crop(held)))
+        out = edits.edited(pred, chain, removal, region)
+        out.held = Crop(held)  # the chain's own mask before the promises: the next step's `held`
+        return out
 
     def object_chain(self, view: str, pts: list[dict]) -> tuple:
         """The object's chain: its prompts (lifted entries resolved); with

@@ -1,4 +1,5 @@
-"""How far a positive click reaches from its class's pre-label region (issue 26).
+"""How far a positive click reaches from its class's pre-label region, and what it may take
+(issue 26).
 
 A positive click for class C in a view whose pre-labels already give C a region R says "C
 reaches to here". SAM answers one point on bare skin or a one-colour outfit with the whole
@@ -9,6 +10,17 @@ to the click's reach: R itself, and around each positive point p at distance d f
 pixels within ``BAND · d + r0`` of R and within ``DISC · (d + r0)`` of p (r0 = edits.R_MIN of
 the long side). A click next to R grows R up to and a little past the point; a click far from
 R (d large) reaches as far as SAM's mask goes, so a poor pre-label region bounds little.
+
+**What it may take** (``SPILL``): the pixels a positive click adds to its object are those the
+view's pre-labels give to its class, to a class under one of the object's positive points
+(what the annotator pointed at and says is C), or to nobody (255), plus a disc of
+``DISC · r0`` around each positive point; the object keeps what it already held. SAM's answer
+to a Lower_Clothing click on a long top that the prior called Upper_Clothing is the whole
+outfit with the arms (37k px for an 8.9k px error on devdata): the arms are a class nobody
+pointed at, so they stay. Measured on devdata (docs/label_effort.md): plain NoC@85 34.8 ->
+33.4. Applied at every positive click's step of any object, whether or not the pre-labels give
+its class a region (a lifted mask, a box or a pre-label head is not cut), only where
+pre-labels are on.
 
 The limited mask is one more candidate of the prediction, the chosen one where it differs
 from SAM's; the "next mask" key still shows SAM's own candidates. It is applied at the steps
@@ -23,12 +35,15 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from hcdata.classes import IGNORE
+
 from annotate.engines import Prediction
 from annotate.state import edits
 
 BAND = 2.0  # the reach from R, in multiples of the point's distance to R
 DISC = 4.0  # the reach from the point, in multiples of (its distance to R + r0)
 LIMIT = True  # False: SAM's mask unlimited (the tool before, for benchmarks)
+SPILL = True  # False: a positive click may take any class's pixels (the tool before)
 HEADS = ("pre", "lift", "box")  # chain elements that are not clicks
 
 
@@ -75,3 +90,31 @@ def first_click_pixel(chain: tuple, i: int, shape) -> tuple[int, int] | None:
     if i != 0 or not chain or chain[0][0] in HEADS or not edits.PROMISES:
         return None
     return edits.pixel_of(shape, chain[0][0], chain[0][1])
+
+
+def _positive_clicks(chain: tuple, i: int) -> list:
+    return [c for c in chain[: i + 1] if c[0] not in HEADS and c[2]]
+
+
+def spill_zone(pre: np.ndarray, cls: int, points, held: np.ndarray | None, r: float) -> np.ndarray:
+    """Pixels a positive click for ``cls`` may add (module docstring, "What it may take"):
+    those ``pre`` (the view's pre-label map) gives to ``cls``, to the class under any of the
+    positive ``points`` ((x, y)), or to nobody; within ``r`` of a point; or ``held`` already."""
+    touched = {int(cls), IGNORE} | {int(pre[edits.pixel_of(pre.shape, x, y)]) for x, y in points}
+    out = np.isin(pre, sorted(touched))
+    for x, y in points:
+        out |= edits.disc(pre.shape, x, y, r)
+    if held is not None:
+        out |= held
+    return out
+
+
+def spill_step(pred: Prediction, chain: tuple, i: int, cls: int, pre: np.ndarray | None,
+               held: np.ndarray | None, alpha: np.ndarray, family: str) -> Prediction:
+    """The prediction of step ``i`` cut to spill_zone at a positive click's step (``pre`` None:
+    pre-labels off, not limited; ``held``: the object's mask after step ``i - 1``)."""
+    if not SPILL or not edits.PROMISES or pre is None or chain[i][0] in HEADS or not chain[i][2]:
+        return pred
+    pts = [(c[0], c[1]) for c in _positive_clicks(chain, i)]
+    z = spill_zone(pre, cls, pts, held, DISC * edits.R_MIN * max(alpha.shape))
+    return edits.cut_to(pred, z, alpha, family)

@@ -5,6 +5,14 @@ import numpy as np
 
 from annotate.views import consistency
 
+# A click's mask is lifted into the views that see its surface point at most this many times
+# finer (pixels per metre there over pixels per metre in the clicked view); views that see it
+# finer get the click as a point instead, decoded by SAM at their own resolution. A full-body
+# view's mask is 6x coarser than a face view's: lifted there, each of its edge pixels becomes a
+# 6x6 block, and a hand raised beside the face painted 11k px of face (devdata, camilo). None:
+# every view gets the lifted mask (the tool before, for benchmarks). docs/label_effort.md.
+LIFT_FINER: float | None = 2.0
+
 
 class Propagation:
     """Mixin of Annotation: where a view's prompts and labels show up in the other views."""
@@ -29,6 +37,18 @@ class Propagation:
                 out[other] = hit
         return out
 
+    def finer_views(self, view: str, x: float, y: float) -> dict[str, tuple[float, float]]:
+        """The (not done) views that see the surface point under (x, y) of ``view`` at least
+        LIFT_FINER times finer, with the point's position there ({} when LIFT_FINER is None)."""
+        if LIFT_FINER is None:
+            return {}
+        px = self.pixels(view)
+        X = consistency.lift(px["cam"].K, px["cam"].w2c, px["depth"], x, y)
+        if X is None:
+            return {}
+        s0 = pixels_per_metre(px["cam"], X)
+        return {v: hit for v, hit in self.propagate_point(view, x, y).items()
+                if pixels_per_metre(self.pixels(v)["cam"], X) >= LIFT_FINER * s0}
 
     def propagated_prior(self, view: str) -> np.ndarray:
         px = self.pixels(view)
@@ -44,3 +64,9 @@ class Propagation:
 def _view_cos(a, b) -> float:
     za, zb = a.w2c[2, :3], b.w2c[2, :3]  # viewing directions (camera z axes in world)
     return float(za @ zb)
+
+
+def pixels_per_metre(cam, X: np.ndarray) -> float:
+    """How many pixels a metre at world point X spans in the camera's image (fx over depth)."""
+    z = float(cam.w2c[2, :3] @ np.asarray(X, np.float64) + cam.w2c[2, 3])
+    return float(cam.K[0, 0]) / max(z, 1e-9)
