@@ -70,8 +70,11 @@ def run_scan(job) -> dict:
     scan_dir, tools, targets, cap, model, threads, undo, lift_agree, brush, annotators, views, clicks = job
     from annotate.engines.factory import installed_engine
     from annotate.state import compose, edits
+    from annotate.views import propagation
 
-    edits.PROMISES = clicks != "before"
+    edits.PROMISES = clicks != "before"  # also the reach, the spill cut and the growing choice
+    if clicks == "before":
+        propagation.LIFT_FINER = None  # every view got the lifted mask
     edits.SEED_WITH_PRELABEL = clicks == "seeded"
 
     if lift_agree is not None:
@@ -182,7 +185,8 @@ def main() -> None:
     ap.add_argument("--clicks", default="now", choices=("now", "seeded", "before"),
                     help="what a click does: now (annotate's default), seeded (a class's first "
                     "click prompts SAM with its pre-label region, edits.SEED_WITH_PRELABEL), "
-                    "before (issue 26's tool: a click edits only SAM's mask, no reach, no growing choice)")
+                    "before (issue 26's tool: a click edits only SAM's mask, no reach, no spill cut, no growing "
+                    "choice, every view gets the lifted mask)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     tools = [t for t in args.tools.split(",") if t]
