@@ -104,27 +104,29 @@ def test_positive_click_next_to_its_class_grows_it_only_so_far(tmp_path, models,
 
 
 
-def test_a_negative_click_re_decodes_unlimited(tmp_path, models, monkeypatch):
-    """After the limited positive click, a negative click on the object's far side: its
-    re-decode is SAM's own (measured: limiting it too cost clicks), so the tiny decoder's disc
-    beyond the reach shows again, minus the negative disc; the negative point's pixel is not
-    Face_Neck."""
+def test_a_negative_click_re_decodes_within_what_the_object_held(tmp_path, models, monkeypatch):
+    """After the limited positive click, a negative click on the torso 2 px left of it: its
+    re-decode is not cut to the reach, but shown within the mask the object held
+    (edits.within), so nothing beyond the zone shows; without edits.NEG_WITHIN the tiny
+    decoder's disc beyond the reach shows again (the re-decode is SAM's own). The negative
+    point's pixel is not Face_Neck either way."""
     from annotate.engines.sam_onnx import OnnxSamEngine
     from annotate.session import Annotation
 
     off, head, dist, (x, y), d = _labels_after_click(tmp_path, models, False, monkeypatch)
     monkeypatch.setattr(reach, "LIMIT", True)
-    scan = F.make_toy_scan(tmp_path / "neg")
-    ann = Annotation(scan, OnnxSamEngine(*models), autosave=False, resume=False)
-    v = "full_000"
-    ann.click(v, x, y, True, F.HEAD, propagate=False)
     r0 = edits.R_MIN * 96
     yy, xx = np.mgrid[0:96, 0:96]
     zone = head | ((dist <= 2 * d + r0) & ((xx + 0.5 - x) ** 2 + (yy + 0.5 - y) ** 2 <= (4 * (d + r0)) ** 2))
-    assert not ((ann.labels(v) == F.HEAD) & ~zone).any()
-    # a negative click 2 px left of the positive one's column, on the torso
-    nx, ny = x - 2.0, y
-    ann.click(v, nx, ny, False, F.HEAD, propagate=False)
-    lab = ann.labels(v)
-    assert lab[int(ny), int(nx)] != F.HEAD
-    assert ((lab == F.HEAD) & ~zone).any()
+    for within in (True, False):
+        monkeypatch.setattr(edits, "NEG_WITHIN", within)
+        scan = F.make_toy_scan(tmp_path / f"neg{int(within)}")
+        ann = Annotation(scan, OnnxSamEngine(*models), autosave=False, resume=False)
+        v = "full_000"
+        ann.click(v, x, y, True, F.HEAD, propagate=False)
+        assert not ((ann.labels(v) == F.HEAD) & ~zone).any()
+        nx, ny = x - 2.0, y
+        ann.click(v, nx, ny, False, F.HEAD, propagate=False)
+        lab = ann.labels(v)
+        assert lab[int(ny), int(nx)] != F.HEAD
+        assert ((lab == F.HEAD) & ~zone).any() != within

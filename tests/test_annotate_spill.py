@@ -79,14 +79,14 @@ def _clicks(tmp_path, models, spill, monkeypatch, second=False):
         hy, hx = np.argwhere(hand & (ndimage.distance_transform_edt(hand) > 3))[0]
         ann.click(v, hx + 0.5, hy + 0.5, True, UC, propagate=False)
         pts.append((hx + 0.5, hy + 0.5))
-    return ann.labels(v).copy(), px, pts
+    return ann.labels(v).copy(), px, pts, ann
 
 
 def test_a_click_takes_no_class_nobody_pointed_at(tmp_path, models, monkeypatch):
     """The tiny decoder's disc around a torso point 2-2.5 px from the hand covers hand pixels too.
     With the rule, Upper_Clothing holds exactly the disc's pixels that the parts pass calls
     torso or nothing, or that lie within DISC·r0 of the point; the hand keeps the rest."""
-    off, px, (p,) = _clicks(tmp_path, models, False, monkeypatch)
+    off, px, (p,), _ = _clicks(tmp_path, models, False, monkeypatch)
     on, *_ = _clicks(tmp_path, models, True, monkeypatch)
     parts = px["parts"]
     yy, xx = np.mgrid[0:96, 0:96]
@@ -103,7 +103,7 @@ def test_a_click_on_the_other_class_lets_it_go(tmp_path, models, monkeypatch):
     """A second Upper_Clothing click on the hand: the hand is now pointed at, so the object may
     take hand pixels; what the first click gave stays Upper_Clothing."""
     one, *_ = _clicks(tmp_path, models, True, monkeypatch)
-    two, px, pts = _clicks(tmp_path, models, True, monkeypatch, second=True)
+    two, px, _pts, _ = _clicks(tmp_path, models, True, monkeypatch, second=True)
     assert ((two == UC) & (px["parts"] == F.HAND)).sum() > ((one == UC) & (px["parts"] == F.HAND)).sum() + 20
     assert ((one == UC) & (two != UC)).sum() == 0
 
@@ -172,3 +172,24 @@ def test_a_click_keeps_what_its_object_already_held(tmp_path, models):
     ann.click(v, tx + 0.5, ty + 0.5, True, UC, propagate=False)
     after = (ann.labels(v) == UC) & hand
     assert (after | ~before).all()
+
+
+def test_a_negative_click_never_grows_its_object(tmp_path, models, monkeypatch):
+    """After the cut Upper_Clothing click next to the hand, a negative click on the torso inside
+    the object: the re-decode (the decoder's disc minus the negative disc; a negative step is not
+    spill-cut) would take the hand pixels the cut left out; shown within what the object held,
+    the object only shrinks. Without edits.NEG_WITHIN it grows over the hand."""
+    def after_negative(within: bool):
+        monkeypatch.setattr(edits, "NEG_WITHIN", within)
+        lab, px, (p,), ann = _clicks(tmp_path / f"neg{int(within)}", models, True, monkeypatch)
+        before = lab == UC
+        ys, xs = np.nonzero(before & (px["parts"] == F.TORSO))
+        far = np.argmax((xs - p[0]) ** 2 + (ys - p[1]) ** 2)  # the object's torso pixel farthest from p
+        ann.click("full_000", xs[far] + 0.5, ys[far] + 0.5, False, UC, propagate=False)
+        return before, ann.labels("full_000") == UC, px
+
+    before, on, px = after_negative(True)
+    assert not (on & ~before).any() and on.sum() < before.sum()
+    before_off, off, _ = after_negative(False)
+    assert np.array_equal(before, before_off)
+    assert ((off & ~before) & (px["parts"] == F.HAND)).sum() >= 3

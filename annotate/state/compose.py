@@ -243,7 +243,8 @@ class Composer:
             return edits.edited(pred, chain, removal, region)
         reach_from = self.pre_region(view, pts) if reach.applies(chain) else None
         # a step continues from the previous one's low-res logits and the mask it showed (what a
-        # positive click may not take away again: reach.spill_step)
+        # positive click may not take away again, reach.spill_step, and a negative click may not
+        # grow, edits.within)
         start, low, held = 0, None, None
         for i in range(len(chain) - 1, 0, -1):
             if known is not None and known.low is not None and known.held is not None \
@@ -270,6 +271,7 @@ class Composer:
             if i == 0 and chain[0][0] == "lift":
                 pred = with_projection(pred, lifted(chain[0]), region, self.pre_region(view, pts),
                                        lambda: self.image_terms(view), self.engine.family)
+            pred = edits.within(pred, chain, i, held)
             pred = reach.spill_step(pred, chain, i, int(pts[0]["class"]),
                                     self.base_labels(view) if self.use_prior else None, held,
                                     region, self.engine.family)

@@ -23,6 +23,11 @@ A click is a promise about its pixel, kept whatever SAM answers:
   where something still shows C at the point); it is taken out of the object's mask,
   and, in the composed map, out of whatever else shows C there: the pre-label region, the
   propagated prior, another object of C, an older stroke;
+* a **negative** click never adds to its object: SAM's re-decode with the negative point is
+  shown only inside the mask the object held before it (``NEG_WITHIN``; the chain still
+  continues from SAM's own logits). On a bare arm, SAM's answer to "not here" was at times the
+  whole arm: a negative Left_Upper_Arm click on a 99 px strip grew the object over 2.4k px of
+  forearm (devdata);
 * a **positive** click for C gives its pixel class C: when SAM's mask misses the point, a disc
   of radius ``R_MIN`` around it joins the mask; when an object above C covers it, C's mask shows
   through in the connected part of the overlap that holds the point.
@@ -46,6 +51,7 @@ PROMISES = True  # False: the tool before issue 26 (benchmarks): a click edits o
 # a carried box bounds every decode, a lifted mask is not weighed against the pre-labels
 R_MIN = 0.005  # of the image's long side (2.6 px at 512²): the least a click changes around it
 MAX_REMOVE_SHARE = 0.5  # a removal candidate covering more of the person is the person
+NEG_WITHIN = True  # a negative click's re-decode is shown inside the object's mask before it
 MIN_REGION = surface.MIN_PIXELS  # a pre-label region smaller than this starts no object
 
 
@@ -115,6 +121,17 @@ def removal_region(candidates, x: float, y: float, keep, alpha: np.ndarray) -> n
     for a, b in keep_px:  # a disc never takes a positive point's pixel either
         out[a, b] = False
     return out & alpha
+
+
+def within(pred: Prediction, chain: tuple, i: int, held: np.ndarray | None) -> Prediction:
+    """At a negative click's step ``i``: every candidate of ``pred`` cut to ``held`` (the
+    object's mask after step ``i - 1``), SAM's logits and pick unchanged, so the next click
+    continues from SAM's own answer. ``pred`` itself at other steps or without ``held``."""
+    c = chain[i]
+    if not (NEG_WITHIN and PROMISES) or held is None or c[0] in ("pre", "lift", "box") or c[2]:
+        return pred
+    return Prediction(None, pred.scores, pred.low_res, pred.best,
+                      make=lambda k: pred.mask(k) & held, n=pred.n)
 
 
 def edit_mask(mask: np.ndarray, chain: tuple, removal, alpha: np.ndarray) -> np.ndarray:

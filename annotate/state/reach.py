@@ -24,8 +24,9 @@ pre-labels are on.
 
 The limited mask is one more candidate of the prediction, the chosen one where it differs
 from SAM's; the "next mask" key still shows SAM's own candidates. It is applied at the steps
-of positive clicks (a negative click's re-decode is SAM's own: limiting it too was measured,
-docs/label_effort.md, and cost clicks), to object 0 of a class whose chain starts with a click
+of positive clicks (a negative click's re-decode is not limited to the reach: that was measured,
+docs/label_effort.md, and cost clicks; it is shown only within what the object held,
+edits.within), to object 0 of a class whose chain starts with a click
 (not a lifted mask, a box or a seeded pre-label head). Only static evidence (the view's
 pre-label map and the object's own points), so a label map stays a pure function of the
 prompts.
