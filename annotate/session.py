@@ -325,11 +325,7 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
                 finer = self.finer_views(view, x, y) if box is None else {}
                 for other in self.targets(view):
                     if other in finer:  # a view that sees the point much finer gets the point
-                        ox, oy = finer[other]
-                        q = dict(pt, id=self._new_id("p"), x=ox, y=oy, **{"from": {"view": view, "id": pid}})
-                        self._add(other, "points", q)
-                        self._set(other, "choices", key, MISSING)
-                        added.append({"view": other, "id": q["id"], "x": ox, "y": oy})
+                        added.append(self._carry_point(view, pt, other, *finer[other]))
                     elif key not in dict(self.objects(other)):
                         q = {"id": self._new_id("p"), "lift": {"view": view}, "class": cls,
                              "object": obj, "positive": True, "from": {"view": view, "id": pid}}
@@ -337,10 +333,7 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
                         added.append({"view": other, "id": q["id"], "lift": True})
             elif propagate and box is None:
                 for other, (ox, oy) in self.propagate_point(view, x, y).items():
-                    q = dict(pt, id=self._new_id("p"), x=ox, y=oy, **{"from": {"view": view, "id": pid}})
-                    self._add(other, "points", q)
-                    self._set(other, "choices", self.object_key(cls, obj), MISSING)
-                    added.append({"view": other, "id": q["id"], "x": ox, "y": oy})
+                    added.append(self._carry_point(view, pt, other, ox, oy))
             self.record["n_clicks"] = self.record.get("n_clicks", 0) + 1
             before = self._labels.get(view)  # what the annotator saw (composed for the last reply)
             touched = self._commit()
@@ -348,6 +341,16 @@ class Annotation(Composer, Lifting, Propagation, Persistence):
             if before is not None:
                 out["changed"] = changed_share(before, self.labels(view), x, y)
             return out
+
+    def _carry_point(self, view: str, pt: dict, other: str, ox: float, oy: float) -> dict:
+        """Add the click ``pt`` of ``view`` to ``other`` at (ox, oy), carried (undoable there);
+        the object's candidate choice there is reset. Inside an edit."""
+        from annotate.state.undo import MISSING
+
+        q = dict(pt, id=self._new_id("p"), x=ox, y=oy, **{"from": {"view": view, "id": pt["id"]}})
+        self._add(other, "points", q)
+        self._set(other, "choices", self.object_key(pt["class"], pt["object"]), MISSING)
+        return {"view": other, "id": q["id"], "x": ox, "y": oy}
 
     def preview(self, view: str, x: float, y: float, positive: bool, cls, obj: int = 0, box=None):
         """The mask the object would get with one more point (or box), without changing anything:

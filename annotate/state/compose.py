@@ -246,6 +246,7 @@ class Composer:
         # positive click may not take away again, reach.spill_step, and a negative click may not
         # grow, edits.within)
         start, low, held = 0, None, None
+        pre = self.base_labels(view) if self.use_prior else None  # read by the choice and the cut
         for i in range(len(chain) - 1, 0, -1):
             if known is not None and known.low is not None and known.held is not None \
                     and known.chain == chain[:i]:
@@ -264,17 +265,15 @@ class Composer:
                 low = lifted(chain[0]).mask_input
             pred = self.engine.predict(emb, coords, labels, low, region, box=box)
             # the candidate the class means (engines/choice.py); the chain continues from it
-            pred.best = choose(pred, int(pts[0]["class"]), region,
-                               self.base_labels(view) if self.use_prior else None,
+            pred.best = choose(pred, int(pts[0]["class"]), region, pre,
                                at=reach.first_click_pixel(chain, i, region.shape))
             pred = reach.limit_step(pred, chain, i, reach_from, region, self.engine.family)
             if i == 0 and chain[0][0] == "lift":
                 pred = with_projection(pred, lifted(chain[0]), region, self.pre_region(view, pts),
                                        lambda: self.image_terms(view), self.engine.family)
             pred = edits.within(pred, chain, i, held)
-            pred = reach.spill_step(pred, chain, i, int(pts[0]["class"]),
-                                    self.base_labels(view) if self.use_prior else None, held,
-                                    region, self.engine.family)
+            pred = reach.spill_step(pred, chain, i, int(pts[0]["class"]), pre, held, region,
+                                    self.engine.family)
             low = pred.low_res[pred.best].copy()  # not a view: it would pin all K candidates
             held = pred.mask(pred.best)
             self._low.put((view, chain[: i + 1]), (low, Crop(held)))

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hcdata.geometry import transform_points
+
 from annotate.views import consistency
 
 # A click's mask is lifted into the views that see its surface point at most this many times
@@ -27,8 +29,10 @@ class Propagation:
         views."""
         px = self.pixels(view)
         X = consistency.lift(px["cam"].K, px["cam"].w2c, px["depth"], x, y)
-        if X is None:
-            return {}
+        return {} if X is None else self._visible(view, X, include_done)
+
+    def _visible(self, view: str, X: np.ndarray, include_done: bool = False) -> dict:
+        """Where world point X is visible in the views a prompt of ``view`` may reach."""
         out = {}
         for other in self.targets(view, include_done):
             o = self.pixels(other)
@@ -47,7 +51,7 @@ class Propagation:
         if X is None:
             return {}
         s0 = pixels_per_metre(px["cam"], X)
-        return {v: hit for v, hit in self.propagate_point(view, x, y).items()
+        return {v: hit for v, hit in self._visible(view, X).items()
                 if pixels_per_metre(self.pixels(v)["cam"], X) >= LIFT_FINER * s0}
 
     def propagated_prior(self, view: str) -> np.ndarray:
@@ -68,5 +72,5 @@ def _view_cos(a, b) -> float:
 
 def pixels_per_metre(cam, X: np.ndarray) -> float:
     """How many pixels a metre at world point X spans in the camera's image (fx over depth)."""
-    z = float(cam.w2c[2, :3] @ np.asarray(X, np.float64) + cam.w2c[2, 3])
+    z = float(transform_points(cam.w2c, np.asarray(X, np.float64)[None])[0, 2])  # camera depth
     return float(cam.K[0, 0]) / max(z, 1e-9)
