@@ -130,3 +130,122 @@ def test_a_negative_click_re_decodes_within_what_the_object_held(tmp_path, model
         lab = ann.labels(v)
         assert lab[int(ny), int(nx)] != F.HEAD
         assert ((lab == F.HEAD) & ~zone).any() != within
+
+
+def test_reach_source_by_hand():
+    """A chain headed by a lifted mask (or the pre-label region) reaches from the pre-label
+    region together with what the object showed; a chain that starts with a click from the
+    pre-label region alone; with nothing held, the region alone."""
+    region = np.zeros((4, 4), bool)
+    region[0, 0] = True
+    held = np.zeros((4, 4), bool)
+    held[3, 3] = True
+    click = ((1.5, 1.5, True),)
+    assert reach.reach_source(click, region, held) is region
+    for head in (("lift", 0), ("pre", 3)):
+        out = reach.reach_source((head,) + click, region, held)
+        assert np.array_equal(out, region | held)
+        assert reach.reach_source((head,) + click, None, held) is held
+        assert reach.reach_source((head,) + click, region, None) is region
+    assert not reach.applies((("box", (0, 0, 1, 1)),) + click)
+    assert reach.applies((("lift", 0),) + click) and reach.applies(click)
+
+
+SIZE = 192  # the decoder's smaller disc (4.5 px) then reaches past a 1-px click's band
+
+
+def _lifted_then_grown(tmp_path, models, headed, monkeypatch):
+    """A Face_Neck click on the head in full_000, lifted into full_090; then in full_090 a
+    Face_Neck click on the torso 1-1.5 px below what the view shows as Face_Neck: the click
+    joins the lifted object (a chain headed by the lifted mask)."""
+    from annotate.engines.sam_onnx import OnnxSamEngine
+    from annotate.session import Annotation
+
+    monkeypatch.setattr(reach, "HEADED", headed)
+    scan = F.make_toy_scan(tmp_path / f"headed{int(headed)}", size=SIZE)
+    ann = Annotation(scan, OnnxSamEngine(*models), autosave=False, resume=False)
+    src = ann.pixels("full_000")
+    ys, xs = np.nonzero(src["alpha"] & (src["parts"] == F.HEAD))
+    mid = int(np.median(ys))  # 4 px in from the head's edge that full_090 sees
+    ann.click("full_000", xs[ys == mid].max() - 4 + 0.5, mid + 0.5, True, F.HEAD)
+    v = "full_090"
+    ((_key, pts),) = ann.objects(v)
+    assert ann.object_chain(v, pts)[0][0] == "lift"
+    px = ann.pixels(v)
+    shown = ann.labels(v) == F.HEAD
+    source = (px["alpha"] & (px["parts"] == F.HEAD)) | shown
+    dist = ndimage.distance_transform_edt(~source)
+    torso = px["alpha"] & (px["parts"] == F.TORSO)
+    ys, xs = np.nonzero(torso & ~shown & (dist >= 1.0) & (dist < 1.5) & (np.arange(SIZE)[:, None] > SIZE // 3))
+    j = int(np.argmin(np.abs(xs - SIZE / 2)))
+    iy, ix = int(ys[j]), int(xs[j])
+    ann.click(v, ix + 0.5, iy + 0.5, True, F.HEAD, propagate=False)
+    ((_key, pts),) = ann.objects(v)
+    assert [c[0] for c in ann.object_chain(v, pts)] == ["lift", ix + 0.5]  # the click joined it
+    return ann.labels(v).copy(), source, dist, (ix + 0.5, iy + 0.5), float(dist[iy, ix])
+
+
+def test_a_click_on_a_lifted_object_grows_it_only_so_far(tmp_path, models, monkeypatch):
+    """The reach of a click that joins a lifted object is measured from the class's pre-label
+    region together with the lifted mask the view showed (scipy's distance transform of their
+    union): within 2·d + r0 of it and 4·(d + r0) of the click; without HEADED the tiny
+    decoder's disc takes torso pixels beyond."""
+    off, source, dist, (x, y), d = _lifted_then_grown(tmp_path, models, False, monkeypatch)
+    on, *_ = _lifted_then_grown(tmp_path, models, True, monkeypatch)
+    r0 = edits.R_MIN * SIZE
+    yy, xx = np.mgrid[0:SIZE, 0:SIZE]
+    zone = source | ((dist <= 2 * d + r0) & ((xx + 0.5 - x) ** 2 + (yy + 0.5 - y) ** 2 <= (4 * (d + r0)) ** 2))
+    assert int(((off == F.HEAD) & ~zone).sum()) >= 5
+    assert np.array_equal(on == F.HEAD, (off == F.HEAD) & zone)
+    assert on[int(y), int(x)] == F.HEAD
+
+
+def test_piece_depth_against_scipy():
+    """How deep a pixel lies in its pre-label piece: scipy's exact distance transform of the
+    piece padded by one pixel of another value (the frame's edge), read at the pixel."""
+    rng = np.random.default_rng(5)
+    pre = rng.integers(0, 3, (30, 40)).astype(np.uint8)
+    pre[5:25, 8:30] = 7  # one large piece, so depths beyond 1 occur
+    pre[12:15, 10:28] = 2
+    for iy, ix in [(0, 0), (7, 9), (20, 20), (13, 15), (29, 39), (10, 29)]:
+        same = np.pad(pre == pre[iy, ix], 1)
+        want = ndimage.distance_transform_edt(same)[iy + 1, ix + 1]
+        assert reach.piece_depths(pre, int(pre[iy, ix]))[iy, ix] == pytest.approx(want, abs=1e-4)
+    # by hand: the middle of a 3-row strip lies 2 px from the rows either side
+    assert reach.piece_depths(pre, 2)[13, 15] == pytest.approx(2.0, abs=1e-4)
+
+
+def test_a_far_click_reaches_only_as_far_as_its_piece_is_wide(monkeypatch):
+    """Region: columns 0-9 of a 40×60 grid; the point (row 20, col 42) lies 33 px from it, in
+    a 5-column pre-label piece (columns 40-44), 3 px deep. With r0 = 1 the band (2·33 + 1)
+    covers the grid, so the zone is the region and the disc of 4·(3 + 1) = 16 px around the
+    point (not 4·(33 + 1)); without FAR, or without the pre-label map, the whole grid."""
+    region = np.zeros((40, 60), bool)
+    region[:, :10] = True
+    pre = np.full((40, 60), 3, np.uint8)
+    pre[:, 40:45] = 7
+    p = (42.5, 20.5)
+    yy, xx = np.mgrid[0:40, 0:60]
+    disc = (xx + 0.5 - p[0]) ** 2 + (yy + 0.5 - p[1]) ** 2 <= 16 ** 2
+    assert np.array_equal(reach.zone(region, [p], 1.0, pre), region | disc)
+    assert reach.zone(region, [p], 1.0).all()
+    monkeypatch.setattr(reach, "FAR", False)
+    assert reach.zone(region, [p], 1.0, pre).all()
+
+
+def test_the_session_bounds_far_clicks_by_the_views_pre_labels(tmp_path, models, monkeypatch):
+    """The session hands the view's pre-label map (the toy's parts pass) to the reach."""
+    seen = []
+    zone = reach.zone
+
+    def spy(region, points, r0, pre=None):
+        seen.append(pre)
+        return zone(region, points, r0, pre)
+
+    monkeypatch.setattr(reach, "zone", spy)
+    _labels_after_click(tmp_path, models, True, monkeypatch)
+    assert seen and all(s is not None for s in seen)
+    from hcdata.renders import load_scan
+    toy = load_scan(tmp_path / "on" / "toy")
+    alpha = toy.read("full_000", "alpha") > 0
+    assert np.array_equal(seen[-1][alpha], toy.read("full_000", "parts")[alpha])

@@ -267,7 +267,8 @@ class Composer:
             # the candidate the class means (engines/choice.py); the chain continues from it
             pred.best = choose(pred, int(pts[0]["class"]), region, pre,
                                at=reach.first_click_pixel(chain, i, region.shape))
-            pred = reach.limit_step(pred, chain, i, reach_from, region, self.engine.family)
+            pred = reach.limit_step(pred, chain, i, reach.reach_source(chain, reach_from, held), region,
+                                    self.engine.family, pre)
             if i == 0 and chain[0][0] == "lift":
                 pred = with_projection(pred, lifted(chain[0]), region, self.pre_region(view, pts),
                                        lambda: self.image_terms(view), self.engine.family)

@@ -9,7 +9,8 @@ laid over R takes the neighbours' correct pixels. So the object's mask is SAM's 
 to the click's reach: R itself, and around each positive point p at distance d from R the
 pixels within ``BAND · d + r0`` of R and within ``DISC · (d + r0)`` of p (r0 = edits.R_MIN of
 the long side). A click next to R grows R up to and a little past the point; a click far from
-R (d large) reaches as far as SAM's mask goes, so a poor pre-label region bounds little.
+R (d large) reaches as far as SAM's mask goes, so a poor pre-label region bounds little,
+unless the point lies in a narrow pre-label piece ("Far clicks" below).
 
 **What it may take** (``SPILL``): the pixels a positive click adds to its object are those the
 view's pre-labels give to its class, to a class under one of the object's positive points
@@ -22,14 +23,31 @@ pointed at, so they stay. Measured on devdata (docs/label_effort.md): plain NoC@
 its class a region (a lifted mask, a box or a pre-label head is not cut), only where
 pre-labels are on.
 
+**Headed chains** (``HEADED``): a click in a view that already holds a lifted mask of its
+class joins that object, so its chain starts with the lifted mask (or, with
+edits.SEED_WITH_PRELABEL, with the pre-label region). Such a click reaches from what the view
+showed as C before it: the object's mask after the previous step, with R for object 0.
+Without this it was not limited at all: SAM's answer to a Lower_Clothing click on the belt of
+a one-piece dress was the whole dress and the shoulder pieces, 29.8k px changed against 12.0k
+limited (devdata, sabrinacaber upper_000). Measured on devdata (docs/label_effort.md):
+session NoC@85 15.0 -> 14.3, plain 33.2 -> 33.1.
+
+**Far clicks** (``FAR``): a click far from R (d large) is often on a small piece the prior
+gave another class (a bracer the ground truth calls Lower_Clothing, 124 px from the skirt),
+and SAM answers with everything of its colour (the bracer with both wings, 48.6k px for a
+3.4k px error). Its disc is then bounded by how deep the point lies in its pre-label piece
+(e, the distance to the nearest pixel the pre-labels give another value): DISC · (min(d, e) +
+r0). A click deep inside a large mislabelled piece still reaches far. Measured on devdata
+(docs/label_effort.md): plain NoC@85 33.1 -> 32.3, session 14.3 -> 12.2.
+
 The limited mask is one more candidate of the prediction, the chosen one where it differs
 from SAM's; the "next mask" key still shows SAM's own candidates. It is applied at the steps
-of positive clicks (a negative click's re-decode is not limited to the reach: that was measured,
-docs/label_effort.md, and cost clicks; it is shown only within what the object held,
-edits.within), to object 0 of a class whose chain starts with a click
-(not a lifted mask, a box or a seeded pre-label head). Only static evidence (the view's
-pre-label map and the object's own points), so a label map stays a pure function of the
-prompts.
+of positive clicks (a negative click's re-decode is not limited to the reach: that was
+measured, docs/label_effort.md, and cost clicks; it is shown only within what the object
+held, edits.within), to an object whose chain starts with a click (object 0 of a class that R
+exists for), a lifted mask or the pre-label region; not one that starts with a box. Only
+static evidence (the view's pre-label map, the object's own points and its mask along its own
+chain), so a label map stays a pure function of the prompts.
 """
 from __future__ import annotations
 
@@ -44,13 +62,17 @@ from annotate.state import edits
 BAND = 2.0  # the reach from R, in multiples of the point's distance to R
 DISC = 4.0  # the reach from the point, in multiples of (its distance to R + r0)
 LIMIT = True  # False: SAM's mask unlimited (the tool before, for benchmarks)
+FAR = True  # False: a far click's disc is not bounded by its pre-label piece (before)
+HEADED = True  # False: chains headed by a lifted mask or the pre-labels are not limited (before)
 SPILL = True  # False: a positive click may take any class's pixels (the tool before)
 HEADS = ("pre", "lift", "box")  # chain elements that are not clicks
 
 
-def zone(region: np.ndarray, points, r0: float) -> np.ndarray | None:
+def zone(region: np.ndarray, points, r0: float, pre: np.ndarray | None = None) -> np.ndarray | None:
     """Pixels a mask of the class may hold given its pre-label ``region`` and the positive
-    ``points`` ((x, y) continuous image coordinates); None when ``region`` is empty."""
+    ``points`` ((x, y) continuous image coordinates); None when ``region`` is empty. With
+    ``pre`` (the view's pre-label map) and ``FAR``, a point's disc is bounded by the width of
+    the pre-label piece it lies in (module docstring, "Far clicks")."""
     region = region.astype(bool)
     if not region.any():
         return None
@@ -59,21 +81,47 @@ def zone(region: np.ndarray, points, r0: float) -> np.ndarray | None:
     dist = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     out = region.copy()
     yy, xx = np.ogrid[:h, :w]
+    depth: dict[int, np.ndarray] = {}  # pre-label value -> depth map of its pieces
     for x, y in points:
         iy, ix = edits.pixel_of((h, w), x, y)
-        d = float(dist[iy, ix])
-        near = (xx + 0.5 - x) ** 2 + (yy + 0.5 - y) ** 2 <= (DISC * (d + r0)) ** 2
+        d = e = float(dist[iy, ix])
+        if FAR and pre is not None and d > 0:
+            v = int(pre[iy, ix])
+            if v not in depth:
+                depth[v] = piece_depths(pre, v)
+            e = min(d, float(depth[v][iy, ix]))
+        near = (xx + 0.5 - x) ** 2 + (yy + 0.5 - y) ** 2 <= (DISC * (e + r0)) ** 2
         out |= near & (dist <= BAND * d + r0)
     return out
 
 
+def piece_depths(pre: np.ndarray, value: int) -> np.ndarray:
+    """Per pixel of ``value`` in the pre-label map, the distance to the nearest pixel of another
+    value (the frame's edge counts as another value): how deep it lies in its piece."""
+    same = np.pad(pre == value, 1).astype(np.uint8)
+    return cv2.distanceTransform(same, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+
+
 def applies(chain: tuple) -> bool:
-    """Whether an object with this chain is limited (a chain that starts with a click)."""
-    return LIMIT and edits.PROMISES and bool(chain) and chain[0][0] not in HEADS
+    """Whether an object with this chain is limited: a chain that starts with a click, or (with
+    ``HEADED``) with a lifted mask or the pre-label region; not one that starts with a box."""
+    if not (LIMIT and edits.PROMISES and chain):
+        return False
+    return chain[0][0] not in HEADS or (HEADED and chain[0][0] in ("pre", "lift"))
+
+
+def reach_source(chain: tuple, region: np.ndarray | None, held: np.ndarray | None) -> np.ndarray | None:
+    """What a step's positive click reaches from: the class's pre-label ``region`` for a chain
+    that starts with a click; for a chain headed by a lifted mask or the pre-label region, that
+    region together with what the object showed before the click (``held``), the C the user
+    sees there (module docstring, "Headed chains")."""
+    if not applies(chain) or chain[0][0] not in ("pre", "lift") or held is None:
+        return region
+    return held if region is None else region | held
 
 
 def limit_step(pred: Prediction, chain: tuple, i: int, region: np.ndarray | None,
-               alpha: np.ndarray, family: str) -> Prediction:
+               alpha: np.ndarray, family: str, pre: np.ndarray | None = None) -> Prediction:
     """The prediction of step ``i`` of ``chain`` limited to the reach of the chain's positive
     clicks so far from ``region`` (the class's pre-label region; None: not limited), at a
     positive click's step."""
@@ -81,7 +129,7 @@ def limit_step(pred: Prediction, chain: tuple, i: int, region: np.ndarray | None
     if region is None or c[0] in HEADS or not c[2]:
         return pred
     pts = _positive_points(chain, i)
-    z = zone(region, pts, edits.R_MIN * max(alpha.shape))
+    z = zone(region, pts, edits.R_MIN * max(alpha.shape), pre)
     return pred if z is None else edits.cut_to(pred, z, alpha, family)
 
 
