@@ -202,3 +202,55 @@ def test_a_carried_change_is_undone_in_one_view_only(tmp_path, models):
     ann.undo("full_090")
     np.testing.assert_array_equal(ann.labels("full_090"), lifted["full_090"])
     assert ann.drop_carried("full_000") is None  # nothing was carried into the source
+
+
+def test_removal_splits_a_candidate_between_the_points(monkeypatch):
+    """A 40×40 person; candidates: the top half (rows 0-19) and a 3×3 block around the negative
+    point (27.5, 10.5). The top half holds the object's positive point (13.5, 10.5): without
+    SPLIT it is passed over and the block is removed; with it, the top half is cut to the pixels
+    strictly nearer the negative point: by hand the columns whose centre lies right of x = 20.5
+    (column 20 is equidistant and stays; columns 21-39, rows 0-19: 380 px, within the cap of
+    half the person)."""
+    from annotate.state import edits
+
+    alpha = np.ones((40, 40), bool)
+    top = np.zeros_like(alpha)
+    top[:20] = True
+    block = np.zeros_like(alpha)
+    block[9:12, 26:29] = True
+    neg, keep = (27.5, 10.5), ((13.5, 10.5),)
+    expect = np.zeros_like(alpha)
+    expect[:20, 21:] = True
+    got = edits.removal_region([top, block], *neg, keep, alpha)
+    assert np.array_equal(got, expect)
+    assert not got[10, 13]  # the positive point's pixel stays
+    monkeypatch.setattr(edits, "SPLIT", False)
+    assert np.array_equal(edits.removal_region([top, block], *neg, keep, alpha), block)
+    # no positive point: the larger candidate holding the point, whole
+    assert np.array_equal(edits.removal_region([top, block], *neg, (), alpha), top)
+
+
+@pytest.mark.parametrize("split", [True, False])
+def test_a_negative_click_next_to_a_positive_one_takes_its_side(tmp_path, models, monkeypatch, split):
+    """The collar scan: Hair clicks on the hat and on the band at P = (40.5, 38.5), then a
+    negative Hair click at N = (45.5, 38.5), 5 px from P. Of the decoder's discs around N, the
+    one of radius 72 (6.75 px at 96²) holds P. Split, it is cut to the pixels nearer N than
+    both positive points (by hand: x > 43 on the band's rows) and removed, larger than the
+    radius-48 disc that does not hold P; without SPLIT, that smaller disc is removed and the
+    rest of the split region keeps Hair."""
+    from annotate.state import edits
+
+    monkeypatch.setattr(edits, "SPLIT", split)
+    ann, band = collar_scan(tmp_path, models)
+    P, N = (40.5, 38.5), (45.5, 38.5)
+    ann.click(V, *HAT_CLICK, True, HAIR)
+    ann.click(V, *P, True, HAIR)
+    ann.click(V, *N, False, HAIR)
+    lab = ann.labels(V)
+    xx = np.arange(96)[None, :] + 0.5
+    side = F.expected_disc(96, 96, *N, F.RADII[3]) & (xx > 43.0) & band
+    small = F.expected_disc(96, 96, *N, F.RADII[2]) & band
+    assert int((side & ~small).sum()) >= 10
+    assert not (lab[side if split else small] == HAIR).any()
+    assert (lab[side & ~small] == HAIR).any() != split
+    assert lab[int(P[1]), int(P[0])] == HAIR  # the positive point keeps its class

@@ -22,7 +22,13 @@ A click is a promise about its pixel, kept whatever SAM answers:
   plus a disc of radius ``R_MIN`` of the image's long side (one more decoder call, made only
   where something still shows C at the point); it is taken out of the object's mask,
   and, in the composed map, out of whatever else shows C there: the pre-label region, the
-  propagated prior, another object of C, an older stroke;
+  propagated prior, another object of C, an older stroke. With ``SPLIT``, a candidate that
+  holds one of the object's positive points is not passed over but **split between the
+  points**: cut to the pixels nearer the negative point than every positive point. The
+  annotator said where C is and where it is not, so the boundary lies between. On a fishnet
+  sleeve (devdata, magdaig), every candidate without the forearm's positive point was a mesh
+  cell, and a negative Left_Lower_Arm click at the elbow took 57 px of a 1.7k px error; split,
+  1.6k px (plain NoC@85 32.3 -> 31.2, docs/label_effort.md);
 * a **negative** click never adds to its object: SAM's re-decode with the negative point is
   shown only inside the mask the object held before it (``NEG_WITHIN``; the chain still
   continues from SAM's own logits). On a bare arm, SAM's answer to "not here" was at times the
@@ -51,6 +57,7 @@ PROMISES = True  # False: the tool before issue 26 (benchmarks): a click edits o
 # a carried box bounds every decode, a lifted mask is not weighed against the pre-labels
 R_MIN = 0.005  # of the image's long side (2.6 px at 512²): the least a click changes around it
 MAX_REMOVE_SHARE = 0.5  # a removal candidate covering more of the person is the person
+SPLIT = True  # a removal candidate holding a positive point is split between the points
 NEG_WITHIN = True  # a negative click's re-decode is shown inside the object's mask before it
 MIN_REGION = surface.MIN_PIXELS  # a pre-label region smaller than this starts no object
 
@@ -103,14 +110,18 @@ def removal_region(candidates, x: float, y: float, keep, alpha: np.ndarray) -> n
     """What a negative click at (x, y) takes away: of ``candidates`` (the engine's masks for a
     single positive point there), the largest that holds the point, none of ``keep`` (the
     object's positive points, (x, y) pairs) and at most MAX_REMOVE_SHARE of the person; plus a
-    disc of R_MIN."""
+    disc of R_MIN. With SPLIT, a candidate holding a positive point is cut to the pixels nearer
+    (x, y) than every one of ``keep`` instead of passed over."""
     shape = alpha.shape
     iy, ix = pixel_of(shape, x, y)
     keep_px = [pixel_of(shape, kx, ky) for kx, ky in keep]
     cap = MAX_REMOVE_SHARE * max(int(alpha.sum()), 1)
+    nearer = _nearer_than_all(shape, (x, y), keep) if SPLIT and keep_px else None
     best, best_n = None, 0
     for cand in candidates:
         m = cand & alpha
+        if nearer is not None and any(m[a, b] for a, b in keep_px):
+            m = m & nearer  # split between the points (module docstring)
         n = int(m.sum())
         if not m[iy, ix] or n > cap or n <= best_n or any(m[a, b] for a, b in keep_px):
             continue
@@ -121,6 +132,17 @@ def removal_region(candidates, x: float, y: float, keep, alpha: np.ndarray) -> n
     for a, b in keep_px:  # a disc never takes a positive point's pixel either
         out[a, b] = False
     return out & alpha
+
+
+def _nearer_than_all(shape, p, others) -> np.ndarray:
+    """Pixels whose centres lie strictly nearer ``p`` than every point of ``others`` ((x, y))."""
+    h, w = shape
+    yy, xx = np.ogrid[:h, :w]
+    dp = (xx + 0.5 - p[0]) ** 2 + (yy + 0.5 - p[1]) ** 2
+    out = np.ones(shape, bool)
+    for ox, oy in others:
+        out &= dp < (xx + 0.5 - ox) ** 2 + (yy + 0.5 - oy) ** 2
+    return out
 
 
 def within(pred: Prediction, chain: tuple, i: int, held: np.ndarray | None) -> Prediction:
