@@ -241,7 +241,8 @@ class Composer:
             coords, labels, box = chain_inputs(chain, lifted)
             pred = self.engine.predict(emb, coords, labels, None, region, box=box)
             return edits.edited(pred, chain, removal, region)
-        reach_from = self.pre_region(view, pts) if reach.applies(chain) else None
+        pre_reg = self.pre_region(view, pts)  # the class's pre-label region: reach and lift choice
+        reach_from = pre_reg if reach.applies(chain) else None
         # a step continues from the previous one's low-res logits and the mask it showed (what a
         # positive click may not take away again, reach.spill_step, and a negative click may not
         # grow, edits.within)
@@ -270,7 +271,7 @@ class Composer:
             pred = reach.limit_step(pred, chain, i, reach.reach_source(chain, reach_from, held), region,
                                     self.engine.family, pre)
             if i == 0 and chain[0][0] == "lift":
-                pred = with_projection(pred, lifted(chain[0]), region, self.pre_region(view, pts),
+                pred = with_projection(pred, lifted(chain[0]), region, pre_reg,
                                        lambda: self.image_terms(view), self.engine.family)
             pred = edits.within(pred, chain, i, held)
             pred = reach.spill_step(pred, chain, i, int(pts[0]["class"]), pre, held, region,

@@ -69,13 +69,18 @@ def id_number(pid) -> int:
     return int(digits) if digits else -1
 
 
+def sq_dist(shape, x: float, y: float) -> np.ndarray:
+    """Squared distance of every pixel centre of an image of ``shape`` to the point (x, y)."""
+    h, w = shape
+    yy, xx = np.ogrid[:h, :w]
+    return (xx + 0.5 - x) ** 2 + (yy + 0.5 - y) ** 2
+
+
 def disc(shape, x: float, y: float, r: float | None = None) -> np.ndarray:
     """Pixels whose centres lie within r of (x, y) (default R_MIN of the long side, at least
     the pixel itself)."""
-    h, w = shape
-    r = max(0.5, R_MIN * max(h, w)) if r is None else r
-    yy, xx = np.ogrid[:h, :w]
-    return (xx + 0.5 - x) ** 2 + (yy + 0.5 - y) ** 2 <= r * r
+    r = max(0.5, R_MIN * max(shape)) if r is None else r
+    return sq_dist(shape, x, y) <= r * r
 
 
 def pixel_of(shape, x: float, y: float) -> tuple[int, int]:
@@ -136,12 +141,10 @@ def removal_region(candidates, x: float, y: float, keep, alpha: np.ndarray) -> n
 
 def _nearer_than_all(shape, p, others) -> np.ndarray:
     """Pixels whose centres lie strictly nearer ``p`` than every point of ``others`` ((x, y))."""
-    h, w = shape
-    yy, xx = np.ogrid[:h, :w]
-    dp = (xx + 0.5 - p[0]) ** 2 + (yy + 0.5 - p[1]) ** 2
+    dp = sq_dist(shape, *p)
     out = np.ones(shape, bool)
     for ox, oy in others:
-        out &= dp < (xx + 0.5 - ox) ** 2 + (yy + 0.5 - oy) ** 2
+        out &= dp < sq_dist(shape, ox, oy)
     return out
 
 

@@ -66,6 +66,7 @@ FAR = True  # False: a far click's disc is not bounded by its pre-label piece (b
 HEADED = True  # False: chains headed by a lifted mask or the pre-labels are not limited (before)
 SPILL = True  # False: a positive click may take any class's pixels (the tool before)
 HEADS = ("pre", "lift", "box")  # chain elements that are not clicks
+MASK_HEADS = ("pre", "lift")  # heads that show the object's class before any click (HEADED)
 
 
 def zone(region: np.ndarray, points, r0: float, pre: np.ndarray | None = None) -> np.ndarray | None:
@@ -80,7 +81,6 @@ def zone(region: np.ndarray, points, r0: float, pre: np.ndarray | None = None) -
     # distance of every pixel centre to the nearest pixel centre of the region
     dist = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     out = region.copy()
-    yy, xx = np.ogrid[:h, :w]
     depth: dict[int, np.ndarray] = {}  # pre-label value -> depth map of its pieces
     for x, y in points:
         iy, ix = edits.pixel_of((h, w), x, y)
@@ -90,8 +90,7 @@ def zone(region: np.ndarray, points, r0: float, pre: np.ndarray | None = None) -
             if v not in depth:
                 depth[v] = piece_depths(pre, v)
             e = min(d, float(depth[v][iy, ix]))
-        near = (xx + 0.5 - x) ** 2 + (yy + 0.5 - y) ** 2 <= (DISC * (e + r0)) ** 2
-        out |= near & (dist <= BAND * d + r0)
+        out |= edits.disc((h, w), x, y, DISC * (e + r0)) & (dist <= BAND * d + r0)
     return out
 
 
@@ -107,7 +106,7 @@ def applies(chain: tuple) -> bool:
     ``HEADED``) with a lifted mask or the pre-label region; not one that starts with a box."""
     if not (LIMIT and edits.PROMISES and chain):
         return False
-    return chain[0][0] not in HEADS or (HEADED and chain[0][0] in ("pre", "lift"))
+    return chain[0][0] not in HEADS or (HEADED and chain[0][0] in MASK_HEADS)
 
 
 def reach_source(chain: tuple, region: np.ndarray | None, held: np.ndarray | None) -> np.ndarray | None:
@@ -115,7 +114,7 @@ def reach_source(chain: tuple, region: np.ndarray | None, held: np.ndarray | Non
     that starts with a click; for a chain headed by a lifted mask or the pre-label region, that
     region together with what the object showed before the click (``held``), the C the user
     sees there (module docstring, "Headed chains")."""
-    if not applies(chain) or chain[0][0] not in ("pre", "lift") or held is None:
+    if not applies(chain) or chain[0][0] not in MASK_HEADS or held is None:
         return region
     return held if region is None else region | held
 
