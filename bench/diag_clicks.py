@@ -1,7 +1,7 @@
 """Where a simulated annotator's clicks go: one line per click through the real session.
 
     PYTHONPATH=. .venv/bin/python bench/diag_clicks.py SCAN_DIR [--annotator plain|oracle]
-        [--tool defaults|per-image|...] [--cap 60] [--json OUT]
+        [--tool defaults|per-image|...] [--cap 60] [--brush] [--json OUT]
 
 SCAN_DIR: one rendered scan with a ``gt_labels`` pass (as bench/bench_scan_effort.py takes);
 the goal's 8 views (bench_scan_effort.PAPER_VIEWS), the installed MobileSAM, one thread. Per
@@ -44,13 +44,16 @@ def main() -> None:
     ap.add_argument("--annotator", default="plain", choices=("plain", "oracle"))
     ap.add_argument("--tool", default="defaults")
     ap.add_argument("--cap", type=int, default=60)
+    ap.add_argument("--brush", action="store_true", help="the oracle paints classes it gave up on "
+                    "(bench_scan_effort.py --brush); a stroke's row says positive: stroke")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     from bench_scan_effort import PAPER_VIEWS, TOOLS
 
     from annotate.engines.factory import installed_engine
     from annotate.session import Annotation
-    from annotate.simulate import Truth, confusion, make_annotator, miou
+    from annotate.simulate import Truth, confusion, make_annotator, miou, simulate_session
+    from annotate.simulate.scan import ScanStroke
     from hcdata.renders import load_scan
 
     if args.tool not in TOOLS:
@@ -59,7 +62,6 @@ def main() -> None:
         raise SystemExit(f"diag_clicks: {args.scan}: not a rendered scan (no meta.json)")
     prior, kw = TOOLS[args.tool]
     engine = installed_engine("mobile-sam", threads=1)
-    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp) / args.scan.name
         shutil.copytree(args.scan, work, ignore=shutil.ignore_patterns("annotation", "labels"))
@@ -70,7 +72,7 @@ def main() -> None:
                          autosave=False, resume=False)
         truth = Truth.from_maps({v: scan.read_stored(v, "gt_labels") for v in ann.views},
                                 {v: ann.pixels(v)["alpha"] for v in ann.views})
-        strat = make_annotator(args.annotator)
+        strat = make_annotator(args.annotator, brush=args.brush)
         maps = {v: ann.labels(v) for v in ann.views}
         conf = confusion(truth, maps)
         present = np.flatnonzero(conf.sum(1))
@@ -82,41 +84,38 @@ def main() -> None:
 
         print(f"{args.scan.name}: classes {[name(c) for c in present]}, mIoU at the start {cur:.3f}")
         start_iou = ious(conf)
-        for k in range(args.cap):
-            c = strat.next(ann, truth, maps)
-            if c is None:
-                break
-            t0 = time.perf_counter()
-            r = ann.click(c.view, c.x, c.y, c.positive, c.cls, **kw)
-            new = {v: ann.labels(v) for v in ann.views}
-            ms = (time.perf_counter() - t0) * 1e3
-            conf2 = confusion(truth, new)
-            s = miou(conf2)
-            iy, ix = int(c.y), int(c.x)
-            changed = {v: int((maps[v] != new[v]).sum()) for v in ann.views}
-            gained = {v: int(((new[v] == truth.gt[v]) & truth.valid[v]).sum()
-                             - ((maps[v] == truth.gt[v]) & truth.valid[v]).sum()) for v in ann.views}
-            d_iou = ious(conf2) - ious(conf)
-            undone = bool(strat.undo and s < cur)
-            row = {"k": k, "view": c.view, "cls": name(c.cls), "positive": c.positive,
+        rows = []
+
+        def step(c, before, after, reply):
+            """One row per action, from the label maps before and after it (the session's loop:
+            annotate.simulate.simulate_session)."""
+            conf0, conf2 = confusion(truth, before), confusion(truth, after)
+            s0, s = miou(conf0), miou(conf2)
+            changed = {v: int((before[v] != after[v]).sum()) for v in ann.views}
+            gained = {v: int(((after[v] == truth.gt[v]) & truth.valid[v]).sum()
+                             - ((before[v] == truth.gt[v]) & truth.valid[v]).sum()) for v in ann.views}
+            d_iou = ious(conf2) - ious(conf0)
+            stroke = isinstance(c, ScanStroke)
+            iy, ix = (int(c.points[0][1]), int(c.points[0][0])) if stroke else (int(c.y), int(c.x))
+            row = {"k": len(rows), "view": c.view, "cls": name(c.cls),
+                   "positive": "stroke" if stroke else c.positive,
                    "region": int(c.gain) if args.annotator == "plain" else None,
-                   "shown": name(int(maps[c.view][iy, ix])), "truth": name(int(truth.gt[c.view][iy, ix])),
+                   "shown": name(int(before[c.view][iy, ix])), "truth": name(int(truth.gt[c.view][iy, ix])),
                    "changed_view": changed[c.view], "changed_other": sum(changed.values()) - changed[c.view],
                    "gained_view": gained[c.view], "gained_other": sum(gained.values()) - gained[c.view],
-                   "miou": round(s, 4), "delta": round(s - cur, 4), "undone": undone, "ms": round(ms),
-                   "share": r.get("changed", {}).get("share"),
+                   "miou": round(s, 4), "delta": round(s - s0, 4), "undone": bool(strat.undo and s < s0),
+                   "share": reply.get("changed", {}).get("share") if isinstance(reply, dict) else None,
                    "moved": {name(int(present[i])): round(float(d_iou[i]), 3)
                              for i in np.argsort(-np.abs(d_iou))[:3]}}
             rows.append(row)
             print(json.dumps(row), flush=True)
-            if undone:
-                ann.undo(c.view)
-                c.undone = True
-            else:
-                maps, conf, cur = new, conf2, s
-            strat.told(c, c.undone)
-            if cur >= 0.9:
-                break
+
+        run = simulate_session(ann, truth, target=0.9, cap=args.cap, click_kwargs=kw, undo=strat.undo,
+                               annotator=strat, on_step=step)
+        for row, secs in zip(rows, run.seconds_per_click):
+            row["ms"] = round(secs * 1e3)
+        maps = {v: ann.labels(v) for v in ann.views}
+        conf, cur = confusion(truth, maps), run.curve[-1]
     cats = {"nothing": 0, "worse": 0, "worse_lifted": 0, "repair": 0, "small": 0, "useful": 0}
     lost = 0.0
     for i, x in enumerate(rows):

@@ -135,11 +135,19 @@ def test_session_run_through_the_real_tool(models, tmp_path, undo):
     truth = toy_truth(ann)
     seen = []
 
+    steps = []
+
     def on_click(c, score):
         seen.append((c, score, [dict(ann.objects(v)) for v in ann.views]))
 
-    run = simulate_session(ann, truth, target=0.99, cap=12, undo=undo, on_click=on_click)
-    assert len(run.clicks) == len(run.curve) - 1 == len(seen) > 0
+    def on_step(c, before, after, reply):  # before the undo: what the click did
+        steps.append((miou_by_hand(truth.gt, before), miou_by_hand(truth.gt, after), reply))
+
+    run = simulate_session(ann, truth, target=0.99, cap=12, undo=undo, on_click=on_click, on_step=on_step)
+    assert len(run.clicks) == len(run.curve) - 1 == len(seen) == len(steps) > 0
+    for i, (b, a, reply) in enumerate(steps):  # the maps before and after each click, by hand
+        assert b == pytest.approx(run.curve[i]) and isinstance(reply, dict)
+        assert a == pytest.approx(run.curve[i + 1]) or (run.clicks[i].undone and a < b)
     assert run.curve[-1] > run.curve[0] + 0.2
     # The curve is the scan mIoU of what the tool shows, recomputed here from the label maps.
     assert run.curve[-1] == pytest.approx(miou_by_hand(truth.gt, {v: ann.labels(v) for v in ann.views}))

@@ -114,11 +114,14 @@ class SessionRun:
 
 def simulate_session(ann, truth: Truth, target: float = 0.85, cap: int = CAP,
                      click_kwargs: dict | None = None, undo: bool = True, brush: bool = False,
-                     on_click=None, annotator="oracle") -> SessionRun:
+                     on_click=None, annotator="oracle", on_step=None) -> SessionRun:
     """Act on the scan until its mIoU over ``ann.views`` reaches ``target`` or ``cap`` actions.
     ``annotator``: "oracle" (default; with ``undo`` and ``brush``), "plain", "ritm", or a
     strategy object. ``click_kwargs`` go to every ``ann.click`` (none: the UI's defaults;
-    ``propagate=False``: nothing carried, a per-image tool). Every stroke counts as one action."""
+    ``propagate=False``: nothing carried, a per-image tool). Every stroke counts as one action.
+    ``on_click(action, score)`` is called after each action; ``on_step(action, before, after,
+    reply)`` before its undo is decided, with the label maps of every view before and after it
+    and the session's reply (bench/diag_clicks.py)."""
     strat = make_annotator(annotator, undo=undo, brush=brush) if isinstance(annotator, str) else annotator
     maps = {v: ann.labels(v) for v in ann.views}
     run = SessionRun([miou(confusion(truth, maps))])
@@ -129,11 +132,13 @@ def simulate_session(ann, truth: Truth, target: float = 0.85, cap: int = CAP,
             break
         t0 = time.perf_counter()
         if isinstance(c, ScanStroke):
-            ann.stroke(c.view, c.cls, c.radius, c.points, lift=bool(lift))
+            reply = ann.stroke(c.view, c.cls, c.radius, c.points, lift=bool(lift))
         else:
-            ann.click(c.view, c.x, c.y, c.positive, c.cls, **(click_kwargs or {}))
+            reply = ann.click(c.view, c.x, c.y, c.positive, c.cls, **(click_kwargs or {}))
         new = {v: ann.labels(v) for v in ann.views}
         run.seconds_per_click.append(time.perf_counter() - t0)
+        if on_step is not None:
+            on_step(c, maps, new, reply)
         run.clicks.append(c)
         score = miou(confusion(truth, new))
         if strat.undo and score < run.curve[-1]:
