@@ -13,6 +13,8 @@ from scipy import ndimage
 sys.path.insert(0, str(Path(__file__).parent))
 import _annot_fixtures as F  # noqa: E402
 
+from hcdata.classes import CLASS_ID  # noqa: E402
+
 from annotate.engines import Prediction  # noqa: E402
 from annotate.state import edits, reach  # noqa: E402
 
@@ -33,8 +35,8 @@ def test_zone_next_to_region_counted_by_hand():
 
 
 def test_zone_inside_region_and_empty_region():
-    """A click inside the region (d = 0) adds only what lies within r0 of it; no region, no
-    zone (nothing to reach from: SAM's mask stands)."""
+    """A click inside the region (d = 0) adds only what lies within r0 of it; no region and no
+    pre-label map, no zone (nothing to reach from: SAM's mask stands)."""
     region = np.zeros((20, 20), bool)
     region[5:10, 5:10] = True
     z = reach.zone(region, [(7.5, 7.5)], 1.0)
@@ -249,3 +251,57 @@ def test_the_session_bounds_far_clicks_by_the_views_pre_labels(tmp_path, models,
     toy = load_scan(tmp_path / "on" / "toy")
     alpha = toy.read("full_000", "alpha") > 0
     assert np.array_equal(seen[-1][alpha], toy.read("full_000", "parts")[alpha])
+
+
+def test_a_click_for_a_class_the_view_does_not_show_keeps_its_pieces_disc(monkeypatch):
+    """No region of the class in the view (BARE): the point is infinitely far from it, so the
+    zone is the disc of 4·(e + r0) alone, e its depth in its pre-label piece. The point (row
+    20, col 42) lies 3 px deep in columns 40-44: with r0 = 1 a 16 px disc; without BARE or
+    without the pre-label map, no zone (SAM's mask stands)."""
+    pre = np.full((40, 60), 3, np.uint8)
+    pre[:, 40:45] = 7
+    p = (42.5, 20.5)
+    yy, xx = np.mgrid[0:40, 0:60]
+    disc = (xx + 0.5 - p[0]) ** 2 + (yy + 0.5 - p[1]) ** 2 <= 16 ** 2
+    empty = np.zeros((40, 60), bool)
+    assert np.array_equal(reach.zone(empty, [p], 1.0, pre), disc)
+    assert reach.zone(empty, [p], 1.0) is None
+    monkeypatch.setattr(reach, "BARE", False)
+    assert reach.zone(empty, [p], 1.0, pre) is None
+
+
+def _bare_click(tmp_path, models, bare, monkeypatch):
+    """A Left_Upper_Arm click (a class the toy's pre-labels never give) on a torso pixel 1-1.5 px
+    deep in the torso piece, at 192² (the decoder's disc, 9 px, is wider than that reach)."""
+    from annotate.engines.sam_onnx import OnnxSamEngine
+    from annotate.session import Annotation
+
+    monkeypatch.setattr(reach, "BARE", bare)
+    scan = F.make_toy_scan(tmp_path / f"bare{int(bare)}", size=SIZE)
+    ann = Annotation(scan, OnnxSamEngine(*models), autosave=False, resume=False)
+    v = "full_000"
+    px = ann.pixels(v)
+    torso = px["alpha"] & (px["parts"] == F.TORSO)
+    depth = ndimage.distance_transform_edt(np.pad(torso, 1))[1:-1, 1:-1]
+    ys, xs = np.nonzero(torso & (depth >= 1.0) & (depth < 1.5) & (np.arange(SIZE)[:, None] > SIZE // 2))
+    j = int(np.argmin(np.abs(xs - SIZE / 2)))  # the torso's lower edge, middle column
+    iy, ix = int(ys[j]), int(xs[j])
+    arm = CLASS_ID["Left_Upper_Arm"]
+    assert not (ann.base_labels(v) == arm).any()
+    ann.click(v, ix + 0.5, iy + 0.5, True, arm, propagate=False)
+    return ann.labels(v) == arm, (ix + 0.5, iy + 0.5), float(depth[iy, ix])
+
+
+def test_a_click_for_a_class_the_view_does_not_show_reaches_as_far_as_its_piece_is_deep(
+        tmp_path, models, monkeypatch):
+    """The session limits such a click (object 0, no pre-label region of its class) to the disc
+    of 4·(e + r0) around it, e from scipy's exact distance transform of the padded torso
+    piece; without BARE the tiny decoder's disc takes pixels beyond it."""
+    off, (x, y), e = _bare_click(tmp_path, models, False, monkeypatch)
+    on, *_ = _bare_click(tmp_path, models, True, monkeypatch)
+    r = 4 * (e + edits.R_MIN * SIZE)
+    yy, xx = np.mgrid[0:SIZE, 0:SIZE]
+    disc = (xx + 0.5 - x) ** 2 + (yy + 0.5 - y) ** 2 <= r * r
+    assert int((off & ~disc).sum()) >= 5
+    assert np.array_equal(on, off & disc)
+    assert on[int(y), int(x)]

@@ -241,8 +241,10 @@ class Composer:
             coords, labels, box = chain_inputs(chain, lifted)
             pred = self.engine.predict(emb, coords, labels, None, region, box=box)
             return edits.edited(pred, chain, removal, region)
-        pre_reg = self.pre_region(view, pts)  # the class's pre-label region: reach and lift choice
-        reach_from = pre_reg if reach.applies(chain) else None
+        shown = self.class_region(view, pts)  # what the pre-labels show as the class (reach)
+        # the same when large enough to start an object: the lift choice's pre-label candidate
+        pre_reg = shown if shown is not None and int(shown.sum()) >= edits.MIN_REGION else None
+        reach_from = (shown if reach.BARE else pre_reg) if reach.applies(chain) else None
         # a step continues from the previous one's low-res logits and the mask it showed (what a
         # positive click may not take away again, reach.spill_step, and a negative click may not
         # grow, edits.within)
@@ -303,14 +305,12 @@ class Composer:
             pre[cls] = None if region is None else edits.pre_prompt(region, px["alpha"], self.engine.family)
         return pre[cls]
 
-    def pre_region(self, view: str, pts: list[dict]) -> np.ndarray | None:
-        """The pre-label region of an object's class when it is object 0 and large enough
-        (else None): one more candidate of a lifted entry (with_projection)."""
+    def class_region(self, view: str, pts: list[dict]) -> np.ndarray | None:
+        """The pixels the view's pre-labels give an object's class when it is object 0 (maybe
+        none), else None: where its clicks reach from (reach.zone)."""
         if not edits.PROMISES or not self.use_prior or not pts or int(pts[0].get("object", 0)) != 0:
             return None
-        px = self.pixels(view)
-        m = (self.base_labels(view) == int(pts[0]["class"])) & px["alpha"]
-        return m if int(m.sum()) >= edits.MIN_REGION else None
+        return (self.base_labels(view) == int(pts[0]["class"])) & self.pixels(view)["alpha"]
 
     def image_terms(self, view: str) -> dict:
         px = self.pixels(view)

@@ -23,6 +23,13 @@ pointed at, so they stay. Measured on devdata (docs/label_effort.md): plain NoC@
 its class a region (a lifted mask, a box or a pre-label head is not cut), only where
 pre-labels are on.
 
+**Bare classes** (``BARE``): a click for a class the view's pre-labels do not show at all is
+infinitely far from R (d = ∞), so its disc is DISC · (e + r0) alone: a Left_Lower_Arm click on
+a 14 px wrist sliver that the prior called hand took the whole hand (1.6k px) and carried 2.3k px
+more into the other views. A region too small to start an object (edits.MIN_REGION) is still
+the R the click reaches from. Measured on devdata (docs/label_effort.md): plain NoC@85 31.2 ->
+30.7, session 11.9 -> 12.7 (one real scan's 3 px class; the other scans the same or better).
+
 **Headed chains** (``HEADED``): a click in a view that already holds a lifted mask of its
 class joins that object, so its chain starts with the lifted mask (or, with
 edits.SEED_WITH_PRELABEL, with the pre-label region). Such a click reaches from what the view
@@ -44,8 +51,8 @@ The limited mask is one more candidate of the prediction, the chosen one where i
 from SAM's; the "next mask" key still shows SAM's own candidates. It is applied at the steps
 of positive clicks (a negative click's re-decode is not limited to the reach: that was
 measured, docs/label_effort.md, and cost clicks; it is shown only within what the object
-held, edits.within), to an object whose chain starts with a click (object 0 of a class that R
-exists for), a lifted mask or the pre-label region; not one that starts with a box. Only
+held, edits.within), to object 0 of its class (pre-labels on) whose chain starts with a click,
+a lifted mask or the pre-label region; not one that starts with a box. Only
 static evidence (the view's pre-label map, the object's own points and its mask along its own
 chain), so a label map stays a pure function of the prompts.
 """
@@ -64,6 +71,7 @@ DISC = 4.0  # the reach from the point, in multiples of (its distance to R + r0)
 LIMIT = True  # False: SAM's mask unlimited (the tool before, for benchmarks)
 FAR = True  # False: a far click's disc is not bounded by its pre-label piece (before)
 HEADED = True  # False: chains headed by a lifted mask or the pre-labels are not limited (before)
+BARE = True  # False: a click for a class the view's pre-labels do not show is not limited (before)
 SPILL = True  # False: a positive click may take any class's pixels (the tool before)
 HEADS = ("pre", "lift", "box")  # chain elements that are not clicks
 MASK_HEADS = ("pre", "lift")  # heads that show the object's class before any click (HEADED)
@@ -73,13 +81,16 @@ def zone(region: np.ndarray, points, r0: float, pre: np.ndarray | None = None) -
     """Pixels a mask of the class may hold given its pre-label ``region`` and the positive
     ``points`` ((x, y) continuous image coordinates); None when ``region`` is empty. With
     ``pre`` (the view's pre-label map) and ``FAR``, a point's disc is bounded by the width of
-    the pre-label piece it lies in (module docstring, "Far clicks")."""
+    the pre-label piece it lies in (module docstring, "Far clicks"); with ``BARE`` an empty
+    ``region`` is infinitely far, so each point keeps that disc alone ("Bare classes")."""
     region = region.astype(bool)
-    if not region.any():
-        return None
     h, w = region.shape
-    # distance of every pixel centre to the nearest pixel centre of the region
-    dist = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    if not region.any():
+        if not (BARE and FAR and pre is not None and points):
+            return None
+        dist = np.full((h, w), np.inf, np.float32)
+    else:  # distance of every pixel centre to the nearest pixel centre of the region
+        dist = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     out = region.copy()
     depth: dict[int, np.ndarray] = {}  # pre-label value -> depth map of its pieces
     for x, y in points:
