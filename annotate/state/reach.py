@@ -58,6 +58,8 @@ chain), so a label map stays a pure function of the prompts.
 """
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -85,23 +87,24 @@ def zone(region: np.ndarray, points, r0: float, pre: np.ndarray | None = None) -
     ``region`` is infinitely far, so each point keeps that disc alone ("Bare classes")."""
     region = region.astype(bool)
     h, w = region.shape
-    if not region.any():
-        if not (BARE and FAR and pre is not None and points):
-            return None
-        dist = np.full((h, w), np.inf, np.float32)
-    else:  # distance of every pixel centre to the nearest pixel centre of the region
-        dist = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    bare = not region.any()
+    if bare and not (BARE and FAR and pre is not None and points):
+        return None
+    # distance of every pixel centre to the nearest pixel centre of the region (none: infinitely far)
+    dist = None if bare else cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2,
+                                                   cv2.DIST_MASK_PRECISE)
     out = region.copy()
     depth: dict[int, np.ndarray] = {}  # pre-label value -> depth map of its pieces
     for x, y in points:
         iy, ix = edits.pixel_of((h, w), x, y)
-        d = e = float(dist[iy, ix])
+        d = e = math.inf if bare else float(dist[iy, ix])
         if FAR and pre is not None and d > 0:
             v = int(pre[iy, ix])
             if v not in depth:
                 depth[v] = piece_depths(pre, v)
             e = min(d, float(depth[v][iy, ix]))
-        out |= edits.disc((h, w), x, y, DISC * (e + r0)) & (dist <= BAND * d + r0)
+        near = edits.disc((h, w), x, y, DISC * (e + r0))
+        out |= near if bare else near & (dist <= BAND * d + r0)
     return out
 
 
