@@ -206,11 +206,13 @@ def test_a_carried_change_is_undone_in_one_view_only(tmp_path, models):
 
 def test_removal_splits_a_candidate_between_the_points(monkeypatch):
     """A 40×40 person; candidates: the top half (rows 0-19) and a 3×3 block around the negative
-    point (27.5, 10.5). The top half holds the object's positive point (13.5, 10.5): without
-    SPLIT it is passed over and the block is removed; with it, the top half is cut to the pixels
-    strictly nearer the negative point: by hand the columns whose centre lies right of x = 20.5
-    (column 20 is equidistant and stays; columns 21-39, rows 0-19: 380 px, within the cap of
-    half the person)."""
+    point (27.5, 10.5). The top half holds the object's positive point (13.5, 10.5), 14 px away:
+    without SPLIT it is passed over and the block is removed; with it, the top half is cut to
+    the pixels strictly nearer the negative point (by hand: the columns whose centre lies right
+    of x = 20.5; column 20 is equidistant and stays) and, with SPLIT_NEAR, within 14 px of it
+    (dx = col - 27 in -6..12, dy = row - 10 in -10..9, dx² + dy² ≤ 196: by hand per row
+    16 + 17 + 18 + 19 + 13·19 + 19 + 18 + 17 = 371 px, within the cap of half the person);
+    without SPLIT_NEAR, all of columns 21-39 of rows 0-19 (380 px)."""
     from annotate.state import edits
 
     alpha = np.ones((40, 40), bool)
@@ -220,10 +222,17 @@ def test_removal_splits_a_candidate_between_the_points(monkeypatch):
     block[9:12, 26:29] = True
     neg, keep = (27.5, 10.5), ((13.5, 10.5),)
     expect = np.zeros_like(alpha)
-    expect[:20, 21:] = True
+    for row in range(20):
+        for col in range(21, 40):  # pixel centres (col + 0.5, row + 0.5)
+            expect[row, col] = (col - 27) ** 2 + (row - 10) ** 2 <= 14 ** 2
+    assert int(expect.sum()) == 371
     got = edits.removal_region([top, block], *neg, keep, alpha)
     assert np.array_equal(got, expect)
     assert not got[10, 13]  # the positive point's pixel stays
+    monkeypatch.setattr(edits, "SPLIT_NEAR", False)
+    half = np.zeros_like(alpha)
+    half[:20, 21:] = True
+    assert np.array_equal(edits.removal_region([top, block], *neg, keep, alpha), half)
     monkeypatch.setattr(edits, "SPLIT", False)
     assert np.array_equal(edits.removal_region([top, block], *neg, keep, alpha), block)
     # no positive point: the larger candidate holding the point, whole
@@ -235,9 +244,9 @@ def test_a_negative_click_next_to_a_positive_one_takes_its_side(tmp_path, models
     """The collar scan: Hair clicks on the hat and on the band at P = (40.5, 38.5), then a
     negative Hair click at N = (45.5, 38.5), 5 px from P. Of the decoder's discs around N, the
     one of radius 72 (6.75 px at 96²) holds P. Split, it is cut to the pixels nearer N than
-    both positive points (by hand: x > 43 on the band's rows) and removed, larger than the
-    radius-48 disc that does not hold P; without SPLIT, that smaller disc is removed and the
-    rest of the split region keeps Hair."""
+    both positive points (by hand: x > 43 on the band's rows) and within |NP| = 5 px of N
+    (SPLIT_NEAR), and removed, larger than the radius-48 disc (4.5 px) that does not hold P;
+    without SPLIT, that smaller disc is removed and the rest of the split region keeps Hair."""
     from annotate.state import edits
 
     monkeypatch.setattr(edits, "SPLIT", split)
@@ -248,9 +257,11 @@ def test_a_negative_click_next_to_a_positive_one_takes_its_side(tmp_path, models
     ann.click(V, *N, False, HAIR)
     lab = ann.labels(V)
     xx = np.arange(96)[None, :] + 0.5
-    side = F.expected_disc(96, 96, *N, F.RADII[3]) & (xx > 43.0) & band
+    yy = np.arange(96)[:, None] + 0.5
+    near = (xx - N[0]) ** 2 + (yy - N[1]) ** 2 <= 5.0 ** 2
+    side = F.expected_disc(96, 96, *N, F.RADII[3]) & (xx > 43.0) & near & band
     small = F.expected_disc(96, 96, *N, F.RADII[2]) & band
-    assert int((side & ~small).sum()) >= 10
+    assert int((side & ~small).sum()) >= 3
     assert not (lab[side if split else small] == HAIR).any()
     assert (lab[side & ~small] == HAIR).any() != split
     assert lab[int(P[1]), int(P[0])] == HAIR  # the positive point keeps its class

@@ -28,7 +28,12 @@ A click is a promise about its pixel, kept whatever SAM answers:
   annotator said where C is and where it is not, so the boundary lies between. On a fishnet
   sleeve (devdata, magdaig), every candidate without the forearm's positive point was a mesh
   cell, and a negative Left_Lower_Arm click at the elbow took 57 px of a 1.7k px error; split,
-  1.6k px (plain NoC@85 32.3 -> 31.2, docs/label_effort.md);
+  1.6k px (plain NoC@85 32.3 -> 31.2, docs/label_effort.md). With ``SPLIT_NEAR`` the split
+  part also lies within the distance from the negative point to the nearest positive point:
+  the negative point's Voronoi cell alone reaches to the far side of the garment (a negative
+  Lower_Clothing click on a 1.3k px strip took 8.7k px of the trousers; devdata, the
+  RenderPeople scan), the nearer positive point says how far C's boundary can be (session
+  NoC@85 12.7 -> 10.0, docs/label_effort.md);
 * a **negative** click never adds to its object: SAM's re-decode with the negative point is
   shown only inside the mask the object held before it (``NEG_WITHIN``; the chain still
   continues from SAM's own logits). On a bare arm, SAM's answer to "not here" was at times the
@@ -58,6 +63,7 @@ PROMISES = True  # False: the tool before issue 26 (benchmarks): a click edits o
 R_MIN = 0.005  # of the image's long side (2.6 px at 512²): the least a click changes around it
 MAX_REMOVE_SHARE = 0.5  # a removal candidate covering more of the person is the person
 SPLIT = True  # a removal candidate holding a positive point is split between the points
+SPLIT_NEAR = True  # ... and bounded by the nearest positive point's distance (False: before)
 NEG_WITHIN = True  # a negative click's re-decode is shown inside the object's mask before it
 MIN_REGION = surface.MIN_PIXELS  # a pre-label region smaller than this starts no object
 
@@ -116,12 +122,15 @@ def removal_region(candidates, x: float, y: float, keep, alpha: np.ndarray) -> n
     single positive point there), the largest that holds the point, none of ``keep`` (the
     object's positive points, (x, y) pairs) and at most MAX_REMOVE_SHARE of the person; plus a
     disc of R_MIN. With SPLIT, a candidate holding a positive point is cut to the pixels nearer
-    (x, y) than every one of ``keep`` instead of passed over."""
+    (x, y) than every one of ``keep`` (with SPLIT_NEAR, and within the nearest one's distance of
+    (x, y)) instead of passed over."""
     shape = alpha.shape
     iy, ix = pixel_of(shape, x, y)
     keep_px = [pixel_of(shape, kx, ky) for kx, ky in keep]
     cap = MAX_REMOVE_SHARE * max(int(alpha.sum()), 1)
     nearer = _nearer_than_all(shape, (x, y), keep) if SPLIT and keep_px else None
+    if nearer is not None and SPLIT_NEAR:  # no farther than the nearest positive point
+        nearer &= disc(shape, x, y, min(float(np.hypot(kx - x, ky - y)) for kx, ky in keep))
     best, best_n = None, 0
     for cand in candidates:
         m = cand & alpha
