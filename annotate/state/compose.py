@@ -241,7 +241,8 @@ class Composer:
             coords, labels, box = chain_inputs(chain, lifted)
             pred = self.engine.predict(emb, coords, labels, None, region, box=box)
             return edits.edited(pred, chain, removal, region)
-        shown = self.class_region(view, pts)  # what the pre-labels show as the class (reach)
+        pre = self.base_labels(view) if self.use_prior else None  # read by the choice and the cut
+        shown = self.class_region(view, pts, pre)  # what the pre-labels show as the class (reach)
         # the same when large enough to start an object: the lift choice's pre-label candidate
         pre_reg = shown if shown is not None and int(shown.sum()) >= edits.MIN_REGION else None
         reach_from = (shown if reach.BARE else pre_reg) if reach.applies(chain) else None
@@ -249,7 +250,6 @@ class Composer:
         # positive click may not take away again, reach.spill_step, and a negative click may not
         # grow, edits.within)
         start, low, held = 0, None, None
-        pre = self.base_labels(view) if self.use_prior else None  # read by the choice and the cut
         for i in range(len(chain) - 1, 0, -1):
             if known is not None and known.low is not None and known.held is not None \
                     and known.chain == chain[:i]:
@@ -305,12 +305,13 @@ class Composer:
             pre[cls] = None if region is None else edits.pre_prompt(region, px["alpha"], self.engine.family)
         return pre[cls]
 
-    def class_region(self, view: str, pts: list[dict]) -> np.ndarray | None:
-        """The pixels the view's pre-labels give an object's class when it is object 0 (maybe
-        none), else None: where its clicks reach from (reach.zone)."""
-        if not edits.PROMISES or not self.use_prior or not pts or int(pts[0].get("object", 0)) != 0:
+    def class_region(self, view: str, pts: list[dict], pre: np.ndarray | None) -> np.ndarray | None:
+        """The pixels the view's pre-label map ``pre`` (None: pre-labels off) gives an object's
+        class when it is object 0 (maybe none), else None: where its clicks reach from
+        (reach.zone)."""
+        if not edits.PROMISES or pre is None or not pts or int(pts[0].get("object", 0)) != 0:
             return None
-        return (self.base_labels(view) == int(pts[0]["class"])) & self.pixels(view)["alpha"]
+        return (pre == int(pts[0]["class"])) & self.pixels(view)["alpha"]
 
     def image_terms(self, view: str) -> dict:
         px = self.pixels(view)
