@@ -4,6 +4,7 @@
         [--annotator plain,oracle,ritm] [--tools defaults,no-prior,points,per-image,fusion]
         [--views paper|default|LIST] [--targets 0.85,0.9] [--cap 60] [--budgets 5,10,20]
         [--workers 2] [--brush] [--no-undo] [--lift-agree X] [--model mobile-sam|classical]
+        [--min-class-px N]
         [--synth N --seed 11 --size 128 --work DIR] [--json OUT]
 
 DIR: rendered scans with a ``gt_labels`` pass (``hcdata render`` of scans with ``mesh.labels.npy``,
@@ -36,6 +37,8 @@ Tools:
   fusion     defaults, and (ritm) a finished view is marked done: its labels fill the others'.
 NoC@t: actions until the scan mIoU (classes of its ground truth, IoU pooled over the views,
 scan pixels) first reached t; ``--cap`` when it never did. mIoU@B: after B actions.
+``--min-class-px N``: classes with fewer ground-truth pixels than N over the views are not
+scored (default 0: all are; the issue's metric).
 """
 from __future__ import annotations
 
@@ -67,7 +70,8 @@ PAPER_VIEWS = ["full_000", "full_003", "full_006", "full_009", "upper_000", "upp
 
 
 def run_scan(job) -> dict:
-    scan_dir, tools, targets, cap, model, threads, undo, lift_agree, brush, annotators, views, clicks = job
+    (scan_dir, tools, targets, cap, model, threads, undo, lift_agree, brush, annotators, views, clicks,
+     min_px) = job
     from annotate.engines.factory import installed_engine
     from annotate.state import compose, edits
     from annotate.views import propagation
@@ -108,7 +112,7 @@ def run_scan(job) -> dict:
                              resume=False)
             if truth is None:
                 truth = Truth.from_maps({v: scan.read_stored(v, "gt_labels") for v in ann.views},
-                                        {v: ann.pixels(v)["alpha"] for v in ann.views})
+                                        {v: ann.pixels(v)["alpha"] for v in ann.views}, min_px)
             t0 = time.perf_counter()
             for v in ann.views:
                 ann.embedding(v)
@@ -187,6 +191,8 @@ def main() -> None:
                     "click prompts SAM with its pre-label region, edits.SEED_WITH_PRELABEL), "
                     "before (issue 26's tool: a click edits only SAM's mask, no reach, no spill cut, no growing "
                     "choice, every view gets the lifted mask)")
+    ap.add_argument("--min-class-px", type=int, default=0, help="classes with fewer ground-truth "
+                    "pixels than this over the views are not scored (default 0: all are)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     tools = [t for t in args.tools.split(",") if t]
@@ -216,7 +222,8 @@ def main() -> None:
     budgets = tuple(int(b) for b in args.budgets.split(","))
     dirs = list_scans(args.renders)[: args.scans]
     jobs = [(str(d), tools, targets, args.cap, args.model, args.threads, not args.no_undo,
-             args.lift_agree, args.brush, annotators, views, args.clicks) for d in dirs]
+             args.lift_agree, args.brush, annotators, views, args.clicks, args.min_class_px)
+            for d in dirs]
     t0 = time.perf_counter()
     if args.workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
@@ -229,7 +236,8 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
     tools = [f"{a}/{t}" for a in annotators for t in tools]
     print(f"\n{len(scans)} scans, views {args.views}, cap {args.cap} clicks per scan, model {args.model}, "
-          f"clicks {args.clicks}")
+          f"clicks {args.clicks}" + (f", classes under {args.min_class_px} px not scored"
+                                     if args.min_class_px else ""))
     head = ["tool"] + [f"NoC@{round(t * 100)}" for t in targets] + ["NoC / per-image"] + \
         [f"mIoU@{b}" for b in (0,) + budgets] + ["s per click, 8 views relabelled (median)"]
     print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))

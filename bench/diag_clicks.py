@@ -1,7 +1,7 @@
 """Where a simulated annotator's clicks go: one line per click through the real session.
 
     PYTHONPATH=. .venv/bin/python bench/diag_clicks.py SCAN_DIR [--annotator plain|oracle]
-        [--tool defaults|per-image|...] [--cap 60] [--brush] [--json OUT]
+        [--tool defaults|per-image|...] [--cap 60] [--brush] [--min-class-px N] [--json OUT]
 
 SCAN_DIR: one rendered scan with a ``gt_labels`` pass (as bench/bench_scan_effort.py takes);
 the goal's 8 views (bench_scan_effort.PAPER_VIEWS), the installed MobileSAM, one thread. Per
@@ -45,6 +45,8 @@ def main() -> None:
     ap.add_argument("--cap", type=int, default=60)
     ap.add_argument("--brush", action="store_true", help="the oracle paints classes it gave up on "
                     "(bench_scan_effort.py --brush); a stroke's row says positive: stroke")
+    ap.add_argument("--min-class-px", type=int, default=0, help="classes with fewer ground-truth "
+                    "pixels than this over the views are not scored (bench_scan_effort.py's option)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     from bench_scan_effort import PAPER_VIEWS, TOOLS
@@ -70,7 +72,7 @@ def main() -> None:
         ann = Annotation(work, engine, views=PAPER_VIEWS, cache_dir=Path(tmp) / "cache", prior=prior,
                          autosave=False, resume=False)
         truth = Truth.from_maps({v: scan.read_stored(v, "gt_labels") for v in ann.views},
-                                {v: ann.pixels(v)["alpha"] for v in ann.views})
+                                {v: ann.pixels(v)["alpha"] for v in ann.views}, args.min_class_px)
         strat = make_annotator(args.annotator, brush=args.brush)
         maps = {v: ann.labels(v) for v in ann.views}
         conf = confusion(truth, maps)

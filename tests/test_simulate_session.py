@@ -288,3 +288,20 @@ def test_plain_run_never_undoes(models, tmp_path):
     run = simulate_session(ann, truth, target=1.01, cap=4, annotator="plain")
     assert len(run.clicks) == 4 and not any(c.undone for c in run.clicks)
     assert run.curve[-1] == pytest.approx(miou_by_hand(truth.gt, {v: ann.labels(v) for v in ann.views}))
+
+
+def test_classes_under_min_class_px_are_not_scored():
+    """Two views, 10×10: class 5 everywhere but a 2-px class 7 in view a and a 3-px class 7 in
+    view b (5 px pooled). The map calls all of it 5: by hand, IoU(5) = 195/200 and IoU(7) = 0,
+    so the mIoU is 0.4875 with every class scored; with min_class_px 6 class 7 is unscored
+    (its 5 px leave the valid set) and the mIoU is IoU(5) = 195/195 = 1; with 5, it stays."""
+    gt = {v: np.full((10, 10), 5, np.uint8) for v in ("a", "b")}
+    gt["a"][0, :2] = 7
+    gt["b"][9, 7:] = 7
+    maps = {v: np.full((10, 10), 5, np.uint8) for v in gt}
+    alpha = {v: np.ones((10, 10), bool) for v in gt}
+    assert miou(confusion(Truth.from_maps(gt, alpha), maps)) == pytest.approx(0.4875)
+    assert miou(confusion(Truth.from_maps(gt, alpha, min_class_px=5), maps)) == pytest.approx(0.4875)
+    t = Truth.from_maps(gt, alpha, min_class_px=6)
+    assert int(sum(v.sum() for v in t.valid.values())) == 195
+    assert miou(confusion(t, maps)) == pytest.approx(1.0)

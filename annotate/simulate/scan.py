@@ -37,8 +37,18 @@ class Truth:
     valid: dict[str, np.ndarray]
 
     @classmethod
-    def from_maps(cls, gt: dict[str, np.ndarray], alpha: dict[str, np.ndarray]) -> "Truth":
+    def from_maps(cls, gt: dict[str, np.ndarray], alpha: dict[str, np.ndarray],
+                  min_class_px: int = 0) -> "Truth":
+        """``min_class_px``: a class with fewer ground-truth pixels than this over all the
+        views is not scored (its pixels become IGNORE): a 2-px wrist sliver of a scan's labels
+        otherwise weighs in its mIoU as much as the hair (0: every class is scored)."""
         g = {v: np.where(alpha[v], m, IGNORE).astype(np.uint8) for v, m in gt.items()}
+        if min_class_px > 0:
+            counts = sum(np.bincount(m.ravel(), minlength=256) for m in g.values())
+            few = np.flatnonzero((counts > 0) & (counts < min_class_px))
+            few = few[few != IGNORE]
+            if len(few):
+                g = {v: np.where(np.isin(m, few), IGNORE, m).astype(np.uint8) for v, m in g.items()}
         return cls(g, {v: alpha[v].astype(bool) & (g[v] != IGNORE) for v in g})
 
 
