@@ -125,8 +125,11 @@ def next_scan_click(ann, truth: Truth, maps: dict[str, np.ndarray], made=(), ski
 
 
 def _covering_mask_above(ann, view: str, g: int, ix: int, iy: int) -> int | None:
-    """The class of a mask covering (ix, iy) that lies above class g's mask in the view's
-    overlap order (later objects win), or None: a positive click for g would show there."""
+    """The class of a later object's mask covering (ix, iy), above class g's object in the
+    order of first points, or None. The oracle then says "not that class" there: the mask on top
+    is what shows the error (a positive click for g would show through near its point too,
+    compose's overlap rule; the negative click was measured the cheaper strategy,
+    docs/label_effort.md)."""
     order = [k for k, _pts in ann.objects(view)]
     gkey = ann.object_key(g)
     if gkey not in order:

@@ -5,7 +5,8 @@ Layers of a view's label map, lowest first:
   2. body prior: the ``parts`` pass inside the scan mask (255 where no body part);
   3. propagated prior: labels warped from the views in ``prior_from`` (their own layers 4-5
      plus body prior, never their propagated prior, so there is no recursion);
-  4. one mask per (class, object), in order of the object's first point: later objects win;
+  4. one mask per (class, object), in order of the object's first point; where masks overlap, the
+     later object wins unless the earlier one's own click is nearer (overlap.py);
   5. brush strokes in order; the eraser puts back layers 1-3 under it.
 Masks and strokes are clipped to the scan mask. Holes and disconnected parts are kept as is.
 """
@@ -19,7 +20,7 @@ from hcdata.classes import IGNORE, body_prior_labels
 
 from annotate.engines import Prediction
 from annotate.engines.choice import choose
-from annotate.state import agreement, edits, reach
+from annotate.state import agreement, edits, overlap, reach
 from annotate.state.strokes import stroke_mask  # also imported from here (annotate.session, tests)
 
 
@@ -424,8 +425,9 @@ class Composer:
                 gone = (pre == cls) & (lab == cls)
                 crop.window(gone)[...] &= ~crop.m
                 lab[gone] = IGNORE  # docs/annotate.md: the layer beneath, else unlabelled
-        for _key, cls, crop, _i, _n in crops:
-            crop.window(lab)[crop.m] = cls  # masks are already clipped to alpha
+        objs = dict(self.objects(view))  # masks are already clipped to alpha; overlaps: overlap.py
+        overlap.paint_objects(lab, [(cls, crop, overlap.own_positive_points(objs.get(key, [])))
+                                    for key, cls, crop, _i, _n in crops])
         for s in vs["strokes"]:
             crop = self._stroke_crop_any(view, s, lab.shape)
             if crop is None:
