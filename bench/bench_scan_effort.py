@@ -190,7 +190,7 @@ def main() -> None:
                     help="what a click does: now (annotate's default), seeded (a class's first "
                     "click prompts SAM with its pre-label region, edits.SEED_WITH_PRELABEL), "
                     "before (issue 26's tool: a click edits only SAM's mask, no reach, no spill cut, no growing "
-                    "choice, every view gets the lifted mask)")
+                    "choice, every view gets the lifted mask, a later object wins an overlap)")
     ap.add_argument("--min-class-px", type=int, default=0, help="classes with fewer ground-truth "
                     "pixels than this over the views are not scored (default 0: all are)")
     ap.add_argument("--json", type=Path)

@@ -59,7 +59,8 @@ from annotate.views import surface
 
 SEED_WITH_PRELABEL = False  # see the module docstring (measured)
 PROMISES = True  # False: the tool before issue 26 (benchmarks): a click edits only SAM's mask,
-# a carried box bounds every decode, a lifted mask is not weighed against the pre-labels
+# a carried box bounds every decode, a lifted mask is not weighed against the pre-labels, a
+# later object wins an overlap (overlap.py)
 R_MIN = 0.005  # of the image's long side (2.6 px at 512²): the least a click changes around it
 MAX_REMOVE_SHARE = 0.5  # a removal candidate covering more of the person is the person
 SPLIT = True  # a removal candidate holding a positive point is split between the points

@@ -5,7 +5,9 @@ a pixel that an earlier object already shows goes to the later one only where th
 nearest own positive click is at least as near as the earlier one's: each click says "this is
 C here", and the nearer click is the more local word. Objects without an own positive click in
 the view (a lifted mask, a box) are infinitely far, so between two of them, and for a later
-clicked object over one of them, the later object still wins as before.
+clicked object over one of them, the later object still wins as before; a later lifted mask no
+longer covers what the annotator clicked in the view. Off with ``edits.PROMISES`` (the tool
+before issue 26, for benchmarks).
 
 Why: a positive click grows its object's SAM mask, and a newer object's growth used to cover
 what an older object held however the annotator had clicked it. On devdata (magdaig, fishnet
@@ -17,13 +19,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from annotate.state import edits
+
 NEAREST = True  # False: a later object wins wherever masks overlap (the tool before)
 
 
 def paint_objects(lab: np.ndarray, objects: list[tuple[int, object, np.ndarray]]) -> None:
     """Paint ``objects`` into ``lab`` (in place), in order: (class, Crop of its mask, its own
     positive points as an N×2 array of (x, y) image coordinates, maybe empty)."""
-    if not NEAREST:
+    if not (NEAREST and edits.PROMISES):
         for cls, crop, _pts in objects:
             crop.window(lab)[crop.m] = cls
         return
