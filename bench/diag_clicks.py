@@ -87,10 +87,15 @@ def main() -> None:
         start_iou = ious(conf)
         rows = []
 
+        last = [None, None]  # the latest step's maps after it and their confusion
+
         def step(c, before, after, reply):
             """One row per action, from the label maps before and after it (the session's loop:
             annotate.simulate.simulate_session)."""
-            conf0, conf2 = confusion(truth, before), confusion(truth, after)
+            # the maps before are the last step's after unless that step was undone
+            conf0 = last[1] if before is last[0] else confusion(truth, before)
+            conf2 = confusion(truth, after)
+            last[:] = [after, conf2]
             s0, s = miou(conf0), miou(conf2)
             changed = {v: int((before[v] != after[v]).sum()) for v in ann.views}
             gained = {v: int(((after[v] == truth.gt[v]) & truth.valid[v]).sum()

@@ -233,7 +233,7 @@ class Composer:
         def lifted(el):
             return self.pre_prompt(view, el[1]) if el[0] == "pre" else self.lift_prompt(view, el)
 
-        keep = tuple((c[0], c[1]) for c in chain if c[0] not in ("pre", "lift", "box") and c[2])
+        keep = tuple(edits.positive_clicks(chain))
 
         def removal(x, y):
             return self.removal_at(view, x, y, keep)
@@ -419,15 +419,15 @@ class Composer:
         base = lab.copy()
         crops = self.mask_crops(view)
         pre = px["base"]  # read only: the cached layers 1-2 (base_labels above), not a copy
-        for key, cls, crop, _i, _n in crops:  # an object that started from the pre-labels owns them
-            ent = self._objects.get((view, key))
-            if ent is not None and ent.chain and ent.chain[0][0] == "pre":
+        painted = []  # masks are already clipped to alpha; overlaps: the nearer click (overlap.py)
+        for key, cls, crop, _i, _n in crops:
+            chain = getattr(self._objects.get((view, key)), "chain", ())
+            if chain and chain[0][0] == "pre":  # an object that started from the pre-labels owns them
                 gone = (pre == cls) & (lab == cls)
                 crop.window(gone)[...] &= ~crop.m
                 lab[gone] = IGNORE  # docs/annotate.md: the layer beneath, else unlabelled
-        objs = dict(self.objects(view))  # masks are already clipped to alpha; overlaps: overlap.py
-        overlap.paint_objects(lab, [(cls, crop, overlap.own_positive_points(objs.get(key, [])))
-                                    for key, cls, crop, _i, _n in crops])
+            painted.append((cls, crop, np.array(edits.positive_clicks(chain), np.float64).reshape(-1, 2)))
+        overlap.paint_objects(lab, painted)
         for s in vs["strokes"]:
             crop = self._stroke_crop_any(view, s, lab.shape)
             if crop is None:
@@ -457,7 +457,7 @@ class Composer:
         def removal(p):
             ent = self._objects.get((view, key_of(p)))
             chain = ent.chain if ent is not None else self.object_chain(view, objs.get(key_of(p), []))
-            keep = tuple((c[0], c[1]) for c in chain if c[0] not in ("pre", "lift", "box") and c[2])
+            keep = tuple(edits.positive_clicks(chain))
             return self.removal_at(view, p["x"], p["y"], keep)
 
         def covers(s, iy, ix):

@@ -90,6 +90,12 @@ def disc(shape, x: float, y: float, r: float | None = None) -> np.ndarray:
     return sq_dist(shape, x, y) <= r * r
 
 
+def positive_clicks(chain: tuple) -> list[tuple[float, float]]:
+    """(x, y) of a chain's positive clicks (its own and carried points; not a lifted mask, a
+    pre-label head or a box)."""
+    return [(c[0], c[1]) for c in chain if c[0] not in ("pre", "lift", "box") and c[2]]
+
+
 def pixel_of(shape, x: float, y: float) -> tuple[int, int]:
     h, w = shape
     return min(max(int(np.floor(y)), 0), h - 1), min(max(int(np.floor(x)), 0), w - 1)

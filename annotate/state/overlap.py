@@ -25,8 +25,9 @@ NEAREST = True  # False: a later object wins wherever masks overlap (the tool be
 
 
 def paint_objects(lab: np.ndarray, objects: list[tuple[int, object, np.ndarray]]) -> None:
-    """Paint ``objects`` into ``lab`` (in place), in order: (class, Crop of its mask, its own
-    positive points as an N×2 array of (x, y) image coordinates, maybe empty)."""
+    """Paint ``objects`` into ``lab`` (in place), in order: (class, Crop of its mask, its
+    positive clicks in the view as an N×2 array of (x, y) image coordinates, maybe empty:
+    edits.positive_clicks of its chain)."""
     if not (NEAREST and edits.PROMISES):
         for cls, crop, _pts in objects:
             crop.window(lab)[crop.m] = cls
@@ -52,13 +53,6 @@ def paint_objects(lab: np.ndarray, objects: list[tuple[int, object, np.ndarray]]
             m[ys[lose], xs[lose]] = False
         crop.window(lab)[m] = cls
         own[m] = j
-
-
-def own_positive_points(pts: list[dict]) -> np.ndarray:
-    """An object's positive clicks in the view, N×2 (x, y): its own and those carried into it
-    from another view (a point lies in this view), not lifted masks or boxes."""
-    return np.array([(p["x"], p["y"]) for p in pts if p.get("positive") and "lift" not in p
-                     and "box" not in p], np.float64).reshape(-1, 2)
 
 
 def _nearest_sq(gx: np.ndarray, gy: np.ndarray, pts: np.ndarray) -> np.ndarray:

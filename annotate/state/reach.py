@@ -141,7 +141,7 @@ def limit_step(pred: Prediction, chain: tuple, i: int, region: np.ndarray | None
     c = chain[i]
     if region is None or c[0] in HEADS or not c[2]:
         return pred
-    pts = _positive_points(chain, i)
+    pts = edits.positive_clicks(chain[: i + 1])
     z = zone(region, pts, edits.R_MIN * max(alpha.shape), pre)
     return pred if z is None else edits.cut_to(pred, z, alpha, family)
 
@@ -152,11 +152,6 @@ def first_click_pixel(chain: tuple, i: int, shape) -> tuple[int, int] | None:
     if i != 0 or not chain or chain[0][0] in HEADS or not edits.PROMISES:
         return None
     return edits.pixel_of(shape, chain[0][0], chain[0][1])
-
-
-def _positive_points(chain: tuple, i: int) -> list[tuple[float, float]]:
-    """(x, y) of the positive clicks among the chain's first ``i + 1`` elements."""
-    return [(c[0], c[1]) for c in chain[: i + 1] if c[0] not in HEADS and c[2]]
 
 
 def spill_zone(pre: np.ndarray, cls: int, points, held: np.ndarray | None, r: float) -> np.ndarray:
@@ -178,5 +173,5 @@ def spill_step(pred: Prediction, chain: tuple, i: int, cls: int, pre: np.ndarray
     pre-labels off, not limited; ``held``: the object's mask after step ``i - 1``)."""
     if not SPILL or not edits.PROMISES or pre is None or chain[i][0] in HEADS or not chain[i][2]:
         return pred
-    z = spill_zone(pre, cls, _positive_points(chain, i), held, DISC * edits.R_MIN * max(alpha.shape))
+    z = spill_zone(pre, cls, edits.positive_clicks(chain[: i + 1]), held, DISC * edits.R_MIN * max(alpha.shape))
     return edits.cut_to(pred, z, alpha, family)
